@@ -1,0 +1,89 @@
+"""Save and load scenarios.
+
+On-disk format (``*.scn.safetensors``): one safetensors file holding every tensor field of
+:class:`~marl_edit.scenario.scenario.Scenario` under its field name, plus string metadata:
+
+- ``format`` = ``"marl-edit-scenario"``, ``version`` = ``"1"``;
+- ``dt`` (seconds, as a decimal string), ``t_now`` (int);
+- ``scenario_id``: a JSON list of strings (may be empty).
+
+Loading checks the metadata and every field, then runs ``validate``; any problem raises
+:class:`ScenarioError` naming the file and the field.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+
+from marl_edit.scenario.scenario import FIELDS, Scenario, ScenarioError
+
+FORMAT = "marl-edit-scenario"
+VERSION = "1"
+
+
+def save(scenario: Scenario, path: str | os.PathLike) -> Path:
+    """Write atomically (temp file + rename). Returns the path."""
+    path = Path(path)
+    scenario.validate()
+    tensors = {k: v.detach().cpu().contiguous() for k, v in scenario.tensors().items()}
+    meta = {
+        "format": FORMAT,
+        "version": VERSION,
+        "dt": repr(float(scenario.dt)),
+        "t_now": str(int(scenario.t_now)),
+        "scenario_id": json.dumps(list(scenario.scenario_id)),
+    }
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    save_file(tensors, str(tmp), metadata=meta)
+    os.replace(tmp, path)
+    return path
+
+
+def load(path: str | os.PathLike, device: torch.device | str = "cpu") -> Scenario:
+    """Read a scenario file written by :func:`save`."""
+    path = Path(path)
+    if not path.is_file():
+        raise ScenarioError(f"{path}: no such scenario file")
+    try:
+        from safetensors import safe_open
+
+        with safe_open(str(path), framework="pt") as f:
+            meta = f.metadata() or {}
+        tensors = load_file(str(path), device=str(device))
+    except (SafetensorError, OSError, ValueError) as e:
+        raise ScenarioError(f"{path}: not a readable safetensors scenario file ({e})") from None
+    if meta.get("format") != FORMAT:
+        raise ScenarioError(f"{path}: metadata field 'format' is {meta.get('format')!r}, expected {FORMAT!r}")
+    if meta.get("version") != VERSION:
+        raise ScenarioError(f"{path}: metadata field 'version' is {meta.get('version')!r}, expected {VERSION!r}")
+    try:
+        dt = float(meta["dt"])
+    except (KeyError, ValueError):
+        raise ScenarioError(f"{path}: metadata field 'dt' is {meta.get('dt')!r}, expected a number") from None
+    try:
+        t_now = int(meta["t_now"])
+    except (KeyError, ValueError):
+        raise ScenarioError(f"{path}: metadata field 't_now' is {meta.get('t_now')!r}, expected an int") from None
+    try:
+        ids = json.loads(meta.get("scenario_id", "[]"))
+        if not (isinstance(ids, list) and all(isinstance(i, str) for i in ids)):
+            raise ValueError
+    except ValueError:
+        raise ScenarioError(
+            f"{path}: metadata field 'scenario_id' is {meta.get('scenario_id')!r}, expected a JSON list of strings"
+        ) from None
+    missing = [k for k in FIELDS if k not in tensors]
+    if missing:
+        raise ScenarioError(f"{path}: field '{missing[0]}' is missing")
+    extra = sorted(set(tensors) - set(FIELDS))
+    if extra:
+        raise ScenarioError(f"{path}: unknown field '{extra[0]}'")
+    scenario = Scenario(**{k: tensors[k] for k in FIELDS}, dt=dt, t_now=t_now, scenario_id=tuple(ids))
+    return scenario.validate(source=str(path))

@@ -1,0 +1,402 @@
+"""The canonical batched scenario type.
+
+A scenario is the unordered set (V, T) of the paper: V, the editable agents, and T, the static
+context (lane polylines, drivable area, undrivable regions). Everything in the project passes
+scenarios around as one :class:`Scenario`, a frozen struct of tensors with a leading batch axis.
+
+Frame convention (the one highway-env uses): x forward along the road where possible, y to the
+*right* of +x (a y-down screen), yaw measured from +x towards +y. Left/right lane neighbours are
+the driver's left/right in that frame. Sources recorded in a y-left frame (CommonRoad) are
+mirrored on load (y -> -y, yaw -> -yaw).
+
+Shapes: ``B`` scenarios, ``N`` agents (agent 0 is the AV), ``T`` time steps, ``L`` lanes,
+``P`` points per lane polyline, ``S`` successors per lane, ``R`` undrivable regions.
+Missing data is marked by masks, never by NaN.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import math
+from collections.abc import Sequence
+
+import torch
+
+DT = 0.1
+"""Default time step [s] (10 Hz)."""
+
+
+class AgentType(enum.IntEnum):
+    """Closed set of agent classes stored in ``agent_type``."""
+
+    CAR = 0
+    TRUCK = 1
+    BUS = 2
+    MOTORCYCLE = 3
+    BICYCLE = 4
+    PEDESTRIAN = 5
+    STATIC = 6
+    OTHER = 7
+
+
+class ScenarioError(ValueError):
+    """A scenario field holds a bad value; the message names the field (and file, if any)."""
+
+
+# Field name -> (expected dtype kind, shape letters). Used by validate() and the io module.
+FIELDS: dict[str, tuple[str, tuple[str, ...]]] = {
+    "agent_xy": ("float", ("B", "N", "T", "2")),
+    "agent_yaw": ("float", ("B", "N", "T")),
+    "agent_speed": ("float", ("B", "N", "T")),
+    "agent_valid": ("bool", ("B", "N", "T")),
+    "agent_size": ("float", ("B", "N", "2")),
+    "agent_type": ("long", ("B", "N")),
+    "lane_xy": ("float", ("B", "L", "P", "2")),
+    "lane_valid": ("bool", ("B", "L", "P")),
+    "lane_width": ("float", ("B", "L")),
+    "lane_speed_limit": ("float", ("B", "L")),
+    "lane_left": ("long", ("B", "L")),
+    "lane_right": ("long", ("B", "L")),
+    "lane_succ": ("long", ("B", "L", "S")),
+    "region_box": ("float", ("B", "R", "5")),
+    "region_valid": ("bool", ("B", "R")),
+}
+FLOAT_FIELDS = tuple(k for k, (kind, _) in FIELDS.items() if kind == "float")
+INDEX_FIELDS = ("lane_left", "lane_right", "lane_succ")  # -1 = none, else a lane index
+
+
+@dataclasses.dataclass(frozen=True)
+class Scenario:
+    """A batch of B driving scenarios. Agent 0 of every scenario is the AV."""
+
+    agent_xy: torch.Tensor
+    """Agent centre positions [m]. Shape: [B, N, T, 2]."""
+    agent_yaw: torch.Tensor
+    """Agent headings [rad]. Shape: [B, N, T]."""
+    agent_speed: torch.Tensor
+    """Agent speeds along the heading [m/s]. Shape: [B, N, T]."""
+    agent_valid: torch.Tensor
+    """True where the agent's state at that step is observed. Shape: [B, N, T]."""
+    agent_size: torch.Tensor
+    """Box (length, width) [m]. Shape: [B, N, 2]."""
+    agent_type: torch.Tensor
+    """:class:`AgentType` codes. Shape: [B, N]."""
+    lane_xy: torch.Tensor
+    """Lane centreline polylines in driving direction [m]. Shape: [B, L, P, 2]."""
+    lane_valid: torch.Tensor
+    """True for real polyline points (a prefix of each row). Shape: [B, L, P]."""
+    lane_width: torch.Tensor
+    """Lane width [m]. Shape: [B, L]."""
+    lane_speed_limit: torch.Tensor
+    """Speed limit [m/s]; 0 where unknown. Shape: [B, L]."""
+    lane_left: torch.Tensor
+    """Index of the neighbour lane on the driver's left, -1 if none. Shape: [B, L]."""
+    lane_right: torch.Tensor
+    """Index of the neighbour lane on the driver's right, -1 if none. Shape: [B, L]."""
+    lane_succ: torch.Tensor
+    """Indices of successor lanes, -1 padded. Shape: [B, L, S]."""
+    region_box: torch.Tensor
+    """Undrivable regions as boxes (x, y, yaw, length, width). Shape: [B, R, 5]."""
+    region_valid: torch.Tensor
+    """True for real regions. Shape: [B, R]."""
+    dt: float = DT
+    """Time step [s]."""
+    t_now: int = 10
+    """Index of "now": steps < t_now are history, steps > t_now are the future."""
+    scenario_id: tuple[str, ...] = ()
+    """Optional provenance string per scenario (source file, world, seed). Length B or 0."""
+
+    # ----------------------------------------------------------------------------- sizes
+    @property
+    def batch_size(self) -> int:
+        return self.agent_xy.shape[0]
+
+    @property
+    def num_agents(self) -> int:
+        return self.agent_xy.shape[1]
+
+    @property
+    def num_steps(self) -> int:
+        return self.agent_xy.shape[2]
+
+    @property
+    def num_lanes(self) -> int:
+        return self.lane_xy.shape[1]
+
+    @property
+    def device(self) -> torch.device:
+        return self.agent_xy.device
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.agent_xy.dtype
+
+    # ----------------------------------------------------------------------------- derived
+    @property
+    def agent_exists(self) -> torch.Tensor:
+        """True for agents valid at any step. Shape: [B, N]."""
+        return self.agent_valid.any(-1)
+
+    @property
+    def agent_box(self) -> torch.Tensor:
+        """Oriented boxes (x, y, yaw, length, width) per step. Shape: [B, N, T, 5]."""
+        size = self.agent_size[:, :, None, :].expand(-1, -1, self.num_steps, -1)
+        return torch.cat([self.agent_xy, self.agent_yaw[..., None], size], dim=-1)
+
+    @property
+    def corners(self) -> torch.Tensor:
+        """Box corners, counter-clockwise in the maths sense from rear-left. Shape: [B, N, T, 4, 2]."""
+        from marl_edit.sim.collision import box_corners
+
+        return box_corners(self.agent_box)
+
+    @property
+    def velocity(self) -> torch.Tensor:
+        """Velocity vector speed * (cos yaw, sin yaw) [m/s]; 0 where invalid. Shape: [B, N, T, 2]."""
+        v = self.agent_speed[..., None] * torch.stack(
+            [torch.cos(self.agent_yaw), torch.sin(self.agent_yaw)], -1
+        )
+        return v * self.agent_valid[..., None]
+
+    @property
+    def speed(self) -> torch.Tensor:
+        """Speed [m/s], 0 where invalid. Shape: [B, N, T]."""
+        return self.agent_speed * self.agent_valid
+
+    @property
+    def accel(self) -> torch.Tensor:
+        """Finite-difference longitudinal acceleration a_t = (v_t - v_{t-1}) / dt [m/s^2].
+
+        Valid only where both steps are valid (see :attr:`accel_valid`); 0 elsewhere.
+        Shape: [B, N, T-1].
+        """
+        a = (self.agent_speed[..., 1:] - self.agent_speed[..., :-1]) / self.dt
+        return a * self.accel_valid
+
+    @property
+    def accel_valid(self) -> torch.Tensor:
+        """Shape: [B, N, T-1]."""
+        return self.agent_valid[..., 1:] & self.agent_valid[..., :-1]
+
+    @property
+    def jerk(self) -> torch.Tensor:
+        """Finite-difference jerk j_t = (a_t - a_{t-1}) / dt [m/s^3]; 0 where invalid. Shape: [B, N, T-2]."""
+        a = self.accel
+        return (a[..., 1:] - a[..., :-1]) / self.dt * self.jerk_valid
+
+    @property
+    def jerk_valid(self) -> torch.Tensor:
+        """Shape: [B, N, T-2]."""
+        v = self.accel_valid
+        return v[..., 1:] & v[..., :-1]
+
+    @property
+    def lane_length(self) -> torch.Tensor:
+        """Arc length of each lane polyline [m]. Shape: [B, L]."""
+        seg = (self.lane_xy[:, :, 1:] - self.lane_xy[:, :, :-1]).norm(dim=-1)
+        seg_valid = self.lane_valid[:, :, 1:] & self.lane_valid[:, :, :-1]
+        return (seg * seg_valid).sum(-1)
+
+    def state_at(self, t: int) -> torch.Tensor:
+        """Agent state (x, y, yaw, speed) at step t. Shape: [B, N, 4]."""
+        return torch.cat(
+            [self.agent_xy[:, :, t], self.agent_yaw[:, :, t, None], self.agent_speed[:, :, t, None]],
+            -1,
+        )
+
+    # ----------------------------------------------------------------------------- transforms
+    def tensors(self) -> dict[str, torch.Tensor]:
+        return {k: getattr(self, k) for k in FIELDS}
+
+    def replace(self, **changes) -> Scenario:
+        """A copy with some fields replaced (the original is never mutated)."""
+        return dataclasses.replace(self, **changes)
+
+    def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> Scenario:
+        """Move to a device; ``dtype`` converts the float fields only."""
+        out = {}
+        for k, v in self.tensors().items():
+            v = v.to(device) if device is not None else v
+            if dtype is not None and k in FLOAT_FIELDS:
+                v = v.to(dtype)
+            out[k] = v
+        return self.replace(**out)
+
+    def index(self, idx: int | slice | Sequence[int] | torch.Tensor) -> Scenario:
+        """Select scenarios along the batch axis (an int keeps the axis)."""
+        if isinstance(idx, int):
+            idx = [idx]
+        if isinstance(idx, slice):
+            ids = list(range(self.batch_size))[idx]
+        else:
+            ids = torch.as_tensor(idx).tolist()
+            if isinstance(ids, int):
+                ids = [ids]
+        sel = torch.as_tensor(ids, dtype=torch.long, device=self.device)
+        out = {k: v.index_select(0, sel) for k, v in self.tensors().items()}
+        sid = tuple(self.scenario_id[i] for i in ids) if self.scenario_id else ()
+        return self.replace(**out, scenario_id=sid)
+
+    def __getitem__(self, idx) -> Scenario:
+        return self.index(idx)
+
+    def __len__(self) -> int:
+        return self.batch_size
+
+    def pad(self, *, agents: int | None = None, lanes: int | None = None, points: int | None = None,
+            succ: int | None = None, regions: int | None = None) -> Scenario:
+        """Pad axes up to the given sizes with invalid entries (never truncates)."""
+        target = {"N": agents, "L": lanes, "P": points, "S": succ, "R": regions}
+        out = {}
+        for k, (_kind, letters) in FIELDS.items():
+            v = getattr(self, k)
+            for axis, letter in enumerate(letters):
+                want = target.get(letter)
+                if want is None or v.shape[axis] >= want:
+                    continue
+                shape = list(v.shape)
+                shape[axis] = want - v.shape[axis]
+                fill = -1 if k in INDEX_FIELDS else (int(AgentType.OTHER) if k == "agent_type" else 0)
+                v = torch.cat([v, torch.full(shape, fill, dtype=v.dtype, device=v.device)], axis)
+            out[k] = v
+        return self.replace(**out)
+
+    @staticmethod
+    def stack(scenarios: Sequence[Scenario]) -> Scenario:
+        """Concatenate along the batch axis, padding N, L, P, S, R to the largest."""
+        if not scenarios:
+            raise ScenarioError("Scenario.stack: empty list")
+        first = scenarios[0]
+        for s in scenarios:
+            if s.dt != first.dt or s.t_now != first.t_now or s.num_steps != first.num_steps:
+                raise ScenarioError(
+                    "Scenario.stack: dt/t_now/T differ "
+                    f"({s.dt}, {s.t_now}, {s.num_steps}) vs ({first.dt}, {first.t_now}, {first.num_steps})"
+                )
+        sizes = {
+            "agents": max(s.num_agents for s in scenarios),
+            "lanes": max(s.num_lanes for s in scenarios),
+            "points": max(s.lane_xy.shape[2] for s in scenarios),
+            "succ": max(s.lane_succ.shape[2] for s in scenarios),
+            "regions": max(s.region_box.shape[1] for s in scenarios),
+        }
+        padded = [s.pad(**sizes) for s in scenarios]
+        out = {k: torch.cat([getattr(s, k) for s in padded], 0) for k in FIELDS}
+        ids: tuple[str, ...] = ()
+        if all(s.scenario_id for s in scenarios):
+            ids = tuple(i for s in scenarios for i in s.scenario_id)
+        return first.replace(**out, scenario_id=ids)
+
+    # ----------------------------------------------------------------------------- checks
+    def validate(self, source: str | None = None) -> Scenario:
+        """Check shapes, dtypes and values; raise :class:`ScenarioError` naming the bad field.
+
+        ``source`` (a file name, say) is prefixed to the message. Returns self to allow chaining.
+        """
+        where = f"{source}: " if source else ""
+        dims: dict[str, int] = {"2": 2, "5": 5}
+        for name, (kind, letters) in FIELDS.items():
+            v = getattr(self, name, None)
+            if not isinstance(v, torch.Tensor):
+                raise ScenarioError(f"{where}field '{name}' must be a torch.Tensor, got {type(v).__name__}")
+            if v.dim() != len(letters):
+                raise ScenarioError(
+                    f"{where}field '{name}' must have shape [{', '.join(letters)}], got {tuple(v.shape)}"
+                )
+            ok_dtype = {
+                "float": v.is_floating_point(),
+                "bool": v.dtype == torch.bool,
+                "long": v.dtype in (torch.int64, torch.int32),
+            }[kind]
+            if not ok_dtype:
+                raise ScenarioError(f"{where}field '{name}' must be {kind}, got {v.dtype}")
+            for axis, letter in enumerate(letters):
+                size = v.shape[axis]
+                if letter not in dims:
+                    dims[letter] = size
+                elif dims[letter] != size:
+                    raise ScenarioError(
+                        f"{where}field '{name}' axis {axis} ({letter}) has size {size}, "
+                        f"expected {dims[letter]} as in the other fields (shape {tuple(v.shape)})"
+                    )
+            if v.device != self.agent_xy.device:
+                raise ScenarioError(f"{where}field '{name}' is on {v.device}, agent_xy on {self.agent_xy.device}")
+        if not (isinstance(self.dt, float | int) and math.isfinite(self.dt) and self.dt > 0):
+            raise ScenarioError(f"{where}field 'dt' must be a positive number, got {self.dt!r}")
+        if not (isinstance(self.t_now, int) and 0 <= self.t_now < dims["T"]):
+            raise ScenarioError(f"{where}field 't_now' must be an int in [0, {dims['T']}), got {self.t_now!r}")
+        if self.scenario_id and len(self.scenario_id) != dims["B"]:
+            raise ScenarioError(
+                f"{where}field 'scenario_id' has {len(self.scenario_id)} entries for {dims['B']} scenarios"
+            )
+        masks = {
+            "agent_xy": self.agent_valid[..., None].expand_as(self.agent_xy),
+            "agent_yaw": self.agent_valid,
+            "agent_speed": self.agent_valid,
+            "agent_size": self.agent_exists[..., None].expand_as(self.agent_size),
+            "lane_xy": self.lane_valid[..., None].expand_as(self.lane_xy),
+            "lane_width": self.lane_valid.any(-1),
+            "lane_speed_limit": self.lane_valid.any(-1),
+            "region_box": self.region_valid[..., None].expand_as(self.region_box),
+        }
+        for name, mask in masks.items():
+            v = getattr(self, name)
+            bad = ~torch.isfinite(v) & mask
+            if bad.any():
+                loc = tuple(int(i) for i in bad.nonzero()[0].tolist())
+                raise ScenarioError(f"{where}field '{name}' has non-finite value {v[loc].item()} at index {loc}")
+            # Invalid entries must also be finite (masks, not NaNs).
+            bad = ~torch.isfinite(v)
+            if bad.any():
+                loc = tuple(int(i) for i in bad.nonzero()[0].tolist())
+                raise ScenarioError(
+                    f"{where}field '{name}' holds a non-finite value at masked index {loc}; "
+                    "use the valid mask and fill with 0"
+                )
+        for name, mask in (("agent_size", masks["agent_size"]), ("lane_width", masks["lane_width"])):
+            v = getattr(self, name)
+            bad = (v <= 0) & mask
+            if bad.any():
+                loc = tuple(int(i) for i in bad.nonzero()[0].tolist())
+                raise ScenarioError(f"{where}field '{name}' must be > 0, got {v[loc].item()} at index {loc}")
+        rsize = self.region_box[..., 3:]
+        bad = (rsize <= 0) & self.region_valid[..., None]
+        if bad.any():
+            loc = tuple(int(i) for i in bad.nonzero()[0].tolist())
+            raise ScenarioError(f"{where}field 'region_box' length/width must be > 0 at index {loc}")
+        n_lanes = dims["L"]
+        for name in INDEX_FIELDS:
+            v = getattr(self, name)
+            bad = (v < -1) | (v >= n_lanes)
+            if bad.any():
+                loc = tuple(int(i) for i in bad.nonzero()[0].tolist())
+                raise ScenarioError(
+                    f"{where}field '{name}' holds lane index {v[loc].item()} at {loc}, outside [-1, {n_lanes})"
+                )
+        types = self.agent_type
+        bad = (types < 0) | (types > max(AgentType))
+        if bad.any():
+            loc = tuple(int(i) for i in bad.nonzero()[0].tolist())
+            raise ScenarioError(f"{where}field 'agent_type' holds unknown code {types[loc].item()} at {loc}")
+        # Lane points are a prefix: valid points must be contiguous from index 0.
+        lv = self.lane_valid.to(torch.int8)
+        if (lv[..., 1:] > lv[..., :-1]).any():
+            loc = tuple(int(i) for i in (lv[..., 1:] > lv[..., :-1]).nonzero()[0].tolist())
+            raise ScenarioError(f"{where}field 'lane_valid' is not a prefix mask at {loc}")
+        return self
+
+
+def empty_map(batch: int, *, device: torch.device | str = "cpu", dtype: torch.dtype = torch.float32) -> dict:
+    """Map fields for B scenarios with no lanes and no regions (one padded lane/region slot)."""
+    return {
+        "lane_xy": torch.zeros(batch, 1, 2, 2, dtype=dtype, device=device),
+        "lane_valid": torch.zeros(batch, 1, 2, dtype=torch.bool, device=device),
+        "lane_width": torch.zeros(batch, 1, dtype=dtype, device=device),
+        "lane_speed_limit": torch.zeros(batch, 1, dtype=dtype, device=device),
+        "lane_left": torch.full((batch, 1), -1, dtype=torch.long, device=device),
+        "lane_right": torch.full((batch, 1), -1, dtype=torch.long, device=device),
+        "lane_succ": torch.full((batch, 1, 1), -1, dtype=torch.long, device=device),
+        "region_box": torch.zeros(batch, 1, 5, dtype=dtype, device=device),
+        "region_valid": torch.zeros(batch, 1, dtype=torch.bool, device=device),
+    }
