@@ -1,1 +1,14 @@
-"""config."""
+"""Typed job configs and their YAML loader."""
+
+from marl_edit.config.jobs import PlannerKind, SimulateConfig, World
+from marl_edit.config.loader import ConfigError, build, load_config, to_dict
+
+__all__ = [
+    "ConfigError",
+    "PlannerKind",
+    "SimulateConfig",
+    "World",
+    "build",
+    "load_config",
+    "to_dict",
+]

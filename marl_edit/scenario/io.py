@@ -60,17 +60,25 @@ def load(path: str | os.PathLike, device: torch.device | str = "cpu") -> Scenari
     except (SafetensorError, OSError, ValueError) as e:
         raise ScenarioError(f"{path}: not a readable safetensors scenario file ({e})") from None
     if meta.get("format") != FORMAT:
-        raise ScenarioError(f"{path}: metadata field 'format' is {meta.get('format')!r}, expected {FORMAT!r}")
+        raise ScenarioError(
+            f"{path}: metadata field 'format' is {meta.get('format')!r}, expected {FORMAT!r}"
+        )
     if meta.get("version") != VERSION:
-        raise ScenarioError(f"{path}: metadata field 'version' is {meta.get('version')!r}, expected {VERSION!r}")
+        raise ScenarioError(
+            f"{path}: metadata field 'version' is {meta.get('version')!r}, expected {VERSION!r}"
+        )
     try:
         dt = float(meta["dt"])
     except (KeyError, ValueError):
-        raise ScenarioError(f"{path}: metadata field 'dt' is {meta.get('dt')!r}, expected a number") from None
+        raise ScenarioError(
+            f"{path}: metadata field 'dt' is {meta.get('dt')!r}, expected a number"
+        ) from None
     try:
         t_now = int(meta["t_now"])
     except (KeyError, ValueError):
-        raise ScenarioError(f"{path}: metadata field 't_now' is {meta.get('t_now')!r}, expected an int") from None
+        raise ScenarioError(
+            f"{path}: metadata field 't_now' is {meta.get('t_now')!r}, expected an int"
+        ) from None
     try:
         ids = json.loads(meta.get("scenario_id", "[]"))
         if not (isinstance(ids, list) and all(isinstance(i, str) for i in ids)):
@@ -85,5 +93,7 @@ def load(path: str | os.PathLike, device: torch.device | str = "cpu") -> Scenari
     extra = sorted(set(tensors) - set(FIELDS))
     if extra:
         raise ScenarioError(f"{path}: unknown field '{extra[0]}'")
-    scenario = Scenario(**{k: tensors[k] for k in FIELDS}, dt=dt, t_now=t_now, scenario_id=tuple(ids))
+    scenario = Scenario(
+        **{k: tensors[k] for k in FIELDS}, dt=dt, t_now=t_now, scenario_id=tuple(ids)
+    )
     return scenario.validate(source=str(path))

@@ -201,7 +201,11 @@ class Scenario:
     def state_at(self, t: int) -> torch.Tensor:
         """Agent state (x, y, yaw, speed) at step t. Shape: [B, N, 4]."""
         return torch.cat(
-            [self.agent_xy[:, :, t], self.agent_yaw[:, :, t, None], self.agent_speed[:, :, t, None]],
+            [
+                self.agent_xy[:, :, t],
+                self.agent_yaw[:, :, t, None],
+                self.agent_speed[:, :, t, None],
+            ],
             -1,
         )
 
@@ -213,7 +217,9 @@ class Scenario:
         """A copy with some fields replaced (the original is never mutated)."""
         return dataclasses.replace(self, **changes)
 
-    def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> Scenario:
+    def to(
+        self, device: torch.device | str | None = None, dtype: torch.dtype | None = None
+    ) -> Scenario:
         """Move to a device; ``dtype`` converts the float fields only."""
         out = {}
         for k, v in self.tensors().items():
@@ -244,8 +250,15 @@ class Scenario:
     def __len__(self) -> int:
         return self.batch_size
 
-    def pad(self, *, agents: int | None = None, lanes: int | None = None, points: int | None = None,
-            succ: int | None = None, regions: int | None = None) -> Scenario:
+    def pad(
+        self,
+        *,
+        agents: int | None = None,
+        lanes: int | None = None,
+        points: int | None = None,
+        succ: int | None = None,
+        regions: int | None = None,
+    ) -> Scenario:
         """Pad axes up to the given sizes with invalid entries (never truncates)."""
         target = {"N": agents, "L": lanes, "P": points, "S": succ, "R": regions}
         out = {}
@@ -257,7 +270,9 @@ class Scenario:
                     continue
                 shape = list(v.shape)
                 shape[axis] = want - v.shape[axis]
-                fill = -1 if k in INDEX_FIELDS else (int(AgentType.OTHER) if k == "agent_type" else 0)
+                fill = (
+                    -1 if k in INDEX_FIELDS else (int(AgentType.OTHER) if k == "agent_type" else 0)
+                )
                 v = torch.cat([v, torch.full(shape, fill, dtype=v.dtype, device=v.device)], axis)
             out[k] = v
         return self.replace(**out)
@@ -299,7 +314,9 @@ class Scenario:
         for name, (kind, letters) in FIELDS.items():
             v = getattr(self, name, None)
             if not isinstance(v, torch.Tensor):
-                raise ScenarioError(f"{where}field '{name}' must be a torch.Tensor, got {type(v).__name__}")
+                raise ScenarioError(
+                    f"{where}field '{name}' must be a torch.Tensor, got {type(v).__name__}"
+                )
             if v.dim() != len(letters):
                 raise ScenarioError(
                     f"{where}field '{name}' must have shape [{', '.join(letters)}], got {tuple(v.shape)}"
@@ -321,11 +338,15 @@ class Scenario:
                         f"expected {dims[letter]} as in the other fields (shape {tuple(v.shape)})"
                     )
             if v.device != self.agent_xy.device:
-                raise ScenarioError(f"{where}field '{name}' is on {v.device}, agent_xy on {self.agent_xy.device}")
+                raise ScenarioError(
+                    f"{where}field '{name}' is on {v.device}, agent_xy on {self.agent_xy.device}"
+                )
         if not (isinstance(self.dt, float | int) and math.isfinite(self.dt) and self.dt > 0):
             raise ScenarioError(f"{where}field 'dt' must be a positive number, got {self.dt!r}")
         if not (isinstance(self.t_now, int) and 0 <= self.t_now < dims["T"]):
-            raise ScenarioError(f"{where}field 't_now' must be an int in [0, {dims['T']}), got {self.t_now!r}")
+            raise ScenarioError(
+                f"{where}field 't_now' must be an int in [0, {dims['T']}), got {self.t_now!r}"
+            )
         if self.scenario_id and len(self.scenario_id) != dims["B"]:
             raise ScenarioError(
                 f"{where}field 'scenario_id' has {len(self.scenario_id)} entries for {dims['B']} scenarios"
@@ -345,7 +366,9 @@ class Scenario:
             bad = ~torch.isfinite(v) & mask
             if bad.any():
                 loc = tuple(int(i) for i in bad.nonzero()[0].tolist())
-                raise ScenarioError(f"{where}field '{name}' has non-finite value {v[loc].item()} at index {loc}")
+                raise ScenarioError(
+                    f"{where}field '{name}' has non-finite value {v[loc].item()} at index {loc}"
+                )
             # Invalid entries must also be finite (masks, not NaNs).
             bad = ~torch.isfinite(v)
             if bad.any():
@@ -354,17 +377,24 @@ class Scenario:
                     f"{where}field '{name}' holds a non-finite value at masked index {loc}; "
                     "use the valid mask and fill with 0"
                 )
-        for name, mask in (("agent_size", masks["agent_size"]), ("lane_width", masks["lane_width"])):
+        for name, mask in (
+            ("agent_size", masks["agent_size"]),
+            ("lane_width", masks["lane_width"]),
+        ):
             v = getattr(self, name)
             bad = (v <= 0) & mask
             if bad.any():
                 loc = tuple(int(i) for i in bad.nonzero()[0].tolist())
-                raise ScenarioError(f"{where}field '{name}' must be > 0, got {v[loc].item()} at index {loc}")
+                raise ScenarioError(
+                    f"{where}field '{name}' must be > 0, got {v[loc].item()} at index {loc}"
+                )
         rsize = self.region_box[..., 3:]
         bad = (rsize <= 0) & self.region_valid[..., None]
         if bad.any():
             loc = tuple(int(i) for i in bad.nonzero()[0].tolist())
-            raise ScenarioError(f"{where}field 'region_box' length/width must be > 0 at index {loc}")
+            raise ScenarioError(
+                f"{where}field 'region_box' length/width must be > 0 at index {loc}"
+            )
         n_lanes = dims["L"]
         for name in INDEX_FIELDS:
             v = getattr(self, name)
@@ -378,7 +408,9 @@ class Scenario:
         bad = (types < 0) | (types > max(AgentType))
         if bad.any():
             loc = tuple(int(i) for i in bad.nonzero()[0].tolist())
-            raise ScenarioError(f"{where}field 'agent_type' holds unknown code {types[loc].item()} at {loc}")
+            raise ScenarioError(
+                f"{where}field 'agent_type' holds unknown code {types[loc].item()} at {loc}"
+            )
         # Lane points are a prefix: valid points must be contiguous from index 0.
         lv = self.lane_valid.to(torch.int8)
         if (lv[..., 1:] > lv[..., :-1]).any():
@@ -387,7 +419,9 @@ class Scenario:
         return self
 
 
-def empty_map(batch: int, *, device: torch.device | str = "cpu", dtype: torch.dtype = torch.float32) -> dict:
+def empty_map(
+    batch: int, *, device: torch.device | str = "cpu", dtype: torch.dtype = torch.float32
+) -> dict:
     """Map fields for B scenarios with no lanes and no regions (one padded lane/region slot)."""
     return {
         "lane_xy": torch.zeros(batch, 1, 2, 2, dtype=dtype, device=device),

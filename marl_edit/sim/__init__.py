@@ -1,1 +1,1 @@
-"""sim."""
+"""Batched simulator: kinematics, controllers, IDM/MOBIL, collisions, rules, rollout."""

@@ -1,0 +1,150 @@
+"""The ``marl-edit`` command."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+
+from marl_edit.config import ConfigError, PlannerKind, SimulateConfig, World, load_config, to_dict
+
+
+def _simulate_config(args) -> SimulateConfig:
+    cfg = load_config(args.config, SimulateConfig) if args.config else SimulateConfig()
+    overrides = {}
+    for key in ("n", "seed", "horizon", "device", "workers"):
+        if getattr(args, key) is not None:
+            overrides[key] = getattr(args, key)
+    if args.world is not None:
+        overrides["world"] = World(args.world)
+    if args.reactive:
+        overrides["reactive"] = True
+    if args.no_cache:
+        overrides["cache"] = False
+    try:
+        return dataclasses.replace(cfg, **overrides)
+    except ValueError as e:
+        raise ConfigError(f"command line: {e}") from None
+
+
+def _planner(kind: PlannerKind):
+    from marl_edit.planners import IDMPlanner
+
+    if kind is PlannerKind.IDM:
+        return IDMPlanner()
+    raise ConfigError(f"planner: unknown planner {kind!r}")
+
+
+def cmd_simulate(args) -> int:
+    import torch
+    from tqdm import tqdm
+
+    from marl_edit.metrics.collision_rate import collision_rate
+    from marl_edit.sim.rollout import rollout
+    from marl_edit.sources.highway import default_cache_dir, generate
+
+    cfg = _simulate_config(args)
+    torch.manual_seed(cfg.seed)
+    t0 = time.perf_counter()
+    with tqdm(
+        total=cfg.n,
+        desc=f"recording {cfg.world.value} traffic",
+        unit="scn",
+        file=sys.stderr,
+        disable=args.quiet,
+    ) as bar:
+
+        def progress(done, total):
+            bar.update(done - bar.n)
+
+        scenarios = generate(
+            cfg.world.value,
+            cfg.n,
+            cfg.seed,
+            config=cfg.traffic,
+            device=cfg.device,
+            workers=cfg.workers,
+            cache_dir=default_cache_dir() / "scenarios" if cfg.cache else None,
+            progress=progress,
+        )
+    t1 = time.perf_counter()
+    result = rollout(scenarios, _planner(cfg.planner), cfg.horizon, reactive=cfg.reactive)
+    t2 = time.perf_counter()
+    valid = torch.ones_like(result.collided)
+    coll_rate, coll_count = collision_rate(result.collided, valid)
+    off_rate, off_count = collision_rate(result.went_offroad, valid)
+    summary = {
+        "world": cfg.world.value,
+        "scenarios": cfg.n,
+        "seed": cfg.seed,
+        "planner": cfg.planner.value,
+        "reactive": cfg.reactive,
+        "horizon_steps": int(result.ego_action.shape[1]),
+        "collision_rate": round(float(coll_rate), 4),
+        "collisions": int(coll_count),
+        "offroad_rate": round(float(off_rate), 4),
+        "offroad": int(off_count),
+        "record_s": round(t1 - t0, 2),
+        "rollout_s": round(t2 - t1, 3),
+    }
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(
+            f"{summary['world']}: {cfg.n} scenarios, seed {cfg.seed}, planner {cfg.planner.value}"
+            f"{' (reactive traffic)' if cfg.reactive else ''}, {summary['horizon_steps']} steps"
+        )
+        print(f"  collision rate {coll_rate:.3f} ({coll_count}/{cfg.n})")
+        print(f"  off-road rate  {off_rate:.3f} ({off_count}/{cfg.n})")
+        print(f"  recorded in {summary['record_s']} s, rolled out in {summary['rollout_s']} s")
+    return 0
+
+
+def cmd_config(args) -> int:
+    cfg = load_config(args.path, SimulateConfig)
+    print(json.dumps(to_dict(cfg), indent=2))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="marl-edit", description=__doc__)
+    sub = p.add_subparsers(dest="command", required=True)
+
+    s = sub.add_parser(
+        "simulate", help="roll the IDM planner out on generated highway-env scenarios"
+    )
+    s.add_argument("--config", help="YAML config (configs/simulate.yaml); flags override it")
+    s.add_argument("--world", choices=[w.value for w in World])
+    s.add_argument("--n", type=int)
+    s.add_argument("--seed", type=int)
+    s.add_argument("--horizon", type=int)
+    s.add_argument("--device")
+    s.add_argument("--workers", type=int)
+    s.add_argument("--reactive", action="store_true", help="other agents drive IDM/MOBIL")
+    s.add_argument("--no-cache", action="store_true", help="always record fresh traffic")
+    s.add_argument("--json", action="store_true", help="print one JSON line")
+    s.add_argument("--quiet", action="store_true", help="no progress bar")
+    s.set_defaults(func=cmd_simulate)
+
+    c = sub.add_parser("check-config", help="validate a simulate config and print it resolved")
+    c.add_argument("path")
+    c.set_defaults(func=cmd_config)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except ConfigError as e:
+        print(f"marl-edit: config error: {e}", file=sys.stderr)
+        return 2
+    except ValueError as e:  # ScenarioError and friends carry a message naming the bad input
+        print(f"marl-edit: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,65 @@
+"""The planner protocol: what the simulator hands a planner each step and what it gets back."""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import functools
+from collections.abc import Callable
+from typing import Protocol, runtime_checkable
+
+import torch
+
+from marl_edit.scenario import Scenario
+from marl_edit.sim.lanes import LaneGeometry
+
+
+class ActionKind(enum.Enum):
+    """What ``Planner.act`` returns."""
+
+    CONTINUOUS = "continuous"
+    """Tensor[B, 2] float: (acceleration [m/s^2], steering angle [rad])."""
+    META = "meta"
+    """Tensor[B] long: highway-env meta-action indices (see ``sim.controllers.MetaAction``)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Observation:
+    """One step of input to a planner, batched over B scenarios."""
+
+    ego: torch.Tensor
+    """AV state (x, y, yaw, speed). Shape: [B, 4]."""
+    agent_state: torch.Tensor
+    """All agents' current state, AV at index 0. Shape: [B, N, 4]."""
+    agent_valid: torch.Tensor
+    """Shape: [B, N]."""
+    ego_lane: torch.Tensor
+    """Index of the lane the AV is on. Shape: [B]."""
+    step: int
+    """Steps since the rollout started."""
+    scenario: Scenario
+    """The scenario being driven (static context, sizes, logged history)."""
+    geometry: LaneGeometry
+    """Precomputed lane segments of ``scenario``."""
+    kinematics_fn: Callable[[], torch.Tensor] = dataclasses.field(
+        repr=False, compare=False, default=None
+    )
+    """Computes :attr:`kinematics` on first use (planners that never read it pay nothing)."""
+
+    @functools.cached_property
+    def kinematics(self) -> torch.Tensor:
+        """highway-env ``Kinematics`` observation of the AV. Shape: [B, V, F]."""
+        if self.kinematics_fn is None:
+            raise ValueError("Observation.kinematics: no kinematics_fn was given")
+        return self.kinematics_fn()
+
+
+@runtime_checkable
+class Planner(Protocol):
+    """An AV planner. ``reset`` is called once per rollout, then ``act`` once per 0.1 s step."""
+
+    action_kind: ActionKind
+
+    def reset(self, scenario: Scenario, geometry: LaneGeometry) -> None: ...
+
+    def act(self, obs: Observation) -> torch.Tensor: ...

@@ -1,0 +1,787 @@
+"""CommonRoad XML scenarios (formats 2018a, 2018b, 2020a) -> :class:`Scenario`.
+
+A small ``xml.etree`` reader, written for the NGSIM recordings in ``shared/data/commonroad-ngsim``
+(format 2018a) and also able to read 2018b/2020a files. ``commonroad-io`` is deliberately not
+used: it reads only 2018b/2020a and pins an old protobuf.
+
+Frame
+-----
+CommonRoad is y-left (x forward, y to the driver's left, yaw counter-clockwise). The project uses
+highway-env's frame, y to the *right* of +x (see :mod:`marl_edit.scenario.scenario`). Every
+position is therefore mirrored on load, ``y -> -y``, and every heading ``yaw -> -yaw``
+(headings are not wrapped). This is a change of convention, not a physical mirror: a lane on the
+driver's left stays on the driver's left, so ``adjacentLeft`` -> ``lane_left`` and
+``adjacentRight`` -> ``lane_right`` exactly as the file says, and a lanelet's ``leftBound``
+stays its left bound.
+
+What is read
+------------
+- Lanelets (root ``<lanelet>`` elements, ids mapped to lane indices 0..L-1 in file order):
+  centreline = mean of the left and right bound points (both bounds are first resampled to a
+  common count by arc length if their point counts differ); width = mean distance between the
+  paired bound points; ``lane_left``/``lane_right`` from ``adjacentLeft``/``adjacentRight`` with
+  ``drivingDir="same"`` only (an opposite-direction neighbour is no lane-change target);
+  ``lane_succ`` from ``<successor ref>`` (-1 padded); ``lane_speed_limit`` from ``<speedLimit>``
+  [m/s] where present, else 0 (2020a files keep speed limits in traffic signs, which are not read).
+- Dynamic obstacles (2018a ``<obstacle>`` with ``<role>dynamic``; 2018b/2020a
+  ``<dynamicObstacle>``): box (length, width) from ``<shape>``; per state the position,
+  orientation and velocity (``<exact>``, or the midpoint of ``intervalStart``/``intervalEnd``);
+  valid exactly at the time steps that have a state. States are ``<initialState>`` (if present)
+  followed by ``<trajectory><state>``. ``agent_type`` from ``<type>`` (:data:`TYPE_MAP`; unknown
+  names -> ``OTHER``). ``acceleration`` is ignored (noisy in NGSIM; derive it from positions).
+- Static obstacles (2018a ``<role>static``; 2018b/2020a ``<staticObstacle>``): agents of type
+  ``STATIC``, valid at every step with speed 0, so the collision checker and the editor see them
+  like any other box. The undrivable-region fields (``region_*``) stay empty (one masked slot).
+  In 2018a a static obstacle has no state: its pose is the shape's ``center``/``orientation``.
+- Shapes: one ``<rectangle>`` gives (length, width) plus its optional ``center``/``orientation``
+  offset in the obstacle frame; a circle, a polygon or several shapes give the axis-aligned
+  bounding box of all of them in the obstacle frame.
+- Time: ``timeStepSize`` is dt [s]. 2018a state times are seconds, 2018b/2020a times are integer
+  steps; either way each state must sit on a step k >= 0 (within :data:`TIME_TOLERANCE`).
+  T = 1 + the largest step of any dynamic obstacle or of the planning problem.
+
+The AV (agent 0)
+----------------
+``ego="planning_problem"`` (default): the first ``<planningProblem>``'s ``initialState``
+(position, orientation, velocity) is the AV, a car of :data:`EGO_LENGTH` x :data:`EGO_WIDTH`,
+valid only at its initial step (its future is what a planner must produce). In the NGSIM files
+the planning problem sits at the origin, where a recorded vehicle was removed.
+``ego="vehicle:<id>"`` or ``ego=<int id>``: that dynamic obstacle is moved to index 0 and the
+planning problem is dropped. ``ego="longest"``: the dynamic obstacle with the most states (the
+first such in file order), also without the planning problem; convenient for datasets.
+The other agents follow in file order: dynamic obstacles, then static obstacles.
+
+Errors
+------
+A malformed file raises :class:`CommonRoadError` (a :class:`ScenarioError`) whose message names
+the file, the element (tag and id, and the state index) and the field, e.g.
+``USA_US101-1.xml: obstacle 123, state 4: field 'position/point/x' is not a number: 'abc'``.
+
+Use :func:`load` for one file, :func:`load_dir` for a folder, :func:`parse_file` to build several
+scenarios from one parse (say one per ego vehicle) and :func:`read_file_meta` for a cheap summary.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import math
+import os
+import xml.etree.ElementTree as ET
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from marl_edit.scenario.scenario import AgentType, Scenario, ScenarioError
+
+SUPPORTED_VERSIONS = ("2018a", "2018b", "2020a")
+"""Values of the root attribute ``commonRoadVersion`` this reader accepts."""
+SECONDS_TIME_VERSIONS = ("2018a",)
+"""Versions whose state ``<time>`` is in seconds; the others count integer time steps."""
+EGO_LENGTH = 4.5
+"""Box length of the planning-problem AV [m] (the file gives no shape)."""
+EGO_WIDTH = 1.8
+"""Box width of the planning-problem AV [m]."""
+TIME_TOLERANCE = 1e-3
+"""Largest distance of a state's time from an integer step [steps]."""
+DATA_ENV_VAR = "MARL_EDIT_DATA"
+"""Environment variable naming the commonroad-ngsim data folder (see :func:`default_data_dir`)."""
+
+TYPE_MAP: dict[str, AgentType] = {
+    "car": AgentType.CAR,
+    "taxi": AgentType.CAR,
+    "priorityVehicle": AgentType.CAR,
+    "truck": AgentType.TRUCK,
+    "bus": AgentType.BUS,
+    "motorcycle": AgentType.MOTORCYCLE,
+    "bicycle": AgentType.BICYCLE,
+    "pedestrian": AgentType.PEDESTRIAN,
+    "parkedVehicle": AgentType.STATIC,
+    "constructionZone": AgentType.STATIC,
+    "roadBoundary": AgentType.STATIC,
+    "building": AgentType.STATIC,
+    "pillar": AgentType.STATIC,
+    "median_strip": AgentType.STATIC,
+}
+"""CommonRoad obstacle ``<type>`` -> :class:`AgentType`; any other name (``unknown``, ``train``,
+...) maps to ``OTHER``. Static obstacles are ``STATIC`` whatever their type."""
+
+_EGO_HELP = "expected 'planning_problem', 'longest', 'vehicle:<obstacle id>' or an int obstacle id"
+
+
+class CommonRoadError(ScenarioError):
+    """A CommonRoad file is malformed; the message names file, element and field."""
+
+
+# ------------------------------------------------------------------------------- parsed file
+class TrackKind(str, enum.Enum):
+    """Where a :class:`Track` comes from (compares equal to its string value)."""
+
+    DYNAMIC = "dynamic"
+    STATIC = "static"
+    PLANNING_PROBLEM = "planning_problem"
+
+
+@dataclasses.dataclass(frozen=True)
+class Track:
+    """One agent as read from the file, already in the project frame (y mirrored).
+
+    A static track holds a single pose (K = 1) that applies at every step.
+    """
+
+    id: str
+    """The element's ``id`` attribute."""
+    kind: TrackKind
+    agent_type: AgentType
+    length: float
+    """Box length [m]."""
+    width: float
+    """Box width [m]."""
+    steps: np.ndarray
+    """Time step index of each state, increasing. Shape: [K], int64."""
+    xy: np.ndarray
+    """Box centre [m]. Shape: [K, 2]."""
+    yaw: np.ndarray
+    """Heading [rad]. Shape: [K]."""
+    speed: np.ndarray
+    """Speed along the heading [m/s]. Shape: [K]."""
+
+    @property
+    def num_states(self) -> int:
+        return int(self.steps.shape[0])
+
+
+@dataclasses.dataclass(frozen=True)
+class CommonRoadFile:
+    """A parsed CommonRoad file as numpy arrays in the project frame; see :meth:`to_scenario`."""
+
+    path: Path
+    version: str
+    benchmark_id: str
+    dt: float
+    """Time step [s] (``timeStepSize``)."""
+    num_steps: int
+    """T, the number of time steps of the recording."""
+    lanelet_ids: tuple[str, ...]
+    """Lanelet id of each lane index."""
+    lane_xy: np.ndarray
+    """Centrelines [m], zero padded. Shape: [L, P, 2]."""
+    lane_valid: np.ndarray
+    """Shape: [L, P]."""
+    lane_width: np.ndarray
+    """Shape: [L]."""
+    lane_speed_limit: np.ndarray
+    """[m/s], 0 where unknown. Shape: [L]."""
+    lane_left: np.ndarray
+    """Shape: [L]."""
+    lane_right: np.ndarray
+    """Shape: [L]."""
+    lane_succ: np.ndarray
+    """Shape: [L, S]."""
+    dynamic: tuple[Track, ...]
+    """Dynamic obstacles in file order."""
+    static: tuple[Track, ...]
+    """Static obstacles in file order."""
+    planning_problem: Track | None
+    """The first planning problem's initial state (valid at one step), or None."""
+
+    def agents(self, ego: str | int = "planning_problem") -> list[Track]:
+        """The agents of :meth:`to_scenario` in row order (agent 0 = the AV)."""
+        first = self._ego_track(ego)
+        others = [t for t in self.dynamic if t is not first]
+        return [first, *others, *self.static]
+
+    def _ego_track(self, ego: str | int) -> Track:
+        where = f"{self.path.name}: "
+        if isinstance(ego, bool) or not isinstance(ego, str | int):
+            raise CommonRoadError(f"{where}unknown ego {ego!r}; {_EGO_HELP}")
+        if isinstance(ego, int):
+            ego = f"vehicle:{ego}"
+        if ego == "planning_problem":
+            if self.planning_problem is None:
+                raise CommonRoadError(
+                    f"{where}no planningProblem in the file; pass ego='longest' or "
+                    "ego='vehicle:<obstacle id>'"
+                )
+            return self.planning_problem
+        if ego == "longest":
+            if not self.dynamic:
+                raise CommonRoadError(f"{where}ego='longest' but the file has no dynamic obstacle")
+            return max(self.dynamic, key=lambda t: t.num_states)  # max keeps the first of ties
+        if ego.startswith("vehicle:"):
+            wanted = ego[len("vehicle:"):].strip()
+            for t in self.dynamic:
+                if t.id == wanted:
+                    return t
+            raise CommonRoadError(f"{where}no dynamic obstacle with id '{wanted}' (ego={ego!r})")
+        raise CommonRoadError(f"{where}unknown ego {ego!r}; {_EGO_HELP}")
+
+    def to_scenario(self, ego: str | int = "planning_problem", *,
+                    dtype: torch.dtype = torch.float32) -> Scenario:
+        """One scenario (B = 1) with the whole recording: T = :attr:`num_steps`, t_now = 0."""
+        if not dtype.is_floating_point:
+            raise CommonRoadError(f"{self.path.name}: dtype must be a float type, got {dtype}")
+        agents = self.agents(ego)
+        n, t_len = len(agents), self.num_steps
+        xy = np.zeros((n, t_len, 2))
+        yaw = np.zeros((n, t_len))
+        speed = np.zeros((n, t_len))
+        valid = np.zeros((n, t_len), dtype=bool)
+        size = np.zeros((n, 2))
+        types = np.zeros(n, dtype=np.int64)
+        for i, tr in enumerate(agents):
+            steps = slice(None) if tr.kind is TrackKind.STATIC else tr.steps
+            xy[i, steps] = tr.xy
+            yaw[i, steps] = tr.yaw
+            speed[i, steps] = tr.speed
+            valid[i, steps] = True
+            size[i] = (tr.length, tr.width)
+            types[i] = int(tr.agent_type)
+
+        def f(a: np.ndarray) -> torch.Tensor:
+            return torch.from_numpy(np.ascontiguousarray(a)).to(dtype)[None]
+
+        def i64(a: np.ndarray) -> torch.Tensor:
+            return torch.from_numpy(np.ascontiguousarray(a, dtype=np.int64))[None]
+
+        scenario = Scenario(
+            agent_xy=f(xy),
+            agent_yaw=f(yaw),
+            agent_speed=f(speed),
+            agent_valid=torch.from_numpy(valid)[None],
+            agent_size=f(size),
+            agent_type=i64(types),
+            lane_xy=f(self.lane_xy),
+            lane_valid=torch.from_numpy(self.lane_valid)[None],
+            lane_width=f(self.lane_width),
+            lane_speed_limit=f(self.lane_speed_limit),
+            lane_left=i64(self.lane_left),
+            lane_right=i64(self.lane_right),
+            lane_succ=i64(self.lane_succ),
+            region_box=torch.zeros(1, 1, 5, dtype=dtype),
+            region_valid=torch.zeros(1, 1, dtype=torch.bool),
+            dt=float(self.dt),
+            t_now=0,
+            scenario_id=(str(self.path),),
+        )
+        try:
+            return scenario.validate(self.path.name)
+        except CommonRoadError:
+            raise
+        except ScenarioError as e:
+            raise CommonRoadError(str(e)) from e
+
+
+# ------------------------------------------------------------------------------- public API
+def load(path: str | os.PathLike, *, ego: str | int = "planning_problem",
+         dtype: torch.dtype = torch.float32) -> Scenario:
+    """Read one CommonRoad XML file into a scenario (B = 1, T = all steps, t_now = 0).
+
+    ``ego``: ``"planning_problem"`` (default), ``"longest"``, ``"vehicle:<obstacle id>"`` or an
+    int obstacle id; see the module docstring. ``scenario_id`` is ``(str(path),)``.
+    """
+    return parse_file(path).to_scenario(ego, dtype=dtype)
+
+
+def load_dir(path: str | os.PathLike, *, pattern: str = "*.xml",
+             ego: str | int = "planning_problem",
+             dtype: torch.dtype = torch.float32) -> list[Scenario]:
+    """Load every file matching ``pattern`` in a folder, sorted by file name, one scenario each.
+
+    The scenarios differ in N, T and L, so they are returned as a list (pad them to a common T
+    before :meth:`Scenario.stack`). A folder with no matching file is an error.
+    """
+    folder = Path(path)
+    if not folder.is_dir():
+        raise CommonRoadError(f"{folder}: no such folder")
+    files = sorted((p for p in folder.glob(pattern) if p.is_file()), key=lambda p: (p.name, str(p)))
+    if not files:
+        raise CommonRoadError(f"{folder}: no file matches {pattern!r}")
+    return [load(p, ego=ego, dtype=dtype) for p in files]
+
+
+def default_data_dir() -> Path | None:
+    """The commonroad-ngsim data folder, or None if it is not found.
+
+    Rule: if ``$MARL_EDIT_DATA`` is set, that folder (or its ``commonroad-ngsim`` subfolder when
+    it has one and no ``train/``), None if it does not exist; otherwise the first existing
+    ``<base>/../shared/data/commonroad-ngsim`` with base = the repository root, then the cwd.
+    """
+    env = os.environ.get(DATA_ENV_VAR)
+    if env:
+        p = Path(env).expanduser()
+        if not (p / "train").is_dir() and (p / "commonroad-ngsim").is_dir():
+            p = p / "commonroad-ngsim"
+        return p if p.is_dir() else None
+    repo_root = Path(__file__).resolve().parents[2]
+    for base in (repo_root, Path.cwd()):
+        cand = base / ".." / "shared" / "data" / "commonroad-ngsim"
+        if cand.is_dir():
+            return cand.resolve()
+    return None
+
+
+def read_file_meta(path: str | os.PathLike) -> dict:
+    """A cheap summary of one file without building arrays.
+
+    Keys: ``path`` (str), ``version``, ``benchmark_id``, ``dt`` [s], ``num_lanelets``,
+    ``num_dynamic_obstacles``, ``num_static_obstacles``, ``num_obstacles`` (their sum),
+    ``num_planning_problems``, ``tags`` (the 2018a root attribute, or None).
+    """
+    path = Path(path)
+    name = path.name
+    counts = {"lanelet": 0, "dynamic": 0, "static": 0, "planningProblem": 0}
+    meta: dict = {}
+    depth = 0
+    try:
+        for event, elem in ET.iterparse(path, events=("start", "end")):
+            if event == "start":
+                depth += 1
+                if depth == 1:
+                    version, dt = _check_root(elem, name)
+                    meta = {
+                        "path": str(path),
+                        "version": version,
+                        "benchmark_id": elem.get("benchmarkID", ""),
+                        "dt": dt,
+                        "tags": elem.get("tags"),
+                    }
+                continue
+            if depth == 2:
+                tag = elem.tag
+                if tag == "obstacle":
+                    role = (elem.findtext("role") or "").strip()
+                    if role in ("dynamic", "static"):
+                        counts[role] += 1
+                elif tag == "dynamicObstacle":
+                    counts["dynamic"] += 1
+                elif tag == "staticObstacle":
+                    counts["static"] += 1
+                elif tag in counts:
+                    counts[tag] += 1
+                elem.clear()
+            depth -= 1
+    except ET.ParseError as e:
+        raise CommonRoadError(f"{name}: XML parse error: {e}") from e
+    except OSError as e:
+        raise CommonRoadError(f"{path}: cannot read file: {e}") from e
+    meta.update(
+        num_lanelets=counts["lanelet"],
+        num_dynamic_obstacles=counts["dynamic"],
+        num_static_obstacles=counts["static"],
+        num_obstacles=counts["dynamic"] + counts["static"],
+        num_planning_problems=counts["planningProblem"],
+    )
+    return meta
+
+
+def parse_file(path: str | os.PathLike) -> CommonRoadFile:
+    """Parse one file into a :class:`CommonRoadFile` (numpy, project frame)."""
+    path = Path(path)
+    name = path.name
+    if not path.is_file():
+        raise CommonRoadError(f"{path}: no such file")
+    try:
+        root = ET.parse(path).getroot()
+    except ET.ParseError as e:
+        raise CommonRoadError(f"{name}: XML parse error: {e}") from e
+    except OSError as e:
+        raise CommonRoadError(f"{path}: cannot read file: {e}") from e
+    version, dt = _check_root(root, name)
+    clock = _Clock(dt=dt, seconds=version in SECONDS_TIME_VERSIONS)
+
+    lanes = _parse_lanelets(root.findall("lanelet"), name)
+    dynamic: list[Track] = []
+    static: list[Track] = []
+    seen: dict[str, str] = {}
+    for k, elem in enumerate(root):
+        if elem.tag not in ("obstacle", "dynamicObstacle", "staticObstacle"):
+            continue
+        ctx = _element_label(elem, name, k)
+        oid = elem.get("id")
+        if oid in seen:
+            raise CommonRoadError(f"{ctx}: duplicate obstacle id (also a {seen[oid]})")
+        seen[oid] = elem.tag
+        if elem.tag == "obstacle":
+            role = _text(elem, "role", ctx)
+            if role not in ("dynamic", "static"):
+                raise CommonRoadError(
+                    f"{ctx}: field 'role' must be 'dynamic' or 'static', got {role!r}"
+                )
+        else:
+            role = "dynamic" if elem.tag == "dynamicObstacle" else "static"
+        if role == "dynamic":
+            dynamic.append(_parse_dynamic(elem, ctx, clock))
+        else:
+            static.append(_parse_static(elem, ctx, clock))
+
+    pp_elem = root.find("planningProblem")
+    planning = None
+    if pp_elem is not None:
+        planning = _parse_planning_problem(pp_elem, _element_label(pp_elem, name, 0), clock)
+
+    last = [int(t.steps[-1]) for t in dynamic]
+    if planning is not None:
+        last.append(int(planning.steps[-1]))
+    num_steps = max(last, default=0) + 1
+    return CommonRoadFile(
+        path=path,
+        version=version,
+        benchmark_id=root.get("benchmarkID", ""),
+        dt=dt,
+        num_steps=num_steps,
+        dynamic=tuple(dynamic),
+        static=tuple(static),
+        planning_problem=planning,
+        **lanes,
+    )
+
+
+# ------------------------------------------------------------------------------- field readers
+def _element_label(elem: ET.Element, name: str, k: int) -> str:
+    oid = elem.get("id")
+    if oid is None or not oid.strip():
+        raise CommonRoadError(f"{name}: {elem.tag} #{k}: missing attribute 'id'")
+    return f"{name}: {elem.tag} {oid}"
+
+
+def _text(parent: ET.Element, field: str, ctx: str) -> str:
+    text = parent.findtext(field)
+    if text is None:
+        raise CommonRoadError(f"{ctx}: missing field '{field}'")
+    return text.strip()
+
+
+def _number(text: str | None, field: str, ctx: str) -> float:
+    if text is None:
+        raise CommonRoadError(f"{ctx}: missing field '{field}'")
+    try:
+        v = float(text)
+    except ValueError:
+        raise CommonRoadError(f"{ctx}: field '{field}' is not a number: {text.strip()!r}") from None
+    if not math.isfinite(v):
+        raise CommonRoadError(f"{ctx}: field '{field}' is not finite: {text.strip()!r}")
+    return v
+
+
+def _float(parent: ET.Element, field: str, ctx: str, label: str | None = None) -> float:
+    return _number(parent.findtext(field), label or field, ctx)
+
+
+def _exact(parent: ET.Element, name: str, ctx: str) -> float:
+    """``<name><exact>`` or the midpoint of ``<name><intervalStart>/<intervalEnd>``."""
+    elem = parent.find(name)
+    if elem is None:
+        raise CommonRoadError(f"{ctx}: missing field '{name}/exact'")
+    text = elem.findtext("exact")
+    if text is not None:
+        return _number(text, f"{name}/exact", ctx)
+    lo, hi = elem.findtext("intervalStart"), elem.findtext("intervalEnd")
+    if lo is None or hi is None:
+        raise CommonRoadError(f"{ctx}: missing field '{name}/exact'")
+    lo_v = _number(lo, f"{name}/intervalStart", ctx)
+    return 0.5 * (lo_v + _number(hi, f"{name}/intervalEnd", ctx))
+
+
+def _check_root(root: ET.Element, name: str) -> tuple[str, float]:
+    """Validate the root element; return (version, dt)."""
+    if root.tag != "commonRoad":
+        raise CommonRoadError(f"{name}: root element is <{root.tag}>, expected <commonRoad>")
+    version = root.get("commonRoadVersion")
+    if version is None:
+        raise CommonRoadError(f"{name}: commonRoad: missing attribute 'commonRoadVersion'")
+    if version not in SUPPORTED_VERSIONS:
+        raise CommonRoadError(
+            f"{name}: commonRoad: unknown commonRoadVersion {version!r} "
+            f"(supported: {', '.join(SUPPORTED_VERSIONS)})"
+        )
+    raw = root.get("timeStepSize")
+    if raw is None:
+        raise CommonRoadError(f"{name}: commonRoad: missing attribute 'timeStepSize'")
+    dt = _number(raw, "@timeStepSize", f"{name}: commonRoad")
+    if dt <= 0:
+        raise CommonRoadError(
+            f"{name}: commonRoad: attribute 'timeStepSize' must be > 0, got {raw!r}"
+        )
+    return version, dt
+
+
+@dataclasses.dataclass(frozen=True)
+class _Clock:
+    """Converts a state's ``<time>`` value to a step index."""
+
+    dt: float
+    seconds: bool
+
+    def step(self, state: ET.Element, ctx: str) -> int:
+        t = _exact(state, "time", ctx)
+        k = t / self.dt if self.seconds else t
+        step = round(k)
+        if abs(k - step) > TIME_TOLERANCE or step < 0:
+            unit = f"seconds, timeStepSize {self.dt}" if self.seconds else "integer time steps"
+            raise CommonRoadError(
+                f"{ctx}: field 'time/exact' = {t!r} is not a step k >= 0 ({unit})"
+            )
+        return int(step)
+
+
+# ------------------------------------------------------------------------------- geometry
+def resample_polyline(points: np.ndarray, count: int) -> np.ndarray:
+    """Resample a polyline to ``count`` points equally spaced in arc length.
+
+    s_i = cumulative segment length, u_j = j / (count - 1) * s_end; p(u) by linear interpolation.
+    A zero-length polyline is resampled by point index instead. Shape: [K, 2] -> [count, 2].
+    """
+    seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    if s[-1] <= 0:
+        s = np.arange(len(points), dtype=float)
+    u = np.linspace(0.0, s[-1], count)
+    return np.stack([np.interp(u, s, points[:, 0]), np.interp(u, s, points[:, 1])], axis=-1)
+
+
+def _bound_points(lanelet: ET.Element, bound: str, ctx: str) -> np.ndarray:
+    elem = lanelet.find(bound)
+    if elem is None:
+        raise CommonRoadError(f"{ctx}: missing field '{bound}'")
+    pts = elem.findall("point")
+    if len(pts) < 2:
+        raise CommonRoadError(f"{ctx}: field '{bound}' needs at least 2 points, got {len(pts)}")
+    out = np.empty((len(pts), 2))
+    for i, p in enumerate(pts):
+        out[i, 0] = _float(p, "x", ctx, f"{bound}/point[{i}]/x")
+        out[i, 1] = _float(p, "y", ctx, f"{bound}/point[{i}]/y")
+    return out
+
+
+def _parse_lanelets(lanelets: Sequence[ET.Element], name: str) -> dict:
+    labels = [_element_label(e, name, k) for k, e in enumerate(lanelets)]
+    ids = [e.get("id").strip() for e in lanelets]
+    index: dict[str, int] = {}
+    for i, lid in enumerate(ids):
+        if lid in index:
+            raise CommonRoadError(f"{labels[i]}: duplicate lanelet id")
+        index[lid] = i
+
+    def ref(e: ET.Element, field: str, ctx: str) -> int:
+        r = e.get("ref")
+        if r is None:
+            raise CommonRoadError(f"{ctx}: missing attribute '{field}/@ref'")
+        if r.strip() not in index:
+            raise CommonRoadError(f"{ctx}: {field} ref '{r}' names no lanelet")
+        return index[r.strip()]
+
+    centres, widths, limits, lefts, rights, succs = [], [], [], [], [], []
+    for e, ctx in zip(lanelets, labels, strict=True):
+        left = _bound_points(e, "leftBound", ctx)
+        right = _bound_points(e, "rightBound", ctx)
+        if len(left) != len(right):
+            count = max(len(left), len(right))
+            left, right = resample_polyline(left, count), resample_polyline(right, count)
+        centre = 0.5 * (left + right)
+        width = float(np.linalg.norm(left - right, axis=1).mean())
+        if width <= 0:
+            raise CommonRoadError(f"{ctx}: leftBound and rightBound coincide (width 0)")
+        centres.append(centre)
+        widths.append(width)
+        limits.append(_float(e, "speedLimit", ctx) if e.find("speedLimit") is not None else 0.0)
+        for p in e.findall("predecessor"):
+            ref(p, "predecessor", ctx)
+        succs.append([ref(s, "successor", ctx) for s in e.findall("successor")])
+        side = []
+        for field in ("adjacentLeft", "adjacentRight"):
+            adj = e.find(field)
+            if adj is None:
+                side.append(-1)
+                continue
+            j = ref(adj, field, ctx)
+            direction = adj.get("drivingDir")
+            if direction not in ("same", "opposite"):
+                raise CommonRoadError(
+                    f"{ctx}: attribute '{field}/@drivingDir' must be 'same' or 'opposite', "
+                    f"got {direction!r}"
+                )
+            side.append(j if direction == "same" else -1)
+        lefts.append(side[0])
+        rights.append(side[1])
+
+    n_lanes = max(len(lanelets), 1)  # keep one masked slot when the file has no lanelet
+    n_pts = max((len(c) for c in centres), default=2)
+    n_succ = max((len(s) for s in succs), default=1) or 1
+    lane_xy = np.zeros((n_lanes, n_pts, 2))
+    lane_valid = np.zeros((n_lanes, n_pts), dtype=bool)
+    lane_succ = np.full((n_lanes, n_succ), -1, dtype=np.int64)
+    for i, c in enumerate(centres):
+        lane_xy[i, : len(c)] = c
+        lane_valid[i, : len(c)] = True
+        lane_succ[i, : len(succs[i])] = succs[i]
+    lane_xy[..., 1] = 0.0 - lane_xy[..., 1]  # CommonRoad y-left -> project y-right
+    pad = n_lanes - len(lanelets)
+    return {
+        "lanelet_ids": tuple(ids),
+        "lane_xy": lane_xy,
+        "lane_valid": lane_valid,
+        "lane_width": np.array(widths + [0.0] * pad),
+        "lane_speed_limit": np.array(limits + [0.0] * pad),
+        "lane_left": np.array(lefts + [-1] * pad, dtype=np.int64),
+        "lane_right": np.array(rights + [-1] * pad, dtype=np.int64),
+        "lane_succ": lane_succ,
+    }
+
+
+@dataclasses.dataclass(frozen=True)
+class _Box:
+    """A shape's box in the obstacle frame: size and the offset of its centre and heading."""
+
+    length: float
+    width: float
+    dx: float = 0.0
+    dy: float = 0.0
+    dyaw: float = 0.0
+
+
+def _parse_shape(obstacle: ET.Element, ctx: str) -> _Box:
+    shape = obstacle.find("shape")
+    if shape is None or len(shape) == 0:
+        raise CommonRoadError(f"{ctx}: missing field 'shape/rectangle'")
+    parts = list(shape)
+
+    def center(e: ET.Element, field: str) -> tuple[float, float]:
+        c = e.find("center")
+        if c is None:
+            return 0.0, 0.0
+        return _float(c, "x", ctx, f"{field}/center/x"), _float(c, "y", ctx, f"{field}/center/y")
+
+    def positive(e: ET.Element, field: str) -> float:
+        v = _float(e, field.rsplit("/", 1)[-1], ctx, field)
+        if v <= 0:
+            raise CommonRoadError(f"{ctx}: field '{field}' must be > 0, got {v}")
+        return v
+
+    corners: list[np.ndarray] = []
+    for part in parts:
+        field = f"shape/{part.tag}"
+        if part.tag == "rectangle":
+            length = positive(part, f"{field}/length")
+            width = positive(part, f"{field}/width")
+            rot = _float(part, "orientation", ctx, f"{field}/orientation") if part.find(
+                "orientation") is not None else 0.0
+            cx, cy = center(part, field)
+            if len(parts) == 1:
+                return _Box(length, width, cx, cy, rot)
+            half = np.array([[1, 1], [1, -1], [-1, -1], [-1, 1]]) * [length / 2, width / 2]
+            c, s = math.cos(rot), math.sin(rot)
+            corners.append(half @ np.array([[c, s], [-s, c]]) + [cx, cy])
+        elif part.tag == "circle":
+            r = positive(part, f"{field}/radius")
+            cx, cy = center(part, field)
+            corners.append(np.array([[cx - r, cy - r], [cx + r, cy + r]]))
+        elif part.tag == "polygon":
+            pts = part.findall("point")
+            if len(pts) < 3:
+                raise CommonRoadError(
+                    f"{ctx}: field '{field}' needs at least 3 points, got {len(pts)}"
+                )
+            corners.append(np.array([
+                [_float(p, "x", ctx, f"{field}/point[{i}]/x"),
+                 _float(p, "y", ctx, f"{field}/point[{i}]/y")]
+                for i, p in enumerate(pts)
+            ]))
+        else:
+            raise CommonRoadError(f"{ctx}: unsupported shape element '{field}'")
+    pts = np.concatenate(corners)
+    lo, hi = pts.min(0), pts.max(0)
+    length, width = float(hi[0] - lo[0]), float(hi[1] - lo[1])
+    if length <= 0 or width <= 0:
+        raise CommonRoadError(f"{ctx}: field 'shape' has zero area")
+    mid = 0.5 * (lo + hi)
+    return _Box(length, width, float(mid[0]), float(mid[1]))
+
+
+def _agent_type(obstacle: ET.Element, ctx: str) -> AgentType:
+    return TYPE_MAP.get(_text(obstacle, "type", ctx), AgentType.OTHER)
+
+
+def _read_state(state: ET.Element, ctx: str, clock: _Clock, *, speed: bool) -> tuple:
+    """(step, x, y, orientation, velocity) in the CommonRoad frame."""
+    pos = state.find("position")
+    point = pos.find("point") if pos is not None else None
+    if point is None:
+        raise CommonRoadError(f"{ctx}: missing field 'position/point/x'")
+    x = _float(point, "x", ctx, "position/point/x")
+    y = _float(point, "y", ctx, "position/point/y")
+    yaw = _exact(state, "orientation", ctx)
+    v = _exact(state, "velocity", ctx) if speed else 0.0
+    return clock.step(state, ctx), x, y, yaw, v
+
+
+def _make_track(oid: str, kind: TrackKind, agent_type: AgentType, box: _Box, states: list[tuple],
+                ctx: str) -> Track:
+    arr = np.array(states, dtype=float).reshape(-1, 5)
+    order = np.argsort(arr[:, 0], kind="stable")
+    arr = arr[order]
+    steps = arr[:, 0].astype(np.int64)
+    dup = np.nonzero(np.diff(steps) == 0)[0]
+    if dup.size:
+        raise CommonRoadError(f"{ctx}: two states at time step {int(steps[dup[0]])}")
+    yaw = arr[:, 3] + box.dyaw
+    # Shape centre offset (dx, dy) is in the obstacle frame: rotate it by the state's heading.
+    c, s = np.cos(arr[:, 3]), np.sin(arr[:, 3])
+    x = arr[:, 1] + c * box.dx - s * box.dy
+    y = arr[:, 2] + s * box.dx + c * box.dy
+    return Track(
+        id=oid,
+        kind=kind,
+        agent_type=agent_type,
+        length=box.length,
+        width=box.width,
+        steps=steps,
+        xy=np.stack([x, 0.0 - y], axis=-1),  # mirror: y -> -y (0.0 - y avoids -0.0)
+        yaw=0.0 - yaw,  # mirror: yaw -> -yaw
+        speed=arr[:, 4],
+    )
+
+
+def _parse_dynamic(elem: ET.Element, ctx: str, clock: _Clock) -> Track:
+    agent_type = _agent_type(elem, ctx)
+    box = _parse_shape(elem, ctx)
+    states = []
+    init = elem.find("initialState")
+    if init is not None:
+        states.append(_read_state(init, f"{ctx}, initialState", clock, speed=True))
+    traj = elem.find("trajectory")
+    if traj is None and elem.find("occupancySet") is not None:
+        raise CommonRoadError(
+            f"{ctx}: occupancySet predictions are not supported (need 'trajectory')"
+        )
+    if traj is not None:
+        for i, st in enumerate(traj.findall("state")):
+            states.append(_read_state(st, f"{ctx}, state {i}", clock, speed=True))
+    if not states:
+        raise CommonRoadError(f"{ctx}: missing field 'trajectory/state'")
+    return _make_track(elem.get("id").strip(), TrackKind.DYNAMIC, agent_type, box, states, ctx)
+
+
+def _parse_static(elem: ET.Element, ctx: str, clock: _Clock) -> Track:
+    _text(elem, "type", ctx)  # required by every version, but a static obstacle is STATIC
+    box = _parse_shape(elem, ctx)
+    init = elem.find("initialState")
+    if init is None:  # 2018a: the pose is the shape's centre/orientation in world coordinates
+        state = (0, 0.0, 0.0, 0.0, 0.0)
+    else:
+        state = _read_state(init, f"{ctx}, initialState", clock, speed=False)
+    track = _make_track(elem.get("id").strip(), TrackKind.STATIC, AgentType.STATIC, box, [state],
+                        ctx)
+    return dataclasses.replace(track, speed=np.zeros(1))
+
+
+def _parse_planning_problem(elem: ET.Element, ctx: str, clock: _Clock) -> Track:
+    init = elem.find("initialState")
+    if init is None:
+        raise CommonRoadError(f"{ctx}: missing field 'initialState'")
+    state = _read_state(init, f"{ctx}, initialState", clock, speed=True)
+    box = _Box(EGO_LENGTH, EGO_WIDTH)
+    return _make_track(elem.get("id").strip(), TrackKind.PLANNING_PROBLEM, AgentType.CAR, box,
+                       [state], ctx)
