@@ -10,6 +10,7 @@ against the 30 agent boxes of its step: 9 x 50 x 30 = 13,500 box pairs on a seed
   fcl.defaultCollisionCallback)``, giving 450 per-anchor-step flags. The managers and the anchor
   collision objects are built outside the timed region (their build time is printed separately).
 
+Both sides run on one CPU core by default (``--threads``), fcl being single-threaded.
 The fcl side answers the smaller question ("does this anchor hit anything at this step?"), so
 the ratio favours fcl. Agreement is checked on both levels: the per-anchor-step flags, and the
 per-pair flags, recovered from fcl contacts (untimed).
@@ -88,13 +89,17 @@ def road_scene(seed: int) -> tuple[torch.Tensor, torch.Tensor]:
     return anchors, agents
 
 
-def fcl_object(b: np.ndarray) -> tuple[fcl.CollisionObject, fcl.Box]:
-    """A thin 3D box at z = 0 turned by yaw about z (quaternion w, x, y, z), and its geometry
-    (fcl contacts name the colliding geometries, which identifies the agent)."""
+def fcl_transform(b: np.ndarray) -> fcl.Transform:
+    """The pose of box b in 3D: translation (x, y, 0), rotation yaw about z (quaternion w, x, y, z)."""
     quat = np.array([math.cos(b[2] / 2), 0.0, 0.0, math.sin(b[2] / 2)])
-    tf = fcl.Transform(quat, np.array([b[0], b[1], 0.0]))
+    return fcl.Transform(quat, np.array([b[0], b[1], 0.0]))
+
+
+def fcl_object(b: np.ndarray) -> tuple[fcl.CollisionObject, fcl.Box]:
+    """A thin 3D box at z = 0, and its geometry (fcl contacts name the colliding geometries,
+    which identifies the agent)."""
     geom = fcl.Box(b[3], b[4], FCL_HEIGHT)
-    return fcl.CollisionObject(geom, tf), geom
+    return fcl.CollisionObject(geom, fcl_transform(b)), geom
 
 
 def median_time(fn, repeats: int, sync=lambda: None) -> float:
@@ -115,7 +120,15 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--repeats", type=int, default=200, help="torch repeats (fcl: 7)")
     parser.add_argument("--batch", type=int, default=32, help="scenes in the batched run (1: skip)")
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="torch CPU threads; 1 (default) matches single-threaded fcl and is robust to a busy "
+        "machine (two threads on a loaded 2-core box ran 20x slower from oversubscription)",
+    )
     args = parser.parse_args()
+    torch.set_num_threads(args.threads)
     dtype = getattr(torch, args.dtype)
     device = torch.device(args.device)
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
@@ -127,7 +140,7 @@ def main() -> None:
     n_pairs = N_ANCHORS * N_STEPS * N_AGENTS
     print(
         f"workload: {N_ANCHORS} anchors x {N_STEPS} steps x {N_AGENTS} agents = {n_pairs} pairs "
-        f"({args.dtype}, torch on {device}, {torch.get_num_threads()} CPU threads)"
+        f"({args.dtype}, torch on {device}, CPU threads: {torch.get_num_threads()})"
     )
 
     # ---------------------------------------------------------------- torch
@@ -167,6 +180,21 @@ def main() -> None:
     t_fcl = median_time(fcl_query, 7)
     fcl_any = fcl_query()
 
+    # The cheapest way to give fcl new boxes (the next scene or edit): move the existing objects
+    # (a Transform from each box row, setTransform) and refit each manager (update), instead of
+    # building everything again.
+    def fcl_update() -> None:
+        for t in range(N_STEPS):
+            for obj, b in zip(managers[t].getObjects(), g_np[t], strict=True):
+                obj.setTransform(fcl_transform(b))
+            managers[t].update()
+        for i in range(N_ANCHORS):
+            for t in range(N_STEPS):
+                anchor_objs[i][t].setTransform(fcl_transform(a_np[i, t]))
+
+    t_fcl_update = median_time(fcl_update, 7)
+    assert (fcl_query() == fcl_any).all()
+
     # Per-pair fcl flags (untimed): contacts name the colliding geometries.
     geom_index = [{id(geom): k for k, geom in enumerate(geoms)} for geoms in agent_geoms]
     fcl_pairs = np.zeros_like(pairs)
@@ -191,8 +219,16 @@ def main() -> None:
     print(f"torch obb_overlap + any(), per-anchor-step flags: {t_torch_any * 1e3:9.3f} ms")
     print(f"fcl manager.collide, per-anchor-step flags:       {t_fcl * 1e3:9.3f} ms")
     print(f"fcl build (managers + anchor objects, untimed above): {t_fcl_build * 1e3:9.3f} ms")
-    print(f"speed-up (fcl query / torch per-pair): {t_fcl / t_torch:7.1f}x")
-    print(f"speed-up (fcl build + query / torch per-pair): {(t_fcl_build + t_fcl) / t_torch:7.1f}x")
+    print(
+        f"fcl update (setTransform + manager.update, untimed above): {t_fcl_update * 1e3:9.3f} ms"
+    )
+    print(f"speed-up (fcl query / torch per-pair):          {t_fcl / t_torch:7.1f}x")
+    print(
+        f"speed-up (fcl update + query / torch per-pair): {(t_fcl_update + t_fcl) / t_torch:7.1f}x"
+    )
+    print(
+        f"speed-up (fcl build + query / torch per-pair):  {(t_fcl_build + t_fcl) / t_torch:7.1f}x"
+    )
     if agree_pairs != pairs.size or agree_any != fcl_any.size:
         raise SystemExit("torch and fcl disagree")
     if args.batch > 1:

@@ -230,15 +230,24 @@ class Scenario:
         return self.replace(**out)
 
     def index(self, idx: int | slice | Sequence[int] | torch.Tensor) -> Scenario:
-        """Select scenarios along the batch axis (an int keeps the axis)."""
+        """Select scenarios along the batch axis (an int keeps the axis).
+
+        Negative indices count from the end; a bool tensor of shape [B] selects where True.
+        """
         if isinstance(idx, int):
             idx = [idx]
         if isinstance(idx, slice):
             ids = list(range(self.batch_size))[idx]
         else:
-            ids = torch.as_tensor(idx).tolist()
-            if isinstance(ids, int):
-                ids = [ids]
+            sel = torch.as_tensor(idx)
+            if sel.dtype == torch.bool:
+                if sel.shape != (self.batch_size,):
+                    raise IndexError(
+                        f"Scenario.index: bool mask of shape {tuple(sel.shape)} for batch size {self.batch_size}"
+                    )
+                sel = sel.nonzero().flatten()
+            ids = [int(i) for i in sel.reshape(-1).tolist()]
+            ids = [i + self.batch_size if -self.batch_size <= i < 0 else i for i in ids]
         sel = torch.as_tensor(ids, dtype=torch.long, device=self.device)
         out = {k: v.index_select(0, sel) for k, v in self.tensors().items()}
         sid = tuple(self.scenario_id[i] for i in ids) if self.scenario_id else ()

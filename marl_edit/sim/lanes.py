@@ -31,6 +31,8 @@ class LaneGeometry:
     lane_length: torch.Tensor  # [B, L] total length [m]
     width: torch.Tensor  # [B, L] [m]
     lane_valid: torch.Tensor  # [B, L] lanes with at least one segment
+    packed: torch.Tensor
+    """[B, L, Q, 9]: start(2), direction(2), lo, hi, s0, valid, penalty; one gather per query."""
 
     @staticmethod
     def from_scenario(sc: Scenario) -> LaneGeometry:
@@ -43,16 +45,27 @@ class LaneGeometry:
         direction = seg / length[..., None]
         length = length * valid
         s0 = torch.cumsum(length, -1) - length
+        n_valid = valid.sum(-1)
+        # Clamp range of the along-segment parameter: the first and last real segments extend
+        # to infinity (as highway-env's straight lanes do); padded segments are never chosen.
+        q = torch.arange(length.shape[-1], device=xy.device)
+        inf = torch.full_like(length, torch.inf)
+        lo = torch.where(q == 0, -inf, torch.zeros_like(length))
+        hi = torch.where(q == n_valid[..., None] - 1, inf, length)
+        penalty = torch.where(valid, torch.zeros_like(length), inf)
+        cols = [lo, hi, s0, valid.to(xy.dtype), penalty]
+        packed = torch.cat([xy[:, :, :-1], direction] + [c[..., None] for c in cols], -1)
         return LaneGeometry(
             start=xy[:, :, :-1],
             direction=direction,
             length=length,
             s0=s0,
             valid=valid,
-            n_valid=valid.sum(-1),
+            n_valid=n_valid,
             lane_length=length.sum(-1),
             width=sc.lane_width,
             lane_valid=valid.any(-1),
+            packed=packed,
         )
 
 
@@ -65,26 +78,19 @@ def _gather_lane(t: torch.Tensor, lane: torch.Tensor) -> torch.Tensor:
     return out.view(*lane.shape, *t.shape[2:])
 
 
-def _project_segments(start, direction, length, valid, n_valid, point):
-    """Project points onto segment sets.
+def _project_segments(g: torch.Tensor, point: torch.Tensor):
+    """Project points onto packed segment rows.
 
-    start/direction [..., Q, 2], length/valid [..., Q], n_valid [...], point [..., 2].
-    Returns (t [..., Q] along-segment parameter, lat [..., Q], dist [..., Q]) where the first
-    and last real segments extend infinitely backwards/forwards.
+    g [..., Q, 9] (see ``LaneGeometry.packed``), point [..., 2]. Returns (t [..., Q] clamped
+    along-segment parameter, lat [..., Q], dist2 [..., Q] squared distance to the extended
+    segment, +inf on padding).
     """
-    d = point[..., None, :] - start
-    t = (d * direction).sum(-1)
-    lat = direction[..., 0] * d[..., 1] - direction[..., 1] * d[..., 0]
-    q = torch.arange(start.shape[-2], device=start.device)
-    first = q == 0
-    last = q == (n_valid[..., None] - 1)
-    lo = torch.where(first, torch.full_like(t, -torch.inf), torch.zeros_like(t))
-    hi = torch.where(last, torch.full_like(t, torch.inf), length)
-    tc = torch.minimum(torch.maximum(t, lo), hi)
-    # distance to the (extended) segment: lateral part plus the clamped along-track overshoot
-    dist = torch.sqrt(lat**2 + (t - tc) ** 2)
-    dist = torch.where(valid, dist, torch.full_like(dist, torch.inf))
-    return tc, lat, dist
+    d = point[..., None, :] - g[..., 0:2]
+    t = d[..., 0] * g[..., 2] + d[..., 1] * g[..., 3]
+    lat = g[..., 2] * d[..., 1] - g[..., 3] * d[..., 0]
+    tc = torch.minimum(torch.maximum(t, g[..., 4]), g[..., 5])
+    dist2 = lat**2 + (t - tc) ** 2 + g[..., 8]
+    return tc, lat, dist2
 
 
 def project(geom: LaneGeometry, lane: torch.Tensor, xy: torch.Tensor):
@@ -92,51 +98,40 @@ def project(geom: LaneGeometry, lane: torch.Tensor, xy: torch.Tensor):
 
     lane [B, K] (long), xy [B, K, 2] -> (s [B, K], lat [B, K], seg [B, K]) on each point's lane.
     """
-    start = _gather_lane(geom.start, lane)
-    direction = _gather_lane(geom.direction, lane)
-    length = _gather_lane(geom.length, lane)
-    valid = _gather_lane(geom.valid, lane)
-    n_valid = _gather_lane(geom.n_valid, lane)
-    tc, lat, dist = _project_segments(start, direction, length, valid, n_valid, xy)
-    seg = dist.argmin(-1, keepdim=True)
-    s = (_gather_lane(geom.s0, lane).gather(-1, seg) + tc.gather(-1, seg)).squeeze(-1)
+    g = _gather_lane(geom.packed, lane)
+    tc, lat, dist2 = _project_segments(g, xy)
+    seg = dist2.argmin(-1, keepdim=True)
+    s = (g[..., 6].gather(-1, seg) + tc.gather(-1, seg)).squeeze(-1)
     return s, lat.gather(-1, seg).squeeze(-1), seg.squeeze(-1)
 
 
 def project_many(geom: LaneGeometry, lane: torch.Tensor, xy: torch.Tensor):
     """Coordinates of M points on each of K lanes: lane [B, K], xy [B, M, 2] -> s, lat [B, K, M]."""
-    start = _gather_lane(geom.start, lane)[:, :, None]  # [B, K, 1, Q, 2]
-    direction = _gather_lane(geom.direction, lane)[:, :, None]
-    length = _gather_lane(geom.length, lane)[:, :, None]
-    valid = _gather_lane(geom.valid, lane)[:, :, None]
-    n_valid = _gather_lane(geom.n_valid, lane)[:, :, None]
-    tc, lat, dist = _project_segments(start, direction, length, valid, n_valid, xy[:, None])
-    seg = dist.argmin(-1, keepdim=True)
-    s0 = _gather_lane(geom.s0, lane)[:, :, None].expand_as(tc)
-    s = (s0.gather(-1, seg) + tc.gather(-1, seg)).squeeze(-1)
+    g = _gather_lane(geom.packed, lane)[:, :, None]  # [B, K, 1, Q, 9]
+    tc, lat, dist2 = _project_segments(g, xy[:, None])
+    seg = dist2.argmin(-1, keepdim=True)
+    s = (g[..., 6].expand_as(tc).gather(-1, seg) + tc.gather(-1, seg)).squeeze(-1)
     return s, lat.gather(-1, seg).squeeze(-1)
+
+
+def _segment_at(geom: LaneGeometry, lane: torch.Tensor, s: torch.Tensor):
+    """Packed row of the segment containing arc length s (clamped to the lane). [B, K, 9]."""
+    g = _gather_lane(geom.packed, lane)  # [B, K, Q, 9]
+    inside = (g[..., 6] <= s[..., None]) & (g[..., 7] > 0.5)
+    seg = inside.long().cumsum(-1).argmax(-1)  # last segment starting before s
+    return g.gather(-2, seg[..., None, None].expand(*seg.shape, 1, g.shape[-1]))[..., 0, :]
 
 
 def heading_at(geom: LaneGeometry, lane: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
     """Heading [rad] of the segment containing arc length s (clamped to the lane). [B, K]."""
-    s0 = _gather_lane(geom.s0, lane)
-    valid = _gather_lane(geom.valid, lane)
-    inside = (s0 <= s[..., None]) & valid
-    seg = inside.long().cumsum(-1).argmax(-1, keepdim=True)  # last segment starting before s
-    d = _gather_lane(geom.direction, lane).gather(-2, seg[..., None].expand(*seg.shape, 2))
-    return torch.atan2(d[..., 0, 1], d[..., 0, 0])
+    row = _segment_at(geom, lane, s)
+    return torch.atan2(row[..., 3], row[..., 2])
 
 
 def position_at(geom: LaneGeometry, lane: torch.Tensor, s: torch.Tensor, lat: torch.Tensor):
     """World point at lane coordinates (s, lat). lane, s, lat [B, K] -> [B, K, 2]."""
-    s0 = _gather_lane(geom.s0, lane)
-    valid = _gather_lane(geom.valid, lane)
-    inside = (s0 <= s[..., None]) & valid
-    seg = inside.long().cumsum(-1).argmax(-1, keepdim=True)
-    idx2 = seg[..., None].expand(*seg.shape, 2)
-    p0 = _gather_lane(geom.start, lane).gather(-2, idx2)[..., 0, :]
-    d = _gather_lane(geom.direction, lane).gather(-2, idx2)[..., 0, :]
-    ds = s - s0.gather(-1, seg).squeeze(-1)
+    row = _segment_at(geom, lane, s)
+    p0, d, ds = row[..., 0:2], row[..., 2:4], s - row[..., 6]
     normal = torch.stack([-d[..., 1], d[..., 0]], -1)
     return p0 + d * ds[..., None] + normal * lat[..., None]
 

@@ -278,6 +278,11 @@ def record(world: str, seed: int, cfg: TrafficConfig = TrafficConfig()) -> dict:
     keys = [id(ego)] + [k for k in order if k != id(ego)]
     if id(ego) not in tracks:
         raise RuntimeError(f"{world} seed {seed}: the AV was removed from the road while recording")
+    if len(tracks[id(ego)]["xy"]) != steps:  # e.g. cleared by IntersectionEnv at its exit
+        raise RuntimeError(
+            f"{world} seed {seed}: the AV left the road while recording "
+            f"(logged {len(tracks[id(ego)]['xy'])} of {steps} steps)"
+        )
     n_all = len(keys)
     xy = np.zeros((n_all, steps, 2))
     yaw = np.zeros((n_all, steps))
@@ -356,7 +361,7 @@ def cache_key(world: str, n: int, seed: int, config: TrafficConfig) -> str:
         "seed": seed,
         "config": dataclasses.asdict(config),
         "highway_env": version("highway-env"),
-        "recorder": 1,
+        "recorder": 2,
     }
     return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
 
@@ -418,8 +423,9 @@ def generate(
             results.append(_record_job(job))
             if progress is not None:
                 progress(len(results), n)
+    # Built and cached in float64 so that a cache hit equals a fresh call for every dtype.
     scenarios = [
-        _to_scenario(a, f"highway-env:{world}:seed={seed}:{i}", dtype, "cpu")
+        _to_scenario(a, f"highway-env:{world}:seed={seed}:{i}", torch.float64, "cpu")
         for i, a in enumerate(results)
     ]
     out = Scenario.stack(scenarios).pad(agents=config.n_agents).validate()
@@ -427,4 +433,4 @@ def generate(
         from marl_edit.scenario import save
 
         save(out, cache_path)
-    return out.to(device)
+    return out.to(device, dtype=dtype)

@@ -29,8 +29,13 @@ class AgentSpec:
     kind: AgentType = AgentType.CAR
 
 
-def straight_road(n_lanes: int = 3, length: float = 1000.0, width: float = 4.0,
-                  speed_limit: float = 30.0, start: float = -100.0) -> dict:
+def straight_road(
+    n_lanes: int = 3,
+    length: float = 1000.0,
+    width: float = 4.0,
+    speed_limit: float = 30.0,
+    start: float = -100.0,
+) -> dict:
     """Map fields (B = 1) of ``n_lanes`` parallel straight lanes from x = start to start + length."""
     xs = torch.tensor([start, start + length], dtype=torch.float64)
     lane_xy = torch.stack(

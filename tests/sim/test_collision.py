@@ -68,13 +68,21 @@ def hw_box(v: Vehicle) -> list[float]:
 
 def hw_crash(a: torch.Tensor, b: torch.Tensor) -> bool:
     """highway-env's crash flag for two fresh vehicles placed at boxes a and b (5 m x 2 m)."""
-    road = make_road()
-    va = Vehicle(road, a[:2].tolist(), float(a[2]), 0.0)
-    vb = Vehicle(road, b[:2].tolist(), float(b[2]), 0.0)
-    road.vehicles.extend([va, vb])
+    va, vb = hw_vehicles(a, b)
     va.handle_collisions(vb, dt=0)
     assert va.crashed == vb.crashed
     return bool(va.crashed)
+
+
+def hw_vehicles(*boxes: torch.Tensor) -> list[Vehicle]:
+    """Real highway-env vehicles at rest on one 3-lane road, one per box (x, y, yaw, 5, 2)."""
+    road = make_road()
+    vehicles = []
+    for bx in boxes:
+        assert bx[3:].tolist() == [Vehicle.LENGTH, Vehicle.WIDTH]
+        vehicles.append(Vehicle(road, bx[:2].tolist(), float(bx[2]), 0.0))
+    road.vehicles.extend(vehicles)
+    return vehicles
 
 
 # ----------------------------------------------------------------------------- pair generation
@@ -320,13 +328,24 @@ def test_agrees_with_highway_env_crash_flag():
     assert 0.2 < ours.double().mean() < 0.8
     bad = (ours != theirs).nonzero().flatten()
     assert bad.numel() == 0, f"disagree with highway-env at {a[bad[:3]]} / {b[bad[:3]]}"
-    # highway-env's own SAT on the same polygons (what handle_collisions calls).
+    # highway-env's SAT on its own vehicle polygons (what handle_collisions calls after its
+    # bounding-circle pre-check), and its polygon matches box_corners up to the corner order.
     for k in range(0, a.shape[0], 7):
-        pa = box_corners(a[k]).numpy()
-        pb = box_corners(b[k]).numpy()
-        pa, pb = np.vstack([pa, pa[:1]]), np.vstack([pb, pb[:1]])
-        hit, _, _ = hw_utils.are_polygons_intersecting(pa, pb, np.zeros(2), np.zeros(2))
+        va, vb = hw_vehicles(a[k], b[k])
+        zero = np.zeros(2)
+        hit, _, _ = hw_utils.are_polygons_intersecting(va.polygon(), vb.polygon(), zero, zero)
         assert hit == bool(ours[k])
+
+
+def test_box_corners_match_highway_env_polygon():
+    """highway-env lists corners rear-left, rear-right, front-right, front-left (+ the first
+    again); box_corners lists rear-left, front-left, front-right, rear-right."""
+    g = torch.Generator().manual_seed(11)
+    boxes = torch.cat([random_boxes(20, g)[:, :3], torch.tensor([[5.0, 2.0]]).expand(20, 2)], -1)
+    for bx in boxes:
+        (v,) = hw_vehicles(bx)
+        poly = torch.from_numpy(v.polygon())
+        torch.testing.assert_close(box_corners(bx), poly[[0, 3, 2, 1]])
 
 
 def test_highway_env_exact_touch_counts_as_crash():
@@ -338,10 +357,7 @@ def test_highway_env_exact_touch_counts_as_crash():
     assert hw_crash(a, b) and bool(obb_overlap(a, b))
 
 
-@pytest.mark.parametrize(
-    "scene",
-    ["rear_end", "merge", "side_swipe_miss"],
-)
+@pytest.mark.parametrize("scene", ["rear_end", "merge", "side_swipe_near_miss", "side_swipe_hit"])
 def test_highway_env_stepping_crash_flag(scene):
     """Step real highway-env vehicles and compare the crash flag with obb_overlap at each step.
 
@@ -358,9 +374,12 @@ def test_highway_env_stepping_crash_flag(scene):
     elif scene == "merge":
         a = Vehicle(road, [50.0, 0.0], 0.0, 25.0)
         b = Vehicle(road, [54.0, 4.5], -0.25, 25.0)
-    else:  # side by side, converging slowly, never touching before the end
+    else:
+        # Side by side, b drifting towards a by 0.5 m over the 4 s: b's nearest corner ends
+        # about 2 cm clear of a (near miss) or about 2 cm into a (hit, late in the run).
+        dy = 2.53 if scene == "side_swipe_near_miss" else 2.49
         a = Vehicle(road, [50.0, 0.0], 0.0, 25.0)
-        b = Vehicle(road, [50.0, 3.0], -0.005, 25.0)
+        b = Vehicle(road, [50.0, dy], -0.005, 25.0)
     road.vehicles.extend([a, b])
     crashed, overlap = [], []
     for _ in range(40):
@@ -374,7 +393,41 @@ def test_highway_env_stepping_crash_flag(scene):
     # crashed is sticky (and after a crash highway-env pushes the cars apart): compare the
     # running "has overlapped" flag with it at every step.
     assert crashed == list(np.logical_or.accumulate(overlap))
-    assert any(crashed) is (scene != "side_swipe_miss")
+    assert any(crashed) is (scene != "side_swipe_near_miss")
+
+
+@pytest.mark.parametrize("scene", ["rear_end", "merge", "side_swipe_hit"])
+def test_highway_env_road_step_crash_step(scene):
+    """Road.step(dt) as highway-env runs it, look-ahead included, against obb_overlap on a twin
+    run with collision checks off (the same motion, as no impact has happened yet).
+
+    No box overlap may come before highway-env's first crash, and highway-env's first crash comes
+    at the first overlap step or, through its one-step constant-velocity look-ahead, one earlier.
+    """
+    starts = {
+        "rear_end": ([50.0, 4.0], 0.0, 30.0, [70.0, 4.0], 0.0, 20.0),
+        "merge": ([50.0, 0.0], 0.0, 25.0, [54.0, 4.5], -0.25, 25.0),
+        "side_swipe_hit": ([50.0, 0.0], 0.0, 25.0, [50.0, 2.49], -0.005, 25.0),
+    }[scene]
+    pa, ha, va, pb, hb, vb = starts
+    road, twin = make_road(), make_road()
+    cars = [Vehicle(road, pa, ha, va), Vehicle(road, pb, hb, vb)]
+    ghosts = [Vehicle(twin, pa, ha, va), Vehicle(twin, pb, hb, vb)]
+    for g in ghosts:
+        g.check_collisions = False
+    road.vehicles.extend(cars)
+    twin.vehicles.extend(ghosts)
+    crashed, overlap = [], []
+    for _ in range(40):
+        road.step(0.1)
+        twin.step(0.1)
+        crashed.append(cars[0].crashed)
+        boxes = [torch.tensor(hw_box(g)) for g in ghosts]
+        overlap.append(bool(obb_overlap(*boxes)))
+    assert not any(g.crashed for g in ghosts)
+    k_hw, k_obb = crashed.index(True), overlap.index(True)
+    assert not any(overlap[:k_hw])
+    assert k_hw in (k_obb - 1, k_obb)
 
 
 # ----------------------------------------------------------------------------- batched helpers

@@ -99,8 +99,10 @@ def test_reactive_followers_brake_instead_of_replaying_into_the_av():
 
 
 def test_batched_equals_one_by_one_and_is_deterministic():
-    scs = [make_scenario([AgentSpec(0.0, 4.0, speed=v), AgentSpec(30.0 + v, 4.0, speed=10.0)])
-           for v in (10.0, 18.0, 26.0)]
+    scs = [
+        make_scenario([AgentSpec(0.0, 4.0, speed=v), AgentSpec(30.0 + v, 4.0, speed=10.0)])
+        for v in (10.0, 18.0, 26.0)
+    ]
     batch = Scenario.stack(scs)
     r = rollout(batch, IDMPlanner())
     r2 = rollout(batch, IDMPlanner())
