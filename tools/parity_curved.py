@@ -4,10 +4,10 @@ Run: ``python tools/parity_curved.py``. For each start state, a highway-env ``MD
 IDLE for 50 steps at 10 Hz on highway-env's analytic lanes, and the same start state is driven by
 ``controllers.meta_action_control`` + ``kinematics.bicycle_step`` on our polylines (chords of
 ``CURVE_SPACING`` = 1 m, piecewise-constant headings). Worlds: merge (straight ramp ``j-k``, the
-sine ramp ``k-b``, then ``b-c`` lane 2, ending before the ramp's end at x = 310 m), intersection
-(right/left/straight from ``o0``, route planned with ``plan_route_to``) and a straight highway for
-reference. Our successor choice is told the route highway-env took: ``route_choice`` scores 0 for
-every lane highway-env's vehicle was on or targeted, 1 elsewhere.
+sine ramp ``k-b``, then ``b-c`` lane 2, ending before the ramp's end at x = 310 m; one extra row
+drives past that end, where our map has no successor), intersection (right/left/straight from
+``o0``, route planned with ``plan_route_to``) and a straight highway for reference. Our successor choice is told the route highway-env took: ``route_choice`` scores 0 for
+every lane highway-env's vehicle targeted (``target_lane_index``), 1 elsewhere.
 
 Prints one row per world/route: max and mean position deviation [m] over all steps and starts,
 and the max heading deviation [rad]. Standalone on purpose (tools/ is not a package); the bound
@@ -41,6 +41,10 @@ STARTS = [
     ("merge", "ramp j-k > k-b > b-c", ("k", "b", 0), 0.0, 0.0, 20.0, None),
     ("merge", "ramp j-k > k-b > b-c", ("k", "b", 0), 20.0, -0.5, 22.0, None),
     ("merge", "ramp j-k > k-b > b-c", ("k", "b", 0), 40.0, 0.0, 20.0, None),
+    # Known gap, kept visible: at the end of b-c lane 2 (x = 310 m) highway-env's next_lane goes on
+    # to c-d lane 1, 4 m to the left; road_to_map links lanes only when they touch
+    # (SUCCESSOR_TOLERANCE), so ours has no successor and drives straight on off the map.
+    ("merge", "ramp end > c-d (unmapped)", ("b", "c", 2), 40.0, 0.0, 20.0, None),
     ("intersection", "o0 right (o3)", ("o0", "ir0", 0), 70.0, 0.0, 9.0, "o3"),
     ("intersection", "o0 right (o3)", ("o0", "ir0", 0), 85.0, 0.3, 9.0, "o3"),
     ("intersection", "o0 right (o3)", ("o0", "ir0", 0), 90.0, 0.0, 4.5, "o3"),
@@ -92,29 +96,27 @@ def highway_env_run(net, lane_index, s0, lat0, speed, speeds, destination):
     """IDLE for STEPS steps as ``env.step`` does (act(IDLE), road.act() -> act(), step)."""
     road = Road(net, np_random=np.random.RandomState(0))
     lane = net.get_lane(lane_index)
-    v = MDPVehicle(
-        road, lane.position(s0, lat0), lane.heading_at(s0), speed, target_speeds=speeds
-    )
+    v = MDPVehicle(road, lane.position(s0, lat0), lane.heading_at(s0), speed, target_speeds=speeds)
     if destination is not None:
         v.plan_route_to(destination)
     road.vehicles.append(v)
     start = np.array([*v.position, v.heading, v.speed])
-    visited, out = {v.lane_index, v.target_lane_index}, []
+    followed, out = {v.target_lane_index}, []
     for _ in range(STEPS):
         v.act("IDLE")
         v.act()
         v.step(DT)
-        visited |= {v.lane_index, v.target_lane_index}
+        followed.add(v.target_lane_index)
         out.append([*v.position, v.heading, v.speed])
-    return start, np.array(out), visited
+    return start, np.array(out), followed
 
 
-def our_run(net, lane_index, start, speeds, visited):
+def our_run(net, lane_index, start, speeds, followed):
     sc, m = map_scenario(net)
     geom = L.LaneGeometry.from_scenario(sc)
     ts = torch.tensor(speeds, dtype=torch.float64)
     route = torch.ones(1, 1, sc.num_lanes, dtype=torch.float64)
-    route[0, 0, [m.index_of[tuple(i)] for i in visited]] = 0.0  # prefer highway-env's lanes
+    route[0, 0, [m.index_of[tuple(i)] for i in followed]] = 0.0  # highway-env's lanes
     state = torch.as_tensor(start, dtype=torch.float64).view(1, 1, 4)
     st = C.init_meta_state(state[..., 3], torch.tensor([[m.index_of[lane_index]]]), ts)
     idle = torch.tensor([[int(C.MetaAction.IDLE)]])
@@ -141,17 +143,17 @@ def main() -> None:
     for world, label, lane_index, s0, lat0, speed, dest in STARTS:
         net = nets.setdefault(world, network(world))
         speeds = INTERSECTION_SPEEDS if world == "intersection" else MERGE_SPEEDS
-        start, ref, visited = highway_env_run(net, lane_index, s0, lat0, speed, speeds, dest)
-        pos, head = deviation(our_run(net, lane_index, start, speeds, visited), ref)
+        start, ref, followed = highway_env_run(net, lane_index, s0, lat0, speed, speeds, dest)
+        pos, head = deviation(our_run(net, lane_index, start, speeds, followed), ref)
         rows.setdefault((world, label), []).append((pos, head))
-    header = f"{'world':<13} {'route':<22} {'runs':>4} {'max pos [m]':>12} {'mean pos [m]':>13} {'max head [rad]':>15}"
+    header = f"{'world':<13} {'route':<26} {'runs':>4} {'max pos [m]':>12} {'mean pos [m]':>13} {'max head [rad]':>15}"
     print(header)
     print("-" * len(header))
     for (world, label), runs in rows.items():
         pos = np.concatenate([p for p, _ in runs])
         head = np.concatenate([h for _, h in runs])
         print(
-            f"{world:<13} {label:<22} {len(runs):>4} {pos.max():>12.4f} {pos.mean():>13.4f} "
+            f"{world:<13} {label:<26} {len(runs):>4} {pos.max():>12.4f} {pos.mean():>13.4f} "
             f"{head.max():>15.4f}"
         )
 

@@ -18,6 +18,10 @@ import torch
 from marl_edit.scenario import Scenario
 
 
+MAX_PROJECTIONS = 1 << 23
+"""Point-segment pairs evaluated at once by the all-lanes queries (bounds their memory)."""
+
+
 @dataclasses.dataclass(frozen=True)
 class LaneGeometry:
     """Segments of every lane polyline. Shapes: [B, L, Q] with Q = P - 1 segments."""
@@ -163,14 +167,20 @@ def closest_lane(
 def on_road(geom: LaneGeometry, xy: torch.Tensor, margin: float = 0.0) -> torch.Tensor:
     """True where a point lies on some lane: |lat| <= width/2 + margin and 0 <= s <= length.
 
-    The drivable area is the union of lane strips. xy [B, M, 2] -> [B, M].
+    The drivable area is the union of lane strips. xy [B, M, 2] -> [B, M]. Points are taken in
+    chunks so that at most :data:`MAX_PROJECTIONS` point-segment pairs are in memory at once.
     """
     B, L = geom.lane_length.shape
+    Q = geom.packed.shape[2]
     lanes = torch.arange(L, device=xy.device).expand(B, L)
-    s, lat = project_many(geom, lanes, xy)  # [B, L, M]
-    inside = (lat.abs() <= geom.width[..., None] / 2 + margin) & (s >= -margin)
-    inside = inside & (s <= geom.lane_length[..., None] + margin) & geom.lane_valid[..., None]
-    return inside.any(1)
+    chunk = max(1, MAX_PROJECTIONS // max(1, B * L * Q))
+    out = []
+    for lo in range(0, xy.shape[1], chunk):
+        s, lat = project_many(geom, lanes, xy[:, lo : lo + chunk])  # [B, L, m]
+        inside = (lat.abs() <= geom.width[..., None] / 2 + margin) & (s >= -margin)
+        inside = inside & (s <= geom.lane_length[..., None] + margin) & geom.lane_valid[..., None]
+        out.append(inside.any(1))
+    return torch.cat(out, 1)
 
 
 def track_lane(

@@ -1,0 +1,328 @@
+"""The anchor risk model: how many of the AV's M anchor trajectories stay safe.
+
+An anchor is **safe** iff it exists and, at every future step k = 1..H (step 0, the AV at t_now,
+is shared by all anchors and not checked, as in :func:`~marl_edit.sim.rollout.rollout`):
+
+- the AV box (size ``scenario.agent_size[:, 0]``) overlaps no other agent's box at its logged
+  state at t_now + k (steps where the agent is not valid, or past the logged window, are skipped),
+- it overlaps no undrivable region (``region_box``),
+- all four of its corners are on the drivable area (:func:`~marl_edit.sim.lanes.on_road`).
+
+Scores (``n_anchors`` = existing anchors, ``n_safe`` = safe anchors):
+
+    risk      = 1 - n_safe / n_anchors                         in [0, 1]
+    solvable  = n_safe > 0
+    reward    = risk if solvable else unsolvable_penalty       (RiskConfig.unsolvable_penalty)
+    ttc_risk  = (1 / n_anchors) sum_{m unsafe} (1 - (k_m - 1) / H)      in [0, 1]
+
+with k_m in 1..H the first unsafe step of anchor m: an anchor that fails at once weighs 1 (as in
+``risk``), one that fails only at the last step weighs 1 / H; ``ttc_risk <= risk``.
+
+Collision checks use the exact SAT (:func:`~marl_edit.sim.collision.overlap_with`). By default
+(``RiskConfig.prefilter``) they run only on the (anchor, agent, time-window) triples whose swept
+bounds meet: per window of ``window`` steps, the axis-aligned box of the centres +- the bounding
+radius (half diagonal) of each trajectory. Two boxes that overlap at a step have centres within
+the sum of their radii, so the prefilter never drops a colliding pair; the result is identical
+to the dense check (tested), only faster.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+
+from marl_edit.risk.anchors import Anchors, GridAnchorConfig, grid_anchors, virtual_lane_scenario
+from marl_edit.scenario import Scenario
+from marl_edit.sim import lanes as L
+from marl_edit.sim.collision import box_corners, overlap_with
+
+__all__ = ["AnchorRisk", "RiskConfig", "RiskResult", "reward"]
+
+
+@dataclasses.dataclass(frozen=True)
+class RiskConfig:
+    """Knobs of the anchor risk model."""
+
+    anchors: GridAnchorConfig = GridAnchorConfig()
+    """Grid anchors generated when none are passed (M = 9, H = 50 by default)."""
+    unsolvable_penalty: float = -1.0
+    """Reward of a scenario with no safe anchor (see :func:`reward`)."""
+    road_margin: float = 0.0
+    """Tolerance of the drivable-area test beyond the lane edges [m]."""
+    check_road: bool = True
+    """Leaving the drivable area makes an anchor unsafe."""
+    check_regions: bool = True
+    """Overlapping an undrivable region makes an anchor unsafe."""
+    prefilter: bool = True
+    """Run the SAT only where swept bounding boxes meet (exact; False = dense SAT)."""
+    window: int = 5
+    """Steps per swept bounding box of the prefilter."""
+    max_pairs: int = 1 << 18
+    """Box pairs (or road-test point-segment pairs / 8) evaluated at once; bounds memory."""
+
+    def __post_init__(self):
+        if self.window < 1:
+            raise ValueError(f"RiskConfig.window must be >= 1, got {self.window}")
+        if self.max_pairs < 1:
+            raise ValueError(f"RiskConfig.max_pairs must be >= 1, got {self.max_pairs}")
+        if self.road_margin < 0:
+            raise ValueError(f"RiskConfig.road_margin must be >= 0, got {self.road_margin}")
+
+
+@dataclasses.dataclass(frozen=True)
+class RiskResult:
+    """Result of :class:`AnchorRisk` on B scenarios with M anchors over H steps."""
+
+    safe: torch.Tensor
+    """Anchor exists and stays safe over the horizon. Shape: [B, M]."""
+    exists: torch.Tensor
+    """Anchor is defined in that scenario. Shape: [B, M]."""
+    n_safe: torch.Tensor
+    """Number of safe anchors (long). Shape: [B]."""
+    n_anchors: torch.Tensor
+    """Number of existing anchors (long). Shape: [B]."""
+    risk: torch.Tensor
+    """1 - n_safe / n_anchors (1 where no anchor exists). Shape: [B]."""
+    solvable: torch.Tensor
+    """n_safe > 0. Shape: [B]."""
+    first_unsafe_step: torch.Tensor
+    """First step k in 1..H at which the anchor is unsafe, -1 if never (long). Shape: [B, M]."""
+    ttc_risk: torch.Tensor
+    """Time-weighted risk (module docstring), in [0, risk]. Shape: [B]."""
+    hit_agent: torch.Tensor
+    """Anchor overlaps some agent at some step. Shape: [B, M]."""
+    hit_region: torch.Tensor
+    """Anchor overlaps some undrivable region at some step. Shape: [B, M]."""
+    off_road: torch.Tensor
+    """A corner of the anchor's box leaves the drivable area at some step. Shape: [B, M]."""
+    anchors: Anchors
+    """The anchors that were checked."""
+
+    def time_to_unsafe(self, dt: float | None = None) -> torch.Tensor:
+        """first_unsafe_step * dt [s], +inf where the anchor stays safe. Shape: [B, M]."""
+        dt = self.anchors.dt if dt is None else dt
+        t = self.first_unsafe_step.to(self.risk.dtype) * dt
+        return torch.where(self.first_unsafe_step >= 0, t, torch.full_like(t, torch.inf))
+
+
+def reward(result: RiskResult, config: RiskConfig = RiskConfig()) -> torch.Tensor:
+    """Final risk reward: risk where solvable, ``config.unsolvable_penalty`` where not. [B]."""
+    return torch.where(
+        result.solvable, result.risk, torch.full_like(result.risk, config.unsolvable_penalty)
+    )
+
+
+# --------------------------------------------------------------------------- collision core
+def _targets(sc: Scenario, horizon: int, regions: bool) -> tuple[torch.Tensor, torch.Tensor]:
+    """Boxes the AV must avoid at future steps 1..H: the other agents' logged boxes, then the
+    regions (static). Steps past the logged window are invalid.
+
+    Returns (boxes [B, K, H, 5], valid [B, K, H]) with K = N - 1 (+ R).
+    """
+    t0, t_end = sc.t_now + 1, min(sc.t_now + horizon + 1, sc.num_steps)
+    h_log = max(0, t_end - t0)
+    box = sc.agent_box[:, 1:, t0:t_end]  # [B, N - 1, h_log, 5]
+    valid = sc.agent_valid[:, 1:, t0:t_end]
+    if h_log < horizon:
+        pad = horizon - h_log
+        box = torch.cat([box, box.new_zeros(*box.shape[:2], pad, 5)], 2)
+        valid = torch.cat([valid, valid.new_zeros(*valid.shape[:2], pad)], 2)
+    if regions:
+        b, r = sc.region_valid.shape
+        box = torch.cat([box, sc.region_box[:, :, None].to(box).expand(b, r, horizon, 5)], 1)
+        valid = torch.cat([valid, sc.region_valid[:, :, None].expand(b, r, horizon)], 1)
+    return box, valid
+
+
+def dense_hits(
+    ego: torch.Tensor, targets: torch.Tensor, valid: torch.Tensor, max_pairs: int = 1 << 18
+) -> torch.Tensor:
+    """Exact SAT of every anchor box against every target box at the same step.
+
+    Chunked over the batch so that at most about ``max_pairs`` pairs are live at once.
+    Shape: ego [B, M, H, 5], targets [B, K, H, 5], valid [B, K, H] -> bool [B, M, K, H].
+    """
+    b, m, h, _ = ego.shape
+    k = targets.shape[1]
+    a = ego.transpose(1, 2)  # [B, H, M, 5]
+    t = targets.transpose(1, 2)  # [B, H, K, 5]
+    v = valid.transpose(1, 2)
+    out = torch.empty(b, h, m, k, dtype=torch.bool, device=ego.device)
+    step = max(1, max_pairs // max(1, h * m * k))
+    for lo in range(0, b, step):
+        hi = lo + step
+        out[lo:hi] = overlap_with(a[lo:hi], t[lo:hi], v[lo:hi])
+    return out.permute(0, 2, 3, 1)
+
+
+def _swept_bounds(
+    xy: torch.Tensor, radius: torch.Tensor, valid: torch.Tensor | None, window: int
+) -> torch.Tensor:
+    """Axis-aligned bounds of the centres +- radius over windows of ``window`` steps.
+
+    xy [..., H, 2], radius [...] (one bounding radius per trajectory), valid [..., H] or None
+    -> (xmin, ymin, xmax, ymax) [4, ..., W], W = ceil(H / window); empty (+inf, -inf) where a
+    window has no valid step. Steps past H (padding of the last window) repeat step H - 1.
+    """
+    h = xy.shape[-2]
+    w = -(-h // window)
+    pad = w * window - h
+    x, y = xy[..., 0], xy[..., 1]  # [..., H]
+    if pad:
+        x = torch.cat([x, x[..., -1:].expand(*x.shape[:-1], pad)], -1)
+        y = torch.cat([y, y[..., -1:].expand(*y.shape[:-1], pad)], -1)
+        if valid is not None:
+            valid = torch.cat([valid, valid[..., -1:].expand(*valid.shape[:-1], pad)], -1)
+    out = []
+    for c, fill, reduce in ((x, torch.inf, torch.amin), (y, torch.inf, torch.amin)) + (
+        (x, -torch.inf, torch.amax),
+        (y, -torch.inf, torch.amax),
+    ):
+        if valid is not None:
+            c = c.masked_fill(~valid, fill)
+        out.append(reduce(c.unflatten(-1, (w, window)), -1))
+    r = radius[..., None]
+    return torch.stack([out[0] - r, out[1] - r, out[2] + r, out[3] + r])
+
+
+def prefiltered_hits(
+    ego: torch.Tensor,
+    targets: torch.Tensor,
+    valid: torch.Tensor,
+    window: int = 5,
+    max_pairs: int = 1 << 18,
+) -> torch.Tensor:
+    """Same result as :func:`dense_hits`, with the SAT run only on candidate pairs.
+
+    Candidates: (b, m, k, window) whose swept bounds (:func:`_swept_bounds`) overlap; each is
+    expanded to its ``window`` steps and tested exactly, in chunks of ``max_pairs`` pairs.
+    Shape: ego [B, M, H, 5], targets [B, K, H, 5], valid [B, K, H] -> bool [B, M, K, H].
+    """
+    b, m, h, _ = ego.shape
+    k = targets.shape[1]
+    dev = ego.device
+    # One bounding radius (half diagonal, the largest over time) per trajectory.
+    ra = 0.5 * torch.hypot(ego[..., 3], ego[..., 4]).amax(-1)  # [B, M]
+    rt = 0.5 * torch.hypot(targets[..., 3], targets[..., 4]).amax(-1)  # [B, K]
+    ax0, ay0, ax1, ay1 = _swept_bounds(ego[..., :2], ra, None, window)[:, :, :, None]
+    tx0, ty0, tx1, ty1 = _swept_bounds(targets[..., :2], rt, valid, window)[:, :, None]
+    meet = (ax0 <= tx1) & (tx0 <= ax1) & (ay0 <= ty1) & (ty0 <= ay1)  # [B, M, K, W]
+    cand = meet.nonzero()  # [P, 4]
+    out = torch.zeros(b * m * k * h, dtype=torch.bool, device=dev)
+    if cand.numel() == 0:
+        return out.view(b, m, k, h)
+    offs = torch.arange(window, device=dev)
+    t = (cand[:, 3:4] * window + offs).reshape(-1)  # [P * window]
+    cb, cm, ck = (cand[:, i : i + 1].expand(-1, window).reshape(-1) for i in range(3))
+    keep = t < h
+    if not bool(keep.all()):
+        t, cb, cm, ck = t[keep], cb[keep], cm[keep], ck[keep]
+    ego_flat = ego.reshape(b * m * h, 5)
+    tgt_flat = targets.reshape(b * k * h, 5)
+    val_flat = valid.reshape(b * k * h)
+    for lo in range(0, t.numel(), max_pairs):
+        sl = slice(lo, lo + max_pairs)
+        ia = (cb[sl] * m + cm[sl]) * h + t[sl]
+        it = (cb[sl] * k + ck[sl]) * h + t[sl]
+        hit = overlap_with(
+            ego_flat[ia][:, None], tgt_flat[it][:, None], val_flat[it][:, None]
+        )  # [P, 1, 1]
+        flat = ((cb[sl] * m + cm[sl]) * k + ck[sl]) * h + t[sl]
+        out[flat[hit[:, 0, 0]]] = True
+    return out.view(b, m, k, h)
+
+
+def off_road_steps(
+    geom: L.LaneGeometry, ego: torch.Tensor, margin: float = 0.0, max_pairs: int = 1 << 18
+) -> torch.Tensor:
+    """True where a corner of an anchor box is off the drivable area, chunked over the batch
+    (about ``8 max_pairs`` point-segment pairs at once). ego [B, M, H, 5] -> bool [B, M, H]."""
+    b, m, h, _ = ego.shape
+    corners = box_corners(ego).reshape(b, m * h * 4, 2)
+    n_lanes, n_seg = geom.valid.shape[1:]
+    step = max(1, (8 * max_pairs) // max(1, n_lanes * n_seg * m * h * 4))
+    out = []
+    for lo in range(0, b, step):
+        sub = dataclasses.replace(
+            geom,
+            **{f.name: getattr(geom, f.name)[lo : lo + step] for f in dataclasses.fields(geom)},
+        )
+        out.append(~L.on_road(sub, corners[lo : lo + step], margin))
+    return torch.cat(out, 0).view(b, m, h, 4).any(-1)
+
+
+# --------------------------------------------------------------------------------- the model
+class AnchorRisk:
+    """``AnchorRisk(config)(scenario, anchors=None) -> RiskResult``.
+
+    With ``anchors=None`` the grid anchors of ``config.anchors`` are generated for the scenario
+    (:func:`~marl_edit.risk.anchors.grid_anchors`); clustered anchors can be passed instead
+    (:func:`~marl_edit.risk.anchors.place_prototypes`). No Python loop runs over scenarios.
+    """
+
+    def __init__(self, config: RiskConfig = RiskConfig()):
+        self.config = config
+
+    def anchors(self, scenario: Scenario) -> Anchors:
+        """The grid anchors of ``config.anchors`` for every scenario."""
+        geometry = L.LaneGeometry.from_scenario(virtual_lane_scenario(scenario))
+        return grid_anchors(scenario, self.config.anchors, geometry=geometry)
+
+    def __call__(self, scenario: Scenario, anchors: Anchors | None = None) -> RiskResult:
+        cfg = self.config
+        sc = scenario
+        if anchors is None:
+            anchors = self.anchors(sc)
+        if anchors.batch_size != sc.batch_size:
+            raise ValueError(
+                f"AnchorRisk: {anchors.batch_size} anchor sets for {sc.batch_size} scenarios"
+            )
+        h = anchors.horizon
+        n_other = sc.num_agents - 1
+        ego = anchors.boxes(sc.agent_size[:, 0])[:, :, 1:]  # [B, M, H, 5], steps 1..H
+        boxes, valid = _targets(sc, h, cfg.check_regions)
+        boxes = boxes.to(ego)
+        if cfg.prefilter:
+            hits = prefiltered_hits(ego, boxes, valid, cfg.window, cfg.max_pairs)
+        else:
+            hits = dense_hits(ego, boxes, valid, cfg.max_pairs)  # [B, M, K, H]
+        agent_step = hits[:, :, :n_other].any(2)  # [B, M, H]
+        region_step = hits[:, :, n_other:].any(2)
+        if cfg.check_road:
+            road_step = off_road_steps(
+                L.LaneGeometry.from_scenario(sc), ego, cfg.road_margin, cfg.max_pairs
+            )
+        else:
+            road_step = torch.zeros_like(agent_step)
+        unsafe_step = agent_step | region_step | road_step
+        unsafe = unsafe_step.any(-1)
+        first = torch.where(
+            unsafe,
+            unsafe_step.to(torch.uint8).argmax(-1) + 1,
+            torch.full_like(unsafe, -1, dtype=torch.long),
+        )
+        exists = anchors.exists
+        safe = exists & ~unsafe
+        n_safe = safe.sum(-1)
+        n_anchors = exists.sum(-1)
+        denom = n_anchors.clamp(min=1).to(ego.dtype)
+        risk = torch.where(n_anchors > 0, 1 - n_safe.to(ego.dtype) / denom, torch.ones_like(denom))
+        weight = torch.where(
+            unsafe & exists, 1 - (first - 1).to(ego.dtype) / h, torch.zeros_like(ego[..., 0, 0])
+        )
+        ttc_risk = torch.where(n_anchors > 0, weight.sum(-1) / denom, torch.ones_like(denom))
+        return RiskResult(
+            safe=safe,
+            exists=exists,
+            n_safe=n_safe,
+            n_anchors=n_anchors,
+            risk=risk,
+            solvable=n_safe > 0,
+            first_unsafe_step=first,
+            ttc_risk=ttc_risk,
+            hit_agent=agent_step.any(-1),
+            hit_region=region_step.any(-1),
+            off_road=road_step.any(-1),
+            anchors=anchors,
+        )
