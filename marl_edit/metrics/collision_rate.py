@@ -1,7 +1,7 @@
 """Collision rate of a set of scenarios.
 
-    collided_b = OR_t (flag_{b,t} AND valid_{b,t})               (per scenario)
-    rate       = sum_b [collided_b AND valid_b] / sum_b valid_b   (fraction of valid scenarios)
+collided_b = OR_t (flag_{b,t} AND valid_{b,t})               (per scenario)
+rate       = sum_b [collided_b AND valid_b] / sum_b valid_b   (fraction of valid scenarios)
 """
 
 from __future__ import annotations
@@ -21,8 +21,9 @@ def scenario_collided(step_collided: torch.Tensor, step_valid: torch.Tensor | No
     if step_valid is None:
         step_valid = torch.ones_like(flag)
     if step_valid.shape != flag.shape:
-        raise ValueError(f"step_collided {tuple(flag.shape)} and step_valid "
-                         f"{tuple(step_valid.shape)} differ")
+        raise ValueError(
+            f"step_collided {tuple(flag.shape)} and step_valid {tuple(step_valid.shape)} differ"
+        )
     m = step_valid.to(torch.bool)
     return (flag & m).any(-1), m.any(-1)
 

@@ -17,10 +17,17 @@ from marl_edit.metrics.registry import register
 
 
 def _check(a: torch.Tensor, b: torch.Tensor, valid: torch.Tensor) -> None:
-    if (a.shape != b.shape or a.dim() < 2 or a.shape[-1] != 2 or a.shape[-2] < 1
-            or a.shape[:-1] != valid.shape):
-        raise ValueError(f"need a, b [..., T, 2] and valid [..., T]; got {tuple(a.shape)}, "
-                         f"{tuple(b.shape)}, {tuple(valid.shape)}")
+    if (
+        a.shape != b.shape
+        or a.dim() < 2
+        or a.shape[-1] != 2
+        or a.shape[-2] < 1
+        or a.shape[:-1] != valid.shape
+    ):
+        raise ValueError(
+            f"need a, b [..., T, 2] and valid [..., T]; got {tuple(a.shape)}, "
+            f"{tuple(b.shape)}, {tuple(valid.shape)}"
+        )
 
 
 @register("pointwise_l2")

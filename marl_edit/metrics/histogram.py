@@ -123,11 +123,13 @@ class HistogramEdges:
         if not isinstance(d, dict):
             raise HistogramEdgesError(f"{where}top level must be an object, got {type(d).__name__}")
         if d.get("format") != FORMAT:
-            raise HistogramEdgesError(f"{where}field 'format' must be {FORMAT!r}, "
-                                      f"got {d.get('format')!r}")
+            raise HistogramEdgesError(
+                f"{where}field 'format' must be {FORMAT!r}, got {d.get('format')!r}"
+            )
         if d.get("version") != VERSION:
-            raise HistogramEdgesError(f"{where}field 'version' must be {VERSION}, "
-                                      f"got {d.get('version')!r}")
+            raise HistogramEdgesError(
+                f"{where}field 'version' must be {VERSION}, got {d.get('version')!r}"
+            )
         unknown = set(d) - {"format", "version", "fitted_on", "quantile_range", "edges"}
         if unknown:
             raise HistogramEdgesError(f"{where}unknown field(s) {sorted(unknown)}")
@@ -135,14 +137,19 @@ class HistogramEdges:
         if not isinstance(fitted_on, str):
             raise HistogramEdgesError(f"{where}field 'fitted_on' must be a string")
         qr = d.get("quantile_range", list(QUANTILE_RANGE))
-        if (not isinstance(qr, list) or len(qr) != 2
-                or not all(isinstance(v, int | float) and not isinstance(v, bool) for v in qr)):
-            raise HistogramEdgesError(f"{where}field 'quantile_range' must be two numbers, "
-                                      f"got {qr!r}")
+        if (
+            not isinstance(qr, list)
+            or len(qr) != 2
+            or not all(isinstance(v, int | float) and not isinstance(v, bool) for v in qr)
+        ):
+            raise HistogramEdgesError(
+                f"{where}field 'quantile_range' must be two numbers, got {qr!r}"
+            )
         raw = d.get("edges")
         if not isinstance(raw, dict) or not raw:
-            raise HistogramEdgesError(f"{where}field 'edges' must be a non-empty object "
-                                      "name -> list of numbers")
+            raise HistogramEdgesError(
+                f"{where}field 'edges' must be a non-empty object name -> list of numbers"
+            )
         edges = {}
         for name, e in raw.items():
             field = f"edges.{name}"
@@ -218,8 +225,9 @@ def js_divergence(p: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
     counts work too); each row must have a positive sum. Shape: [..., K] -> [...], float64.
     """
     if p.shape[-1] != q.shape[-1]:
-        raise ValueError(f"p and q need the same number of bins, got {p.shape[-1]} and "
-                         f"{q.shape[-1]}")
+        raise ValueError(
+            f"p and q need the same number of bins, got {p.shape[-1]} and {q.shape[-1]}"
+        )
     p = p.to(torch.float64)
     q = q.to(p.device, torch.float64)
     if (p < 0).any() or (q < 0).any():
@@ -256,8 +264,10 @@ def fit_kinematics_edges(
     for name in QUANTITIES:
         v, m = kin.get(name)
         if not m.any():
-            raise ValueError(f"fit_kinematics_edges: no valid {name} samples (tracks shorter "
-                             "than the smoothing window?)")
+            raise ValueError(
+                f"fit_kinematics_edges: no valid {name} samples (tracks shorter "
+                "than the smoothing window?)"
+            )
         edges[name] = fit_edges(v, m, n_bins=n_bins, quantile_range=quantile_range)
     return HistogramEdges(edges=edges, fitted_on=fitted_on, quantile_range=tuple(quantile_range))
 
@@ -275,8 +285,10 @@ def kinematics_histograms(
     for name in QUANTITIES:
         v, m = kin.get(name)
         if not m.any():
-            raise ValueError(f"kinematics_histograms: no valid {name} samples (tracks shorter "
-                             "than the smoothing window?)")
+            raise ValueError(
+                f"kinematics_histograms: no valid {name} samples (tracks shorter "
+                "than the smoothing window?)"
+            )
         out[name] = histogram(v, m, edges[name])
     return out
 

@@ -88,8 +88,9 @@ def savgol_kernel(window: int, polyorder: int, deriv: int) -> np.ndarray:
     Shape: [window]. Read-only (cached).
     """
     if window % 2 != 1 or window <= polyorder:
-        raise ValueError(f"SG window must be odd and > polyorder, got window={window}, "
-                         f"polyorder={polyorder}")
+        raise ValueError(
+            f"SG window must be odd and > polyorder, got window={window}, polyorder={polyorder}"
+        )
     c = scipy.signal.savgol_coeffs(window, polyorder, deriv=deriv, delta=1.0, use="dot")
     c = np.asarray(c, dtype=np.float64)
     c.setflags(write=False)
@@ -134,8 +135,10 @@ def smoothed_kinematics(
         :class:`Kinematics` with fields of shape [..., T] in ``xy.dtype``.
     """
     if xy.shape[-1] != 2 or xy.shape[:-1] != valid.shape:
-        raise ValueError(f"xy must be [..., T, 2] and valid [..., T]; got {tuple(xy.shape)} and "
-                         f"{tuple(valid.shape)}")
+        raise ValueError(
+            f"xy must be [..., T, 2] and valid [..., T]; got {tuple(xy.shape)} and "
+            f"{tuple(valid.shape)}"
+        )
     if not dt > 0:
         raise ValueError(f"dt must be > 0, got {dt!r}")
     lead, T = valid.shape[:-1], valid.shape[-1]
@@ -149,8 +152,9 @@ def smoothed_kinematics(
     p = torch.where(m[..., None], p, torch.zeros_like(p))
 
     # (1) SG velocity: v_t = (1/dt) sum_k c_k p_{t+k}, on x and y as two channels of one batch.
-    c = torch.tensor(savgol_kernel(window, polyorder, 1).copy(), dtype=torch.float64,
-                     device=xy.device)
+    c = torch.tensor(
+        savgol_kernel(window, polyorder, 1).copy(), dtype=torch.float64, device=xy.device
+    )
     chans = p.permute(0, 2, 1).reshape(-1, 1, T)  # [M*2, 1, T]
     vel = F.conv1d(chans, c.view(1, 1, -1), padding=window // 2).view(-1, 2, T) / dt
     speed_valid = _window_valid(m, window)
@@ -168,7 +172,10 @@ def smoothed_kinematics(
         return x.reshape(*lead, T)
 
     return Kinematics(
-        speed=back(speed), speed_valid=back_m(speed_valid),
-        accel=back(accel), accel_valid=back_m(accel_valid),
-        jerk=back(jerk), jerk_valid=back_m(jerk_valid),
+        speed=back(speed),
+        speed_valid=back_m(speed_valid),
+        accel=back(accel),
+        accel_valid=back_m(accel_valid),
+        jerk=back(jerk),
+        jerk_valid=back_m(jerk_valid),
     )

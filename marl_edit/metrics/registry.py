@@ -36,11 +36,15 @@ def register(name: str) -> Callable[[F], F]:
 
     def deco(fn: F) -> F:
         old = _REGISTRY.get(name)
-        if old is not None and old is not fn and (
-            getattr(old, "__module__", None), getattr(old, "__qualname__", None)
-        ) != (getattr(fn, "__module__", None), getattr(fn, "__qualname__", None)):
-            raise ValueError(f"metric {name!r} is already registered to "
-                             f"{old.__module__}.{old.__qualname__}")
+        if (
+            old is not None
+            and old is not fn
+            and (getattr(old, "__module__", None), getattr(old, "__qualname__", None))
+            != (getattr(fn, "__module__", None), getattr(fn, "__qualname__", None))
+        ):
+            raise ValueError(
+                f"metric {name!r} is already registered to {old.__module__}.{old.__qualname__}"
+            )
         _REGISTRY[name] = fn
         return fn
 

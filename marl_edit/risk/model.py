@@ -156,34 +156,110 @@ def dense_hits(
     return out.permute(0, 2, 3, 1)
 
 
-def _swept_bounds(
-    xy: torch.Tensor, radius: torch.Tensor, valid: torch.Tensor | None, window: int
-) -> torch.Tensor:
-    """Axis-aligned bounds of the centres +- radius over windows of ``window`` steps.
+def _window_reduce(x: torch.Tensor, window: int, op) -> torch.Tensor:
+    """Reduce x [..., W * window] over consecutive windows with an elementwise ``op``
+    (torch.minimum / torch.maximum): a chain of window - 1 vectorised ops, much faster on CPU
+    than ``amin`` over a short last axis. Returns [..., W]."""
+    x = x.unflatten(-1, (-1, window))
+    out = x[..., 0]
+    for i in range(1, window):
+        out = op(out, x[..., i])
+    return out
 
-    xy [..., H, 2], radius [...] (one bounding radius per trajectory), valid [..., H] or None
-    -> (xmin, ymin, xmax, ymax) [4, ..., W], W = ceil(H / window); empty (+inf, -inf) where a
-    window has no valid step. Steps past H (padding of the last window) repeat step H - 1.
+
+def _swept_bounds(
+    box: torch.Tensor, valid: torch.Tensor | None, window: int, radius: torch.Tensor | None = None
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Axis-aligned bounds of box trajectories over windows of ``window`` steps.
+
+    Each box is enclosed by its bounding circle, of radius ``radius`` [...] if given, else
+    r = sqrt(l_max^2 + w_max^2) / 2 with the largest length and width over time; the bounds are
+    those of the centres +- r over the window. box [..., H, 5], valid [..., H] or None
+    -> (xmin, ymin, xmax, ymax), each [..., W] with W = ceil(H / window); empty (+inf, -inf)
+    where a window has no valid step.
     """
-    h = xy.shape[-2]
+    h = box.shape[-2]
     w = -(-h // window)
     pad = w * window - h
-    x, y = xy[..., 0], xy[..., 1]  # [..., H]
-    if pad:
+    if radius is None:
+        radius = 0.5 * torch.sqrt(box[..., 3].amax(-1) ** 2 + box[..., 4].amax(-1) ** 2)
+    r = radius[..., None]
+    x, y = box[..., 0], box[..., 1]  # [..., H]
+    if pad:  # repeat the last step into the padding
         x = torch.cat([x, x[..., -1:].expand(*x.shape[:-1], pad)], -1)
         y = torch.cat([y, y[..., -1:].expand(*y.shape[:-1], pad)], -1)
         if valid is not None:
             valid = torch.cat([valid, valid[..., -1:].expand(*valid.shape[:-1], pad)], -1)
-    out = []
-    for c, fill, reduce in ((x, torch.inf, torch.amin), (y, torch.inf, torch.amin)) + (
-        (x, -torch.inf, torch.amax),
-        (y, -torch.inf, torch.amax),
-    ):
-        if valid is not None:
-            c = c.masked_fill(~valid, fill)
-        out.append(reduce(c.unflatten(-1, (w, window)), -1))
-    r = radius[..., None]
-    return torch.stack([out[0] - r, out[1] - r, out[2] + r, out[3] + r])
+    if valid is None:
+        lo_x, hi_x, lo_y, hi_y = x, x, y, y
+    else:
+        inf = torch.tensor(torch.inf, dtype=box.dtype, device=box.device)
+        lo_x, hi_x = torch.where(valid, x, inf), torch.where(valid, x, -inf)
+        lo_y, hi_y = torch.where(valid, y, inf), torch.where(valid, y, -inf)
+    return (
+        _window_reduce(lo_x, window, torch.minimum) - r,
+        _window_reduce(lo_y, window, torch.minimum) - r,
+        _window_reduce(hi_x, window, torch.maximum) + r,
+        _window_reduce(hi_y, window, torch.maximum) + r,
+    )
+
+
+def sparse_hits(
+    ego: torch.Tensor,
+    targets: torch.Tensor,
+    valid: torch.Tensor,
+    window: int = 5,
+    max_pairs: int = 1 << 18,
+    radius_ego: torch.Tensor | None = None,
+    radius_targets: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """All overlapping (anchor box, target box) pairs at equal steps, by prefilter + exact SAT.
+
+    1. Swept bounds (:func:`_swept_bounds`) per window of ``window`` steps for every anchor and
+       target; a target window is kept if it meets the union of the scenario's anchor windows,
+       then each kept one is matched against every anchor's window.
+    2. Each surviving (b, m, k, window) is expanded to its steps and tested exactly with
+       :func:`~marl_edit.sim.collision.overlap_with`, at most ``max_pairs`` pairs at once.
+
+    Overlapping boxes have centres within the sum of their bounding radii, so step 1 drops no
+    overlapping pair. ``radius_ego`` [B, M] / ``radius_targets`` [B, K]: bounding radii
+    (half diagonals) if known, else taken from the boxes' largest size over time.
+    Shape: ego [B, M, H, 5], targets [B, K, H, 5], valid [B, K, H] -> indices (b, m, k, t) of the overlapping pairs, each [P] (long).
+    """
+    b, m, h, _ = ego.shape
+    k = targets.shape[1]
+    dev = ego.device
+    ax0, ay0, ax1, ay1 = _swept_bounds(ego, None, window, radius_ego)  # [B, M, W]
+    tx0, ty0, tx1, ty1 = _swept_bounds(targets, valid, window, radius_targets)  # [B, K, W]
+    # Stage 1: target windows against the union of the anchors' windows. [B, K, W]
+    ux0, uy0 = ax0.amin(1, keepdim=True), ay0.amin(1, keepdim=True)
+    ux1, uy1 = ax1.amax(1, keepdim=True), ay1.amax(1, keepdim=True)
+    near = (ux0 <= tx1) & (tx0 <= ux1) & (uy0 <= ty1) & (ty0 <= uy1)
+    pb, pk, pw = near.nonzero().unbind(-1)  # [P1]
+    # Stage 2: each kept target window against each anchor's window. [P1, M]
+    bx0, by0, bx1, by1 = (c[pb, :, pw] for c in (ax0, ay0, ax1, ay1))
+    cx0, cy0, cx1, cy1 = (c[pb, pk, pw][:, None] for c in (tx0, ty0, tx1, ty1))
+    meet = (bx0 <= cx1) & (cx0 <= bx1) & (by0 <= cy1) & (cy0 <= by1)
+    p1, cm = meet.nonzero().unbind(-1)  # [P2]
+    cb, ck, cw = pb[p1], pk[p1], pw[p1]
+    # Expand each candidate window to its steps.
+    t = (cw[:, None] * window + torch.arange(window, device=dev)).reshape(-1)
+    cb, cm, ck = (c[:, None].expand(-1, window).reshape(-1) for c in (cb, cm, ck))
+    if h % window:  # the last window is partial
+        keep = t < h
+        t, cb, cm, ck = t[keep], cb[keep], cm[keep], ck[keep]
+    ego_flat = ego.reshape(b * m * h, 5)
+    tgt_flat = targets.reshape(b * k * h, 5)
+    val_flat = valid.reshape(b * k * h)
+    found = []
+    for lo in range(0, t.numel(), max_pairs):
+        sl = slice(lo, lo + max_pairs)
+        ia = (cb[sl] * m + cm[sl]) * h + t[sl]
+        it = (cb[sl] * k + ck[sl]) * h + t[sl]
+        hit = overlap_with(ego_flat[ia][:, None], tgt_flat[it][:, None], val_flat[it][:, None])
+        found.append(hit[:, 0, 0].nonzero()[:, 0] + lo)
+    sel = torch.cat(found) if found else torch.zeros(0, dtype=torch.long, device=dev)
+    return cb[sel], cm[sel], ck[sel], t[sel]
 
 
 def prefiltered_hits(
@@ -193,44 +269,14 @@ def prefiltered_hits(
     window: int = 5,
     max_pairs: int = 1 << 18,
 ) -> torch.Tensor:
-    """Same result as :func:`dense_hits`, with the SAT run only on candidate pairs.
+    """:func:`sparse_hits` as a dense mask, equal to :func:`dense_hits`.
 
-    Candidates: (b, m, k, window) whose swept bounds (:func:`_swept_bounds`) overlap; each is
-    expanded to its ``window`` steps and tested exactly, in chunks of ``max_pairs`` pairs.
     Shape: ego [B, M, H, 5], targets [B, K, H, 5], valid [B, K, H] -> bool [B, M, K, H].
     """
     b, m, h, _ = ego.shape
-    k = targets.shape[1]
-    dev = ego.device
-    # One bounding radius (half diagonal, the largest over time) per trajectory.
-    ra = 0.5 * torch.hypot(ego[..., 3], ego[..., 4]).amax(-1)  # [B, M]
-    rt = 0.5 * torch.hypot(targets[..., 3], targets[..., 4]).amax(-1)  # [B, K]
-    ax0, ay0, ax1, ay1 = _swept_bounds(ego[..., :2], ra, None, window)[:, :, :, None]
-    tx0, ty0, tx1, ty1 = _swept_bounds(targets[..., :2], rt, valid, window)[:, :, None]
-    meet = (ax0 <= tx1) & (tx0 <= ax1) & (ay0 <= ty1) & (ty0 <= ay1)  # [B, M, K, W]
-    cand = meet.nonzero()  # [P, 4]
-    out = torch.zeros(b * m * k * h, dtype=torch.bool, device=dev)
-    if cand.numel() == 0:
-        return out.view(b, m, k, h)
-    offs = torch.arange(window, device=dev)
-    t = (cand[:, 3:4] * window + offs).reshape(-1)  # [P * window]
-    cb, cm, ck = (cand[:, i : i + 1].expand(-1, window).reshape(-1) for i in range(3))
-    keep = t < h
-    if not bool(keep.all()):
-        t, cb, cm, ck = t[keep], cb[keep], cm[keep], ck[keep]
-    ego_flat = ego.reshape(b * m * h, 5)
-    tgt_flat = targets.reshape(b * k * h, 5)
-    val_flat = valid.reshape(b * k * h)
-    for lo in range(0, t.numel(), max_pairs):
-        sl = slice(lo, lo + max_pairs)
-        ia = (cb[sl] * m + cm[sl]) * h + t[sl]
-        it = (cb[sl] * k + ck[sl]) * h + t[sl]
-        hit = overlap_with(
-            ego_flat[ia][:, None], tgt_flat[it][:, None], val_flat[it][:, None]
-        )  # [P, 1, 1]
-        flat = ((cb[sl] * m + cm[sl]) * k + ck[sl]) * h + t[sl]
-        out[flat[hit[:, 0, 0]]] = True
-    return out.view(b, m, k, h)
+    out = torch.zeros(b, m, targets.shape[1], h, dtype=torch.bool, device=ego.device)
+    out[sparse_hits(ego, targets, valid, window, max_pairs)] = True
+    return out
 
 
 def off_road_steps(
@@ -284,11 +330,28 @@ class AnchorRisk:
         boxes, valid = _targets(sc, h, cfg.check_regions)
         boxes = boxes.to(ego)
         if cfg.prefilter:
-            hits = prefiltered_hits(ego, boxes, valid, cfg.window, cfg.max_pairs)
+            size = sc.agent_size.to(ego)  # [B, N, 2]
+            if cfg.check_regions:
+                size = torch.cat([size, sc.region_box[..., 3:].to(ego)], 1)
+            radius = 0.5 * torch.sqrt((size**2).sum(-1))  # half diagonals [B, N (+ R)]
+            hb, hm, hk, ht = sparse_hits(
+                ego,
+                boxes,
+                valid,
+                cfg.window,
+                cfg.max_pairs,
+                radius[:, :1].expand(-1, ego.shape[1]),
+                radius[:, 1:],
+            )
+            agent_step = torch.zeros(ego.shape[:3], dtype=torch.bool, device=ego.device)
+            region_step = torch.zeros_like(agent_step)
+            is_agent = hk < n_other
+            agent_step[hb[is_agent], hm[is_agent], ht[is_agent]] = True
+            region_step[hb[~is_agent], hm[~is_agent], ht[~is_agent]] = True
         else:
             hits = dense_hits(ego, boxes, valid, cfg.max_pairs)  # [B, M, K, H]
-        agent_step = hits[:, :, :n_other].any(2)  # [B, M, H]
-        region_step = hits[:, :, n_other:].any(2)
+            agent_step = hits[:, :, :n_other].any(2)  # [B, M, H]
+            region_step = hits[:, :, n_other:].any(2)
         if cfg.check_road:
             road_step = off_road_steps(
                 L.LaneGeometry.from_scenario(sc), ego, cfg.road_margin, cfg.max_pairs

@@ -17,7 +17,6 @@ import torch
 
 from marl_edit.scenario import Scenario
 
-
 MAX_PROJECTIONS = 1 << 23
 """Point-segment pairs evaluated at once by the all-lanes queries (bounds their memory)."""
 

@@ -117,7 +117,10 @@ def rollout(
     if any_reactive:
         r_lane = lanes_all.clone()
         r_target = lanes_all.clone()
+        # desired speed: the speed at t_now, capped by the lane's limit (IDMVehicle.acceleration)
+        limit = L._gather_lane(sc.lane_speed_limit, lanes_all)
         r_speed0 = state[..., 3].clamp(min=0)
+        r_speed0 = torch.where(limit > 0, torch.minimum(r_speed0, limit), r_speed0)
         index = torch.arange(N, device=dev).expand(B, N)
 
     meta = planner.action_kind == ActionKind.META

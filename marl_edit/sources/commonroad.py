@@ -211,15 +211,16 @@ class CommonRoadFile:
                 raise CommonRoadError(f"{where}ego='longest' but the file has no dynamic obstacle")
             return max(self.dynamic, key=lambda t: t.num_states)  # max keeps the first of ties
         if ego.startswith("vehicle:"):
-            wanted = ego[len("vehicle:"):].strip()
+            wanted = ego[len("vehicle:") :].strip()
             for t in self.dynamic:
                 if t.id == wanted:
                     return t
             raise CommonRoadError(f"{where}no dynamic obstacle with id '{wanted}' (ego={ego!r})")
         raise CommonRoadError(f"{where}unknown ego {ego!r}; {_EGO_HELP}")
 
-    def to_scenario(self, ego: str | int = "planning_problem", *,
-                    dtype: torch.dtype = torch.float32) -> Scenario:
+    def to_scenario(
+        self, ego: str | int = "planning_problem", *, dtype: torch.dtype = torch.float32
+    ) -> Scenario:
         """One scenario (B = 1) with the whole recording: T = :attr:`num_steps`, t_now = 0."""
         if not dtype.is_floating_point:
             raise CommonRoadError(f"{self.path.name}: dtype must be a float type, got {dtype}")
@@ -275,8 +276,12 @@ class CommonRoadFile:
 
 
 # ------------------------------------------------------------------------------- public API
-def load(path: str | os.PathLike, *, ego: str | int = "planning_problem",
-         dtype: torch.dtype = torch.float32) -> Scenario:
+def load(
+    path: str | os.PathLike,
+    *,
+    ego: str | int = "planning_problem",
+    dtype: torch.dtype = torch.float32,
+) -> Scenario:
     """Read one CommonRoad XML file into a scenario (B = 1, T = all steps, t_now = 0).
 
     ``ego``: ``"planning_problem"`` (default), ``"longest"``, ``"vehicle:<obstacle id>"`` or an
@@ -285,9 +290,13 @@ def load(path: str | os.PathLike, *, ego: str | int = "planning_problem",
     return parse_file(path).to_scenario(ego, dtype=dtype)
 
 
-def load_dir(path: str | os.PathLike, *, pattern: str = "*.xml",
-             ego: str | int = "planning_problem",
-             dtype: torch.dtype = torch.float32) -> list[Scenario]:
+def load_dir(
+    path: str | os.PathLike,
+    *,
+    pattern: str = "*.xml",
+    ego: str | int = "planning_problem",
+    dtype: torch.dtype = torch.float32,
+) -> list[Scenario]:
     """Load every file matching ``pattern`` in a folder, sorted by file name, one scenario each.
 
     The scenarios differ in N, T and L, so they are returned as a list (pad them to a common T
@@ -666,8 +675,11 @@ def _parse_shape(obstacle: ET.Element, ctx: str) -> _Box:
         if part.tag == "rectangle":
             length = positive(part, f"{field}/length")
             width = positive(part, f"{field}/width")
-            rot = _float(part, "orientation", ctx, f"{field}/orientation") if part.find(
-                "orientation") is not None else 0.0
+            rot = (
+                _float(part, "orientation", ctx, f"{field}/orientation")
+                if part.find("orientation") is not None
+                else 0.0
+            )
             cx, cy = center(part, field)
             if len(parts) == 1:
                 return _Box(length, width, cx, cy, rot)
@@ -684,11 +696,17 @@ def _parse_shape(obstacle: ET.Element, ctx: str) -> _Box:
                 raise CommonRoadError(
                     f"{ctx}: field '{field}' needs at least 3 points, got {len(pts)}"
                 )
-            corners.append(np.array([
-                [_float(p, "x", ctx, f"{field}/point[{i}]/x"),
-                 _float(p, "y", ctx, f"{field}/point[{i}]/y")]
-                for i, p in enumerate(pts)
-            ]))
+            corners.append(
+                np.array(
+                    [
+                        [
+                            _float(p, "x", ctx, f"{field}/point[{i}]/x"),
+                            _float(p, "y", ctx, f"{field}/point[{i}]/y"),
+                        ]
+                        for i, p in enumerate(pts)
+                    ]
+                )
+            )
         else:
             raise CommonRoadError(f"{ctx}: unsupported shape element '{field}'")
     pts = np.concatenate(corners)
@@ -717,8 +735,9 @@ def _read_state(state: ET.Element, ctx: str, clock: _Clock, *, speed: bool) -> t
     return clock.step(state, ctx), x, y, yaw, v
 
 
-def _make_track(oid: str, kind: TrackKind, agent_type: AgentType, box: _Box, states: list[tuple],
-                ctx: str) -> Track:
+def _make_track(
+    oid: str, kind: TrackKind, agent_type: AgentType, box: _Box, states: list[tuple], ctx: str
+) -> Track:
     arr = np.array(states, dtype=float).reshape(-1, 5)
     order = np.argsort(arr[:, 0], kind="stable")
     arr = arr[order]
@@ -772,8 +791,9 @@ def _parse_static(elem: ET.Element, ctx: str, clock: _Clock) -> Track:
         state = (0, 0.0, 0.0, 0.0, 0.0)
     else:
         state = _read_state(init, f"{ctx}, initialState", clock, speed=False)
-    track = _make_track(elem.get("id").strip(), TrackKind.STATIC, AgentType.STATIC, box, [state],
-                        ctx)
+    track = _make_track(
+        elem.get("id").strip(), TrackKind.STATIC, AgentType.STATIC, box, [state], ctx
+    )
     return dataclasses.replace(track, speed=np.zeros(1))
 
 
@@ -783,5 +803,6 @@ def _parse_planning_problem(elem: ET.Element, ctx: str, clock: _Clock) -> Track:
         raise CommonRoadError(f"{ctx}: missing field 'initialState'")
     state = _read_state(init, f"{ctx}, initialState", clock, speed=True)
     box = _Box(EGO_LENGTH, EGO_WIDTH)
-    return _make_track(elem.get("id").strip(), TrackKind.PLANNING_PROBLEM, AgentType.CAR, box,
-                       [state], ctx)
+    return _make_track(
+        elem.get("id").strip(), TrackKind.PLANNING_PROBLEM, AgentType.CAR, box, [state], ctx
+    )

@@ -71,9 +71,9 @@ class WindowConfig:
     centric: Centric = Centric.AGENT
     max_agents: int = 32
     """Agents kept per sample (ego included), the closest to the ego at now."""
-    max_lanes: int = 24
+    max_lanes: int = 32
     """Lanes kept per sample, the nearest to the ego at now."""
-    lane_radius: float = 80.0
+    lane_radius: float = 100.0
     """Lane points farther than this from the ego at now are clipped [m]."""
     normalize: bool = True
     """Move each sample to its ego frame at now."""
