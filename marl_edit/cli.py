@@ -8,7 +8,16 @@ import json
 import sys
 import time
 
-from marl_edit.config import ConfigError, PlannerKind, SimulateConfig, World, load_config, to_dict
+from marl_edit.config import (
+    ConfigError,
+    DataBuildConfig,
+    DataSource,
+    PlannerKind,
+    SimulateConfig,
+    World,
+    load_config,
+    to_dict,
+)
 
 
 def _simulate_config(args) -> SimulateConfig:
@@ -102,6 +111,99 @@ def cmd_simulate(args) -> int:
     return 0
 
 
+def cmd_data_build(args) -> int:
+    from pathlib import Path
+
+    from tqdm import tqdm
+
+    from marl_edit.sources import dataset
+    from marl_edit.sources.commonroad import default_data_dir
+    from marl_edit.sources.highway import default_cache_dir
+
+    cfg = load_config(args.config, DataBuildConfig) if args.config else DataBuildConfig()
+    overrides = {}
+    if args.source is not None:
+        overrides["source"] = DataSource(args.source)
+    if args.path:
+        overrides["paths"] = tuple(args.path)
+    for key in ("split", "out", "n", "seed", "workers"):
+        if getattr(args, key) is not None:
+            overrides[key] = getattr(args, key)
+    if args.world is not None:
+        overrides["world"] = World(args.world)
+    try:
+        cfg = dataclasses.replace(cfg, **overrides)
+    except ValueError as e:
+        raise ConfigError(f"command line: {e}") from None
+    t0 = time.perf_counter()
+    bar = tqdm(desc="building dataset", unit="file", file=sys.stderr, disable=args.quiet)
+
+    def progress(done, total, name):
+        bar.total = total
+        bar.set_postfix_str(name)
+        bar.update(done - bar.n)
+
+    with bar:
+        if cfg.source is DataSource.HIGHWAY:
+            name = f"highway-{cfg.world.value}-n{cfg.n}-s{cfg.seed}"
+            out = Path(cfg.out) if cfg.out else default_cache_dir() / "datasets" / name
+            ds, hit = dataset.build_highway(
+                out,
+                world=cfg.world.value,
+                n=cfg.n,
+                seed=cfg.seed,
+                window=cfg.window,
+                force=args.force,
+                workers=cfg.workers,
+                progress=progress,
+            )
+        else:
+            paths = [Path(p) for p in cfg.paths]
+            if not paths:
+                root = default_data_dir()
+                if root is None:
+                    raise ConfigError(
+                        "paths: no data given and none found; set MARL_EDIT_DATA to the "
+                        "commonroad-ngsim folder or pass --path (or use --source highway)"
+                    )
+                paths = [root / "train"]
+            split = (
+                dataset.Split(cfg.split)
+                if cfg.split
+                else dataset.Split.HELDOUT
+                if any(dataset.split_of(p) is dataset.Split.HELDOUT for p in paths)
+                else dataset.Split.TRAIN
+            )
+            name = "-".join(p.stem for p in paths)[:60] + f"-{split.value}"
+            out = Path(cfg.out) if cfg.out else default_cache_dir() / "datasets" / name
+            ds, hit = dataset.build(
+                paths,
+                out,
+                split=split,
+                window=cfg.window,
+                loader=cfg.source.value,
+                force=args.force,
+                progress=progress,
+            )
+    summary = {
+        "path": str(ds.path),
+        "split": ds.split.value,
+        "windows": len(ds),
+        "sources": len(ds.manifest["sources"]),
+        "cache_hit": hit,
+        "seconds": round(time.perf_counter() - t0, 2),
+    }
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        state = "cache hit (nothing changed)" if hit else "built"
+        print(
+            f"{state}: {summary['windows']} windows from {summary['sources']} sources "
+            f"({summary['split']}) -> {summary['path']} in {summary['seconds']} s"
+        )
+    return 0
+
+
 def cmd_config(args) -> int:
     cfg = load_config(args.path, SimulateConfig)
     print(json.dumps(to_dict(cfg), indent=2))
@@ -127,6 +229,23 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--json", action="store_true", help="print one JSON line")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=cmd_simulate)
+
+    d = sub.add_parser("data", help="datasets")
+    dsub = d.add_subparsers(dest="data_command", required=True)
+    b = dsub.add_parser("build", help="cut recordings into cached window datasets")
+    b.add_argument("--config", help="YAML config (configs/data.yaml); flags override it")
+    b.add_argument("--source", choices=[x.value for x in DataSource])
+    b.add_argument("--path", action="append", help="file or folder (repeatable)")
+    b.add_argument("--split", choices=["train", "heldout"])
+    b.add_argument("--out", help="dataset folder")
+    b.add_argument("--world", choices=[w.value for w in World], help="--source highway only")
+    b.add_argument("--n", type=int, help="--source highway: scenarios to record")
+    b.add_argument("--seed", type=int)
+    b.add_argument("--workers", type=int)
+    b.add_argument("--force", action="store_true", help="rebuild even if nothing changed")
+    b.add_argument("--json", action="store_true")
+    b.add_argument("--quiet", action="store_true")
+    b.set_defaults(func=cmd_data_build)
 
     c = sub.add_parser("check-config", help="validate a simulate config and print it resolved")
     c.add_argument("path")

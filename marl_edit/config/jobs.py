@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 
+from marl_edit.sources.dataset import WindowConfig
 from marl_edit.sources.highway import TrafficConfig
 
 
@@ -52,3 +53,36 @@ class SimulateConfig:
             )
         if self.workers < 1:
             raise ValueError(f"workers must be >= 1, got {self.workers}")
+
+
+class DataSource(enum.Enum):
+    """Where dataset windows come from."""
+
+    COMMONROAD = "commonroad"
+    ARGOVERSE2 = "argoverse2"
+    HIGHWAY = "highway"
+    """The embedded default: highway-env IDM/MOBIL traffic (no data download)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class DataBuildConfig:
+    """``marl-edit data build``: cut recordings into cached window datasets."""
+
+    source: DataSource = DataSource.COMMONROAD
+    paths: tuple[str, ...] = ()
+    """Files or folders; empty = ``$MARL_EDIT_DATA/train`` for CommonRoad."""
+    split: str | None = None
+    """``train`` or ``heldout``; None = held-out iff a path has a ``heldout`` component."""
+    out: str | None = None
+    """Dataset folder; None = ``$MARL_EDIT_CACHE/datasets/<name>``."""
+    world: World = World.HIGHWAY
+    n: int = 64
+    seed: int = 0
+    workers: int = 2
+    window: WindowConfig = WindowConfig()
+
+    def __post_init__(self):
+        if self.split not in (None, "train", "heldout"):
+            raise ValueError(f"split must be 'train' or 'heldout', got {self.split!r}")
+        if self.n < 1:
+            raise ValueError(f"n must be >= 1, got {self.n}")

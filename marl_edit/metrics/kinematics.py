@@ -73,6 +73,12 @@ class Kinematics:
     """Longitudinal jerk, da/dt [m/s^3]; 0 where invalid."""
     jerk_valid: torch.Tensor
     """True where accel is valid at t - 1 and t + 1."""
+    yaw_rate: torch.Tensor
+    """Rate of the smoothed velocity's direction, wrap(psi_{t+1} - psi_{t-1}) / (2 dt) [rad/s];
+    0 where invalid."""
+    yaw_rate_valid: torch.Tensor
+    """True where speed is valid at t - 1 and t + 1 (the direction of a near-zero velocity is
+    noise: callers should also require a minimum speed)."""
 
     def get(self, name: str) -> tuple[torch.Tensor, torch.Tensor]:
         """(value, valid) of one quantity in :data:`QUANTITIES`."""
@@ -164,6 +170,15 @@ def smoothed_kinematics(
     # (3) a_t = (s_{t+1} - s_{t-1}) / (2 dt); (4) j_t = (a_{t+1} - a_{t-1}) / (2 dt).
     accel, accel_valid = _central_diff(speed, speed_valid, dt)
     jerk, jerk_valid = _central_diff(accel, accel_valid, dt)
+    # heading of the smoothed velocity and its central-difference rate (angles unwrapped per step)
+    psi = torch.atan2(vel[:, 1], vel[:, 0])
+    yaw_rate = torch.zeros_like(psi)
+    yaw_rate_valid = torch.zeros_like(speed_valid)
+    if T >= 3:
+        dpsi = torch.remainder(psi[:, 2:] - psi[:, :-2] + torch.pi, 2 * torch.pi) - torch.pi
+        yaw_rate[:, 1:-1] = dpsi / (2.0 * dt)
+        yaw_rate_valid[:, 1:-1] = speed_valid[:, 2:] & speed_valid[:, :-2]
+    yaw_rate = torch.where(yaw_rate_valid, yaw_rate, torch.zeros_like(yaw_rate))
 
     def back(x: torch.Tensor) -> torch.Tensor:
         return x.reshape(*lead, T).to(out_dtype)
@@ -178,4 +193,6 @@ def smoothed_kinematics(
         accel_valid=back_m(accel_valid),
         jerk=back(jerk),
         jerk_valid=back_m(jerk_valid),
+        yaw_rate=back(yaw_rate),
+        yaw_rate_valid=back_m(yaw_rate_valid),
     )

@@ -150,6 +150,17 @@ class Anchors:
         )
 
 
+def _av_start(sc: Scenario, caller: str) -> torch.Tensor:
+    """The AV's state (x, y, yaw, speed) at t_now; every scenario's AV must be valid there. [B, 4]."""
+    ok = sc.agent_valid[:, 0, sc.t_now]
+    if not bool(ok.all()):
+        bad = int((~ok).nonzero()[0, 0])
+        raise ValueError(
+            f"{caller}: the AV (agent 0) is not valid at t_now={sc.t_now} in scenario {bad}"
+        )
+    return sc.state_at(sc.t_now)[:, 0]
+
+
 # ------------------------------------------------------------------------------ grid anchors
 def _point_normals(sc: Scenario) -> torch.Tensor:
     """Unit lateral normals (-sin h, cos h) at each polyline point, h the mean heading of the
@@ -229,7 +240,7 @@ def grid_anchors(
     dev, dtype = sc.device, sc.dtype
     n_lat, n_lon = len(config.lateral), len(config.accelerations)
     m = n_lat * n_lon
-    start = sc.state_at(sc.t_now)[:, 0]  # [B, 4]
+    start = _av_start(sc, "grid_anchors")  # [B, 4]
     if ego_lane is None:
         real = L.LaneGeometry.from_scenario(sc)
         ego_lane = L.closest_lane(real, start[:, None, :2], start[:, None, 2])[:, 0]
@@ -268,8 +279,10 @@ def grid_anchors(
     state = start[:, None, :].expand(b, m, 4).contiguous()
     lane = target
     out = [state]
+    has_succ = bool((sc.lane_succ >= 0).any())  # one sync; a straight highway has none
     for _ in range(config.horizon):
-        lane = C.follow_road(geometry, succ, lane, state[..., :2])
+        if has_succ:
+            lane = C.follow_road(geometry, succ, lane, state[..., :2])
         steer = C.steering_control(geometry, lane, state)
         acc = constant_accel_command(state[..., 3], accel, sc.dt, config.max_speed)
         state = bicycle_step(state, acc, steer, sc.dt)
@@ -421,7 +434,7 @@ def place_prototypes(
     """
     sc = scenario
     m, h, d = prototypes.shape
-    start = sc.state_at(sc.t_now)[:, 0]  # [B, 4]
+    start = _av_start(sc, "place_prototypes")  # [B, 4]
     proto = prototypes.to(device=sc.device, dtype=sc.dtype)
     x0, y0, yaw0 = start[:, 0, None, None], start[:, 1, None, None], start[:, 2, None, None]
     c, s = torch.cos(yaw0), torch.sin(yaw0)

@@ -35,7 +35,7 @@ import torch
 from marl_edit.risk.anchors import Anchors, GridAnchorConfig, grid_anchors, virtual_lane_scenario
 from marl_edit.scenario import Scenario
 from marl_edit.sim import lanes as L
-from marl_edit.sim.collision import box_corners, overlap_with
+from marl_edit.sim.collision import _CORNER_SIGNS, box_corners, overlap_with
 
 __all__ = ["AnchorRisk", "RiskConfig", "RiskResult", "reward"]
 
@@ -156,6 +156,10 @@ def dense_hits(
     return out.permute(0, 2, 3, 1)
 
 
+_FAR = 1e30
+"""Offset [m] that moves invalid steps out of the swept bounds (finite in float32)."""
+
+
 def _window_reduce(x: torch.Tensor, window: int, op) -> torch.Tensor:
     """Reduce x [..., W * window] over consecutive windows with an elementwise ``op``
     (torch.minimum / torch.maximum): a chain of window - 1 vectorised ops, much faster on CPU
@@ -175,8 +179,8 @@ def _swept_bounds(
     Each box is enclosed by its bounding circle, of radius ``radius`` [...] if given, else
     r = sqrt(l_max^2 + w_max^2) / 2 with the largest length and width over time; the bounds are
     those of the centres +- r over the window. box [..., H, 5], valid [..., H] or None
-    -> (xmin, ymin, xmax, ymax), each [..., W] with W = ceil(H / window); empty (+inf, -inf)
-    where a window has no valid step.
+    -> (xmin, ymin, xmax, ymax), each [..., W] with W = ceil(H / window); empty (about
+    (+1e30, -1e30)) where a window has no valid step.
     """
     h = box.shape[-2]
     w = -(-h // window)
@@ -192,10 +196,9 @@ def _swept_bounds(
             valid = torch.cat([valid, valid[..., -1:].expand(*valid.shape[:-1], pad)], -1)
     if valid is None:
         lo_x, hi_x, lo_y, hi_y = x, x, y, y
-    else:
-        inf = torch.tensor(torch.inf, dtype=box.dtype, device=box.device)
-        lo_x, hi_x = torch.where(valid, x, inf), torch.where(valid, x, -inf)
-        lo_y, hi_y = torch.where(valid, y, inf), torch.where(valid, y, -inf)
+    else:  # push invalid steps out of the min / max (a finite penalty: no inf - inf = NaN)
+        pen = (~valid).to(box.dtype) * _FAR
+        lo_x, hi_x, lo_y, hi_y = x + pen, x - pen, y + pen, y - pen
     return (
         _window_reduce(lo_x, window, torch.minimum) - r,
         _window_reduce(lo_y, window, torch.minimum) - r,
@@ -279,23 +282,71 @@ def prefiltered_hits(
     return out
 
 
+def _corner_xy(box: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`~marl_edit.sim.collision.box_corners` as two tensors (x, y) [..., 4], computed
+    with the same operations (bit-identical), without interleaving them into [..., 4, 2]."""
+    x, y, yaw, length, width = box.unbind(-1)
+    signs = torch.tensor(_CORNER_SIGNS, dtype=box.dtype, device=box.device)  # [4, 2]
+    dx = 0.5 * length[..., None] * signs[:, 0]
+    dy = 0.5 * width[..., None] * signs[:, 1]
+    c, s = torch.cos(yaw)[..., None], torch.sin(yaw)[..., None]
+    return x[..., None] + c * dx - s * dy, y[..., None] + s * dx + c * dy
+
+
+def _off_road_straight(
+    geom: L.LaneGeometry, ego: torch.Tensor, margin: float, chunk: int
+) -> torch.Tensor:
+    """:func:`off_road_steps` where every lane is one straight segment (P = 2, highway worlds).
+
+    Same test as :func:`~marl_edit.sim.lanes.on_road` (on one segment, s = t and no nearest-segment
+    search is needed), point by point: t = (p - p0) . d, lat = (p - p0) x d, inside lane l iff
+    |lat| <= w_l / 2 + margin and -margin <= t <= length_l + margin. Evaluated lane by lane on
+    chunks of ``chunk`` scenarios, which keeps the working set in cache.
+    """
+    b = ego.shape[0]
+    sx, sy = geom.start[..., 0, 0], geom.start[..., 0, 1]  # [B, L]
+    cx, cy = geom.direction[..., 0, 0], geom.direction[..., 0, 1]
+    inf = torch.full_like(geom.width, -1.0)
+    half = torch.where(geom.lane_valid, geom.width / 2 + margin, inf)  # invalid: contains nothing
+    hi = geom.lane_length + margin
+    off = torch.empty(ego.shape[:3], dtype=torch.bool, device=ego.device)
+    for lo in range(0, b, chunk):
+        sl = slice(lo, lo + chunk)
+        px, py = _corner_xy(ego[sl])  # [b, M, H, 4] each
+        inside = None
+        for j in range(sx.shape[1]):
+            view = (slice(None), None, None, None)
+            x0, y0 = sx[sl, j][view], sy[sl, j][view]
+            dx, dy = px - x0, py - y0
+            ux, uy = cx[sl, j][view], cy[sl, j][view]
+            t = torch.addcmul(dx * ux, dy, uy)
+            lat = torch.addcmul(dy * ux, dx, uy, value=-1).abs_()
+            hit = (lat <= half[sl, j][view]) & (t >= -margin) & (t <= hi[sl, j][view])
+            inside = hit if inside is None else inside.logical_or_(hit)
+        off[sl] = ~inside.all(-1)
+    return off
+
+
 def off_road_steps(
     geom: L.LaneGeometry, ego: torch.Tensor, margin: float = 0.0, max_pairs: int = 1 << 18
 ) -> torch.Tensor:
-    """True where a corner of an anchor box is off the drivable area, chunked over the batch
-    (about ``8 max_pairs`` point-segment pairs at once). ego [B, M, H, 5] -> bool [B, M, H]."""
+    """True where a corner of an anchor box is off the drivable area (the union of the lane
+    strips, :func:`~marl_edit.sim.lanes.on_road`), chunked over the batch so that about
+    ``max_pairs`` point-segment pairs are live at once. ego [B, M, H, 5] -> bool [B, M, H]."""
     b, m, h, _ = ego.shape
-    corners = box_corners(ego).reshape(b, m * h * 4, 2)
     n_lanes, n_seg = geom.valid.shape[1:]
-    step = max(1, (8 * max_pairs) // max(1, n_lanes * n_seg * m * h * 4))
+    step = max(1, max_pairs // max(1, n_lanes * n_seg * m * h * 4))
+    if n_seg == 1:
+        return _off_road_straight(geom, ego, margin, step)
     out = []
     for lo in range(0, b, step):
+        sl = slice(lo, lo + step)
         sub = dataclasses.replace(
-            geom,
-            **{f.name: getattr(geom, f.name)[lo : lo + step] for f in dataclasses.fields(geom)},
+            geom, **{f.name: getattr(geom, f.name)[sl] for f in dataclasses.fields(geom)}
         )
-        out.append(~L.on_road(sub, corners[lo : lo + step], margin))
-    return torch.cat(out, 0).view(b, m, h, 4).any(-1)
+        corners = box_corners(ego[sl]).reshape(-1, m * h * 4, 2)
+        out.append(~L.on_road(sub, corners, margin).view(-1, m, h, 4).all(-1))
+    return torch.cat(out, 0)
 
 
 # --------------------------------------------------------------------------------- the model

@@ -182,6 +182,25 @@ def on_road(geom: LaneGeometry, xy: torch.Tensor, margin: float = 0.0) -> torch.
     return torch.cat(out, 1)
 
 
+def project_all(geom: LaneGeometry, xy: torch.Tensor):
+    """Coordinates of M points on every lane, with the lane heading there (chunked like
+    :func:`on_road`). xy [B, M, 2] -> (s, lat, heading), each [B, L, M]."""
+    B, L = geom.lane_length.shape
+    Q = geom.packed.shape[2]
+    lanes = torch.arange(L, device=xy.device).expand(B, L)
+    chunk = max(1, MAX_PROJECTIONS // max(1, B * L * Q))
+    outs = []
+    g = _gather_lane(geom.packed, lanes)[:, :, None]  # [B, L, 1, Q, 9]
+    for lo in range(0, xy.shape[1], chunk):
+        tc, lat, dist2 = _project_segments(g, xy[:, None, lo : lo + chunk])
+        seg = dist2.argmin(-1, keepdim=True)
+        rows = g.expand(*tc.shape, g.shape[-1]).gather(-2, seg[..., None].expand(*seg.shape, 9))
+        rows = rows.squeeze(-2)  # [B, L, m, 9]: the chosen segment of each lane
+        s = rows[..., 6] + tc.gather(-1, seg).squeeze(-1)
+        outs.append((s, lat.gather(-1, seg).squeeze(-1), torch.atan2(rows[..., 3], rows[..., 2])))
+    return tuple(torch.cat([o[i] for o in outs], -1) for i in range(3))
+
+
 def track_lane(
     geom: LaneGeometry, lane: torch.Tensor, candidates: torch.Tensor, xy: torch.Tensor
 ) -> torch.Tensor:

@@ -43,13 +43,24 @@ class RuleResult:
         return v.any(-1) if v.dim() == 3 else v
 
 
+OFFROAD_MARGIN = 0.5
+"""Tolerance beyond the lane strips before a box corner counts as off-road [m]. Recorded lane
+widths and vehicle boxes are noisy: on NGSIM US-101 (train file 10_1, every 10th step) 16% of
+logged vehicle steps have a corner outside the strips with no margin, 3% with 0.5 m, 2% with 1 m;
+every box centre is on the road."""
+
+
 def offroad(
     scenario: Scenario,
     geometry: L.LaneGeometry | None = None,
-    margin: float = 0.0,
+    margin: float = OFFROAD_MARGIN,
     vehicles_only: bool = True,
 ) -> RuleResult:
-    """A box corner outside the drivable area (union of lane strips). Shape: [B, N, T]."""
+    """A box corner farther than ``margin`` outside the drivable area (union of lane strips).
+
+    Cost grows with B x N x T x L x P: run it per recording, not on thousands of windows that
+    each carry their own copy of the map. Shape: [B, N, T].
+    """
     geom = geometry or L.LaneGeometry.from_scenario(scenario)
     B, N, T = scenario.agent_valid.shape
     corners = box_corners(scenario.agent_box)  # [B, N, T, 4, 2]
@@ -64,26 +75,27 @@ def offroad(
 def kinematic_infeasibility(
     scenario: Scenario, limits: KinematicLimits = KinematicLimits()
 ) -> RuleResult:
-    """|accel|, |yaw rate| or inferred |steer| beyond ``limits`` between consecutive valid steps.
+    """Smoothed |accel|, |yaw rate|, inferred |steer| or speed beyond ``limits``.
 
-    a_t = (v_t - v_{t-1}) / dt; r_t = wrap(psi_t - psi_{t-1}) / dt;
-    steer from the bicycle's yaw rate: r = v sin(beta) / l_half, delta = atan(2 tan(beta)).
-    Shape: [B, N, T - 1].
+    Kinematics come from positions through the project's one smoothing step
+    (``metrics.kinematics.smoothed_kinematics``, the same for real and generated data), so the
+    check judges the motion, not the 10 Hz noise of recorded headings and speeds. Steer from the
+    bicycle's yaw rate: r = v sin(beta) / l_half, delta = atan(2 tan(beta)).
+    Shape: [B, N, T] (checked where the smoothed accel is valid).
     """
-    dt = scenario.dt
-    v = scenario.agent_speed
-    accel = (v[..., 1:] - v[..., :-1]) / dt
-    yaw_rate = wrap_to_pi(scenario.agent_yaw[..., 1:] - scenario.agent_yaw[..., :-1]) / dt
-    vm = 0.5 * (v[..., 1:] + v[..., :-1])
-    moving = vm.abs() >= limits.min_speed_for_steer
-    sin_beta = torch.clamp(
-        yaw_rate * HALF_LENGTH / torch.where(moving, vm, torch.ones_like(vm)), -1, 1
-    )
+    from marl_edit.metrics.kinematics import smoothed_kinematics
+
+    kin = smoothed_kinematics(scenario.agent_xy, scenario.agent_valid, scenario.dt)
+    v, accel, yaw_rate = kin.speed, kin.accel, kin.yaw_rate
+    moving = kin.yaw_rate_valid & (v >= limits.min_speed_for_steer)
+    safe_v = torch.where(moving, v, torch.ones_like(v))
+    sin_beta = torch.clamp(yaw_rate * HALF_LENGTH / safe_v, -1, 1)
     steer = torch.atan(2 * torch.tan(torch.asin(sin_beta)))
-    bad = (accel > limits.max_accel) | (accel < -limits.max_decel)
-    bad = bad | (yaw_rate.abs() > limits.max_yaw_rate) | (v[..., 1:].abs() > limits.max_speed)
-    bad = bad | (moving & (steer.abs() > limits.max_steer))
-    return RuleResult(bad, scenario.accel_valid)
+    bad = (accel > limits.max_accel) | (accel < -limits.max_decel) | (v > limits.max_speed)
+    bad = bad | (
+        moving & ((yaw_rate.abs() > limits.max_yaw_rate) | (steer.abs() > limits.max_steer))
+    )
+    return RuleResult(bad & kin.accel_valid, kin.accel_valid)
 
 
 def initial_overlap(scenario: Scenario, t: int | None = None) -> RuleResult:
@@ -99,3 +111,38 @@ def initial_overlap(scenario: Scenario, t: int | None = None) -> RuleResult:
         box[:, :, None], valid[:, :, None], scenario.region_box, scenario.region_valid
     )[..., 0].any(-1)
     return RuleResult(agents | regions, valid)
+
+
+WRONG_WAY_ANGLE = torch.pi / 2
+"""Heading error to the nearest lane beyond which a moving vehicle drives against it [rad]."""
+WRONG_WAY_MIN_SPEED = 1.0
+"""Below this speed the heading is not judged (parking manoeuvres, noise) [m/s]."""
+
+
+def wrong_way(
+    scenario: Scenario,
+    geometry: L.LaneGeometry | None = None,
+    max_angle: float = WRONG_WAY_ANGLE,
+    min_speed: float = WRONG_WAY_MIN_SPEED,
+    vehicles_only: bool = True,
+) -> RuleResult:
+    """A moving vehicle on the road whose heading is within ``max_angle`` of no lane under it.
+
+    A point is checked where it lies on at least one lane strip; it violates the rule when every
+    lane strip containing it points the other way (|wrap(yaw - lane heading)| > max_angle), so
+    crossing lanes in an intersection do not raise false alarms. Cost as :func:`offroad`.
+    Shape: [B, N, T].
+    """
+    geom = geometry or L.LaneGeometry.from_scenario(scenario)
+    B, N, T = scenario.agent_valid.shape
+    s, lat, heading = L.project_all(geom, scenario.agent_xy.reshape(B, N * T, 2))  # [B, L, NT]
+    on = (lat.abs() <= geom.width[..., None] / 2) & (s >= 0)
+    on = on & (s <= geom.lane_length[..., None]) & geom.lane_valid[..., None]
+    err = wrap_to_pi(scenario.agent_yaw.reshape(B, 1, N * T) - heading).abs()
+    aligned = (on & (err <= max_angle)).any(1)
+    on_any = on.any(1)
+    checked = scenario.agent_valid & (scenario.agent_speed.abs() >= min_speed)
+    checked = checked & on_any.view(B, N, T)
+    if vehicles_only:
+        checked = checked & (scenario.agent_type <= int(AgentType.MOTORCYCLE))[..., None]
+    return RuleResult((on_any & ~aligned).view(B, N, T), checked)

@@ -318,27 +318,94 @@ def build(
             {"path": str(f), "size": f.stat().st_size, "sha256": _sha256(f)} for f in files
         ],
     }
-    old = out / "manifest.json"
-    if not force and old.is_file():
-        try:
-            previous = json.loads(old.read_text())
-        except json.JSONDecodeError:
-            previous = None
-        if previous == manifest and (out / "windows.scn.safetensors").is_file():
-            return load(out, split=split), True
-    batches, index = [], {"source": [], "start": [], "ego": [], "origin": []}
+    cached = _cached(out, manifest, force, split)
+    if cached is not None:
+        return cached, True
+    cuts = []
     for i, f in enumerate(files):
-        rec = _load_recording(f, loader)
-        win, idx = cut_windows(rec, window)
-        if win is not None:
-            batches.append(win)
-            index["source"].append(torch.full_like(idx["start"], i))
-            for k in ("start", "ego", "origin"):
-                index[k].append(idx[k])
+        cuts.append(cut_windows(_load_recording(f, loader), window))
         if progress is not None:
             progress(i + 1, len(files), f.name)
+    return _write(out, manifest, cuts, split, n_sources=len(files)), False
+
+
+def build_highway(
+    out: str | os.PathLike,
+    *,
+    world: str = "highway",
+    n: int = 64,
+    seed: int = 0,
+    window: WindowConfig = WindowConfig(),
+    force: bool = False,
+    workers: int = 1,
+    progress: Callable[[int, int, str], None] | None = None,
+) -> tuple[Dataset, bool]:
+    """The embedded default without real data: windows of highway-env IDM/MOBIL traffic.
+
+    Records ``n`` scenarios of exactly one window each (see ``sources.highway``) and cuts them
+    like recordings. A TRAIN dataset (it is simulated traffic, not a held-out log).
+    """
+    from importlib.metadata import version
+
+    from marl_edit.config import to_dict
+    from marl_edit.sources.highway import TrafficConfig, generate
+
+    traffic = TrafficConfig(
+        n_agents=window.max_agents,
+        history_steps=window.history_steps,
+        future_steps=window.future_steps,
+    )
+    out = Path(out)
+    manifest = {
+        "format": FORMAT,
+        "version": VERSION,
+        "split": Split.TRAIN.value,
+        "loader": "highway-env",
+        "window": to_dict(window),
+        "sources": [
+            {
+                "path": f"highway-env:{world}:n={n}:seed={seed}",
+                "highway_env": version("highway-env"),
+                "traffic": to_dict(traffic),
+            }
+        ],
+    }
+    cached = _cached(out, manifest, force, Split.TRAIN)
+    if cached is not None:
+        return cached, True
+
+    def gen_progress(done, total):
+        if progress is not None:
+            progress(done, total, f"{world} scenario {done}")
+
+    recs = generate(world, n, seed, config=traffic, workers=workers, progress=gen_progress)
+    batches = [cut_windows(recs.index(i), window) for i in range(n)]
+    return _write(out, manifest, batches, Split.TRAIN, n_sources=1), False
+
+
+def _cached(out: Path, manifest: dict, force: bool, split: Split) -> Dataset | None:
+    old = out / "manifest.json"
+    if force or not old.is_file() or not (out / "windows.scn.safetensors").is_file():
+        return None
+    try:
+        previous = json.loads(old.read_text())
+    except json.JSONDecodeError:
+        return None
+    return load(out, split=split) if previous == manifest else None
+
+
+def _write(out: Path, manifest: dict, cuts: list, split: Split, n_sources: int) -> Dataset:
+    """Stack the (windows, index) cuts of each source and write the dataset folder atomically."""
+    batches, index = [], {"source": [], "start": [], "ego": [], "origin": []}
+    for i, (win, idx) in enumerate(cuts):
+        if win is None:
+            continue
+        batches.append(win)
+        index["source"].append(torch.full_like(idx["start"], i))
+        for k in ("start", "ego", "origin"):
+            index[k].append(idx[k])
     if not batches:
-        raise ScenarioError(f"{out}: no window of {window.length} steps fits in any source file")
+        raise ScenarioError(f"{out}: no window fits in any source")
     windows = Scenario.stack(batches)
     tmp = out.with_name(out.name + ".tmp")
     if tmp.exists():
@@ -357,14 +424,14 @@ def build(
             windows.dt,
             n_bins=50,
             quantile_range=(0.005, 0.995),
-            fitted_on=f"{out.name} ({split.value}, {len(files)} files)",
+            fitted_on=f"{out.name} ({split.value}, {n_sources} sources)",
         )
         edges.save(tmp / "edges.json")
     (tmp / "manifest.json").write_text(json.dumps(manifest, indent=1))
     if out.exists():
         shutil.rmtree(out)
     os.replace(tmp, out)
-    return load(out, split=split), False
+    return load(out, split=split)
 
 
 def _expand(sources, loader: str) -> list[Path]:

@@ -50,8 +50,9 @@ def test_histogram_hand_case_and_end_bins():
     values = torch.tensor([-5.0, 0.0, 0.5, 1.0, 2.5, 3.0, 99.0, 1.5])
     valid = torch.tensor([True, True, True, True, True, True, True, False])
     # bin 0: -5 (clamped), 0, 0.5; bin 1: 1.0; bin 2: 2.5, 3.0 (right edge), 99 (clamped).
-    torch.testing.assert_close(histogram_counts(values, valid, edges),
-                               torch.tensor([3.0, 1.0, 3.0], dtype=torch.float64))
+    torch.testing.assert_close(
+        histogram_counts(values, valid, edges), torch.tensor([3.0, 1.0, 3.0], dtype=torch.float64)
+    )
     p = histogram(values, valid, edges)
     assert float(p.sum()) == pytest.approx(1.0)
     with pytest.raises(ValueError, match="no valid"):
@@ -64,8 +65,9 @@ def test_histogram_pools_leading_axes():
     valid = torch.rand(4, 5, 6, generator=g) > 0.3
     edges = torch.linspace(-2, 2, 9)
     np_counts, _ = np.histogram(values[valid].clamp(-2, 2).numpy(), bins=edges.numpy())
-    torch.testing.assert_close(histogram_counts(values, valid, edges),
-                               torch.as_tensor(np_counts, dtype=torch.float64))
+    torch.testing.assert_close(
+        histogram_counts(values, valid, edges), torch.as_tensor(np_counts, dtype=torch.float64)
+    )
 
 
 # ----------------------------------------------------------------------------- JSD
@@ -96,8 +98,10 @@ def test_jsd_random_batched_in_unit_interval_and_matches_scipy():
     jsd = js_divergence(p, q)  # un-normalised weights are normalised
     assert jsd.shape == (64,)
     assert ((jsd >= 0) & (jsd <= 1)).all()
-    ref = [scipy.spatial.distance.jensenshannon(a, b, base=2) ** 2
-           for a, b in zip(p.numpy(), q.numpy(), strict=True)]
+    ref = [
+        scipy.spatial.distance.jensenshannon(a, b, base=2) ** 2
+        for a, b in zip(p.numpy(), q.numpy(), strict=True)
+    ]
     np.testing.assert_allclose(jsd.numpy(), ref, atol=1e-6)
 
 
@@ -113,9 +117,12 @@ def test_jsd_rejects_bad_input():
 # ----------------------------------------------------------------------------- JSON
 def edges_fixture():
     return HistogramEdges(
-        edges={"speed": torch.linspace(0, 30, 4, dtype=torch.float64),
-               "accel": torch.tensor([-3.0, 0.0, 3.0], dtype=torch.float64)},
-        fitted_on="unit test", quantile_range=(0.01, 0.99),
+        edges={
+            "speed": torch.linspace(0, 30, 4, dtype=torch.float64),
+            "accel": torch.tensor([-3.0, 0.0, 3.0], dtype=torch.float64),
+        },
+        fitted_on="unit test",
+        quantile_range=(0.01, 0.99),
     )
 
 

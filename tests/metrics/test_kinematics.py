@@ -35,20 +35,24 @@ def test_constant_acceleration_track(heading):
     k = smoothed_kinematics(xy, ones(len(t)), DT)
     v = k.speed_valid
     torch.testing.assert_close(k.speed[v], 3.0 + 1.5 * t[v], atol=1e-6, rtol=0)
-    torch.testing.assert_close(k.accel[k.accel_valid], torch.full_like(t, 1.5)[k.accel_valid],
-                               atol=1e-6, rtol=0)
+    torch.testing.assert_close(
+        k.accel[k.accel_valid], torch.full_like(t, 1.5)[k.accel_valid], atol=1e-6, rtol=0
+    )
     assert k.jerk[k.jerk_valid].abs().max() < 1e-6
 
 
 def test_constant_jerk_track():
     xy, t = straight_track(v0=2.0, a=0.5, j=0.8)
     k = smoothed_kinematics(xy, ones(len(t)), DT)
-    torch.testing.assert_close(k.speed[k.speed_valid],
-                               (2.0 + 0.5 * t + 0.4 * t**2)[k.speed_valid], atol=1e-6, rtol=0)
-    torch.testing.assert_close(k.accel[k.accel_valid], (0.5 + 0.8 * t)[k.accel_valid],
-                               atol=1e-6, rtol=0)
-    torch.testing.assert_close(k.jerk[k.jerk_valid], torch.full_like(t, 0.8)[k.jerk_valid],
-                               atol=1e-6, rtol=0)
+    torch.testing.assert_close(
+        k.speed[k.speed_valid], (2.0 + 0.5 * t + 0.4 * t**2)[k.speed_valid], atol=1e-6, rtol=0
+    )
+    torch.testing.assert_close(
+        k.accel[k.accel_valid], (0.5 + 0.8 * t)[k.accel_valid], atol=1e-6, rtol=0
+    )
+    torch.testing.assert_close(
+        k.jerk[k.jerk_valid], torch.full_like(t, 0.8)[k.jerk_valid], atol=1e-6, rtol=0
+    )
 
 
 def test_constant_speed_circle():
@@ -73,8 +77,9 @@ def test_float32_far_from_origin():
     # Same input values processed in float64 -> identical up to the output cast.
     k_ref = smoothed_kinematics(xy32.to(torch.float64), ones(len(t)), DT)
     for name in ("speed", "accel", "jerk"):
-        torch.testing.assert_close(getattr(k32, name).double(), getattr(k_ref, name),
-                                   atol=1e-6, rtol=1e-6)
+        torch.testing.assert_close(
+            getattr(k32, name).double(), getattr(k_ref, name), atol=1e-6, rtol=1e-6
+        )
     # Against the truth, only the float32 rounding of the input (~3e-5 m) remains.
     v = k32.speed_valid
     assert (k32.speed[v].double() - (3.0 + 1.5 * t[v])).abs().max() < 1e-3
@@ -93,8 +98,8 @@ def test_validity_follows_runs_and_ignores_garbage():
     h = SG_WINDOW // 2
     for mask, shrink in ((k.speed_valid, h), (k.accel_valid, h + 1), (k.jerk_valid, h + 2)):
         expect = torch.zeros(T, dtype=torch.bool)
-        expect[shrink:20 - shrink] = True
-        expect[21 + shrink:T - shrink] = True
+        expect[shrink : 20 - shrink] = True
+        expect[21 + shrink : T - shrink] = True
         assert torch.equal(mask, expect)
     for name in ("speed", "accel", "jerk"):
         value, m = getattr(k, name), getattr(k, f"{name}_valid")

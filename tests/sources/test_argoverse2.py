@@ -34,8 +34,21 @@ def _pts(xs, y):
     return [{"x": float(x), "y": float(y), "z": 0.0} for x in xs]
 
 
-def _lane(lid, lane_type, x0, x1, y_right, y_left, *, left=None, right=None, succ=(), pred=(),
-          n_left=2, n_right=2):
+def _lane(
+    lid,
+    lane_type,
+    x0,
+    x1,
+    y_right,
+    y_left,
+    *,
+    left=None,
+    right=None,
+    succ=(),
+    pred=(),
+    n_left=2,
+    n_right=2,
+):
     return {
         "id": lid,
         "is_intersection": False,
@@ -66,16 +79,42 @@ def make_map() -> dict:
 
 
 def make_rows() -> dict[str, list]:
-    rows: dict[str, list] = {k: [] for k in (
-        "observed", "track_id", "object_type", "object_category", "timestep", "position_x",
-        "position_y", "heading", "velocity_x", "velocity_y", "scenario_id", "start_timestamp",
-        "end_timestamp", "num_timestamps", "focal_track_id", "city",
-    )}
+    rows: dict[str, list] = {
+        k: []
+        for k in (
+            "observed",
+            "track_id",
+            "object_type",
+            "object_category",
+            "timestep",
+            "position_x",
+            "position_y",
+            "heading",
+            "velocity_x",
+            "velocity_y",
+            "scenario_id",
+            "start_timestamp",
+            "end_timestamp",
+            "num_timestamps",
+            "focal_track_id",
+            "city",
+        )
+    }
 
     def add(track, otype, cat, t, x, y, heading, vx, vy):
         for k, v in zip(
-            ("observed", "track_id", "object_type", "object_category", "timestep", "position_x",
-             "position_y", "heading", "velocity_x", "velocity_y"),
+            (
+                "observed",
+                "track_id",
+                "object_type",
+                "object_category",
+                "timestep",
+                "position_x",
+                "position_y",
+                "heading",
+                "velocity_x",
+                "velocity_y",
+            ),
             (t < 50, track, otype, cat, t, x, y, heading, vx, vy),
             strict=True,
         ):
@@ -236,20 +275,27 @@ def test_load_split_sorted_and_limit(tmp_path):
 
 def test_dictionary_encoded_strings(tmp_path):
     rows = make_rows()
-    table = pa.table({
-        k: pa.array(v).dictionary_encode() if isinstance(v[0], str) else v for k, v in rows.items()
-    })
+    table = pa.table(
+        {
+            k: pa.array(v).dictionary_encode() if isinstance(v[0], str) else v
+            for k, v in rows.items()
+        }
+    )
     assert pa.types.is_dictionary(table.schema.field("track_id").type)
     s = av2.load(write_scenario(tmp_path, rows=table))
     assert s.num_agents == 4 and s.agent_type[0, 3] == AgentType.PEDESTRIAN
 
 
-REAL_SPLIT = Path(os.environ.get("MARL_EDIT_AV2_SPLIT", Path(__file__).parents[3] / "shared"
-                                 / "data" / "argoverse2" / "val"))
+REAL_SPLIT = Path(
+    os.environ.get(
+        "MARL_EDIT_AV2_SPLIT", Path(__file__).parents[3] / "shared" / "data" / "argoverse2" / "val"
+    )
+)
 
 
-@pytest.mark.skipif(not REAL_SPLIT.is_dir(),
-                    reason=f"no AV2 split at {REAL_SPLIT} (set MARL_EDIT_AV2_SPLIT)")
+@pytest.mark.skipif(
+    not REAL_SPLIT.is_dir(), reason=f"no AV2 split at {REAL_SPLIT} (set MARL_EDIT_AV2_SPLIT)"
+)
 def test_real_split_loads():
     for s in av2.load_split(REAL_SPLIT, limit=3):
         assert s.num_steps == av2.NUM_STEPS and s.agent_valid[0, 0, s.t_now]
@@ -312,8 +358,10 @@ def test_bad_values_name_the_track(tmp_path):
     with pytest.raises(Argoverse2Error, match="'object_type' changes along track 'P'"):
         av2.load(write_scenario(tmp_path / "c1", rows=rows))
     rows = make_rows()
-    rows["object_type"] = ["spaceship" if t == "P" else o
-                           for t, o in zip(rows["track_id"], rows["object_type"], strict=True)]
+    rows["object_type"] = [
+        "spaceship" if t == "P" else o
+        for t, o in zip(rows["track_id"], rows["object_type"], strict=True)
+    ]
     with pytest.raises(Argoverse2Error, match="unknown value 'spaceship' for track 'P'"):
         av2.load(write_scenario(tmp_path / "c2", rows=rows))
     rows = make_rows()
@@ -362,15 +410,19 @@ def test_unknown_lane_reference(tmp_path):
     lane_map = make_map()
     lane_map["lane_segments"]["10"]["successors"] = [30, 999]
     folder = write_scenario(tmp_path, lane_map=lane_map)
-    with pytest.raises(Argoverse2Error, match=r"\.json: lane 10: field 'successors' refers to "
-                                              r"unknown lane id 999"):
+    with pytest.raises(
+        Argoverse2Error,
+        match=r"\.json: lane 10: field 'successors' refers to "
+        r"unknown lane id 999",
+    ):
         av2.load(folder)
     s = av2.load(folder, strict_lane_refs=False)  # lenient mode drops the dangling reference
     assert s.lane_succ[0, 0].tolist() == [2]
     lane_map = make_map()
     lane_map["lane_segments"]["20"]["right_neighbor_id"] = 77
-    with pytest.raises(Argoverse2Error, match="lane 20: field 'right_neighbor_id' refers to "
-                                              "unknown lane id 77"):
+    with pytest.raises(
+        Argoverse2Error, match="lane 20: field 'right_neighbor_id' refers to unknown lane id 77"
+    ):
         av2.load(write_scenario(tmp_path / "b", lane_map=lane_map))
 
 
@@ -387,19 +439,32 @@ def test_malformed_json(tmp_path):
         (lambda m: m["lane_segments"]["10"].pop("successors"), "'10' has no field 'successors'"),
         (lambda m: m["lane_segments"]["10"].update(id=11), "field 'id' must be the integer 10"),
         (lambda m: m["lane_segments"]["10"].update(lane_type="TRAM"), "unknown value 'TRAM'"),
-        (lambda m: m["lane_segments"]["10"].update(left_neighbor_id="20"),
-         "lane 10: field 'left_neighbor_id' must be an integer or null"),
-        (lambda m: m["lane_segments"]["10"].update(successors=30),
-         "lane 10: field 'successors' must be a list of integers"),
-        (lambda m: m["lane_segments"]["20"]["left_lane_boundary"][1].pop("y"),
-         "lane 20: field 'left_lane_boundary' point 1 must have finite numbers"),
-        (lambda m: m["lane_segments"]["20"]["left_lane_boundary"][1].update(x="1.0"),
-         "lane 20: field 'left_lane_boundary' point 1"),
-        (lambda m: m["lane_segments"]["20"].update(right_lane_boundary=[]),
-         "lane 20: field 'right_lane_boundary' must be a list of >= 2 points"),
-        (lambda m: m["lane_segments"]["20"].update(
-            right_lane_boundary=m["lane_segments"]["20"]["left_lane_boundary"]),
-         "lane 20: .* coincide"),
+        (
+            lambda m: m["lane_segments"]["10"].update(left_neighbor_id="20"),
+            "lane 10: field 'left_neighbor_id' must be an integer or null",
+        ),
+        (
+            lambda m: m["lane_segments"]["10"].update(successors=30),
+            "lane 10: field 'successors' must be a list of integers",
+        ),
+        (
+            lambda m: m["lane_segments"]["20"]["left_lane_boundary"][1].pop("y"),
+            "lane 20: field 'left_lane_boundary' point 1 must have finite numbers",
+        ),
+        (
+            lambda m: m["lane_segments"]["20"]["left_lane_boundary"][1].update(x="1.0"),
+            "lane 20: field 'left_lane_boundary' point 1",
+        ),
+        (
+            lambda m: m["lane_segments"]["20"].update(right_lane_boundary=[]),
+            "lane 20: field 'right_lane_boundary' must be a list of >= 2 points",
+        ),
+        (
+            lambda m: m["lane_segments"]["20"].update(
+                right_lane_boundary=m["lane_segments"]["20"]["left_lane_boundary"]
+            ),
+            "lane 20: .* coincide",
+        ),
     ],
 )
 def test_malformed_map_fields(tmp_path, edit, match):

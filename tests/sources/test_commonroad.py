@@ -32,7 +32,8 @@ DATA = _data_dir()
 HAVE_DATA = (DATA / "train").is_dir() and (DATA / "heldout").is_dir()
 DATA_FILES = (
     sorted((DATA / "train").glob("*.xml")) + sorted((DATA / "heldout").glob("*.xml"))
-    if HAVE_DATA else []
+    if HAVE_DATA
+    else []
 )
 
 
@@ -81,7 +82,12 @@ def _root(version, body, dt=0.1, extra_attr="") -> str:
 
 def _planning(pid, x, y, yaw, v, t=0) -> str:
     init = _state(
-        x, y, yaw, t, v, tag="initialState",
+        x,
+        y,
+        yaw,
+        t,
+        v,
+        tag="initialState",
         extra="<yawRate><exact>0</exact></yawRate><slipAngle><exact>0</exact></slipAngle>",
     )
     goal = (
@@ -98,21 +104,36 @@ def _planning(pid, x, y, yaw, v, t=0) -> str:
 #       from 10, but its drivingDir is "opposite", so it is no lane-change target)
 LANELETS = (
     _lanelet(
-        10, [(0, 3), (5, 3), (10, 3)], [(0, -1), (10, -1)],
+        10,
+        [(0, 3), (5, 3), (10, 3)],
+        [(0, -1), (10, -1)],
         '<successor ref="11"/><successor ref="12"/>'
         '<adjacentLeft ref="11" drivingDir="same"/><adjacentRight ref="12" drivingDir="opposite"/>'
         "<speedLimit>13.9</speedLimit>",
     )
-    + _lanelet(11, [(0, 7), (10, 7)], [(0, 3), (10, 3)],
-               '<predecessor ref="10"/><adjacentRight ref="10" drivingDir="same"/>')
-    + _lanelet(12, [(10, -1), (0, -1)], [(10, -5), (0, -5)],
-               '<adjacentLeft ref="10" drivingDir="opposite"/>')
+    + _lanelet(
+        11,
+        [(0, 7), (10, 7)],
+        [(0, 3), (10, 3)],
+        '<predecessor ref="10"/><adjacentRight ref="10" drivingDir="same"/>',
+    )
+    + _lanelet(
+        12,
+        [(10, -1), (0, -1)],
+        [(10, -5), (0, -5)],
+        '<adjacentLeft ref="10" drivingDir="opposite"/>',
+    )
 )
 
 
 def _close(actual, expected, atol: float = 1e-6, msg: str = "") -> None:
-    np.testing.assert_allclose(np.asarray(actual, dtype=float), np.asarray(expected, dtype=float),
-                               rtol=0, atol=atol, err_msg=msg)
+    np.testing.assert_allclose(
+        np.asarray(actual, dtype=float),
+        np.asarray(expected, dtype=float),
+        rtol=0,
+        atol=atol,
+        err_msg=msg,
+    )
 
 
 def _write(tmp_path: Path, name: str, text: str) -> Path:
@@ -123,21 +144,32 @@ def _write(tmp_path: Path, name: str, text: str) -> Path:
 
 def xml_2018b() -> str:
     body = LANELETS + (
-        '<dynamicObstacle id="100"><type>truck</type>' + _rect(8, 2.5)
+        '<dynamicObstacle id="100"><type>truck</type>'
+        + _rect(8, 2.5)
         + _state(1, 1, 0.1, 0, 10, tag="initialState")
-        + "<trajectory>" + _state(3, 1.2, 0.1, 1, 10) + _state(5, 1.4, 0.2, 2, 10.5)
+        + "<trajectory>"
+        + _state(3, 1.2, 0.1, 1, 10)
+        + _state(5, 1.4, 0.2, 2, 10.5)
         + "</trajectory></dynamicObstacle>"
-        '<dynamicObstacle id="101"><type>pedestrian</type>' + _rect(0.5, 0.6)
+        '<dynamicObstacle id="101"><type>pedestrian</type>'
+        + _rect(0.5, 0.6)
         + _state(2, -3, 1.5, 0, 1, tag="initialState")
-        + "<trajectory><state><position>" + _point(2.1, -3) + "</position>"
+        + "<trajectory><state><position>"
+        + _point(2.1, -3)
+        + "</position>"
         "<orientation><exact>1.5</exact></orientation><time><exact>1</exact></time>"
         "<velocity><intervalStart>1.0</intervalStart><intervalEnd>1.4</intervalEnd></velocity>"
         "</state></trajectory></dynamicObstacle>"
-        '<dynamicObstacle id="102"><type>hovercraft</type>' + _rect(4, 2)
+        '<dynamicObstacle id="102"><type>hovercraft</type>'
+        + _rect(4, 2)
         + _state(0, 5, 0, 2, 3, tag="initialState")
-        + "<trajectory>" + _state(0.3, 5, 0, 3, 3) + "</trajectory></dynamicObstacle>"
-        '<staticObstacle id="200"><type>parkedVehicle</type>' + _rect(4, 2)
-        + _state(20, 3, 0.5, 0, 0, tag="initialState") + "</staticObstacle>"
+        + "<trajectory>"
+        + _state(0.3, 5, 0, 3, 3)
+        + "</trajectory></dynamicObstacle>"
+        '<staticObstacle id="200"><type>parkedVehicle</type>'
+        + _rect(4, 2)
+        + _state(20, 3, 0.5, 0, 0, tag="initialState")
+        + "</staticObstacle>"
         + _planning(300, 0.5, 1.0, 0.05, 8)
     )
     return _root("2018b", body, dt=0.2)
@@ -149,29 +181,47 @@ def xml_2020a() -> str:
         "<gpsLongitude>0</gpsLongitude></location><scenarioTags><highway/></scenarioTags>"
     )
     lanelet = (
-        '<lanelet id="10"><leftBound>' + _point(0, 3) + _point(10, 3)
-        + "<lineMarking>solid</lineMarking></leftBound><rightBound>" + _point(0, -1)
-        + _point(10, -1) + "<lineMarking>dashed</lineMarking></rightBound>"
-        "<laneletType>highway</laneletType><trafficSignRef ref=\"500\"/></lanelet>"
+        '<lanelet id="10"><leftBound>'
+        + _point(0, 3)
+        + _point(10, 3)
+        + "<lineMarking>solid</lineMarking></leftBound><rightBound>"
+        + _point(0, -1)
+        + _point(10, -1)
+        + "<lineMarking>dashed</lineMarking></rightBound>"
+        '<laneletType>highway</laneletType><trafficSignRef ref="500"/></lanelet>'
     )
     sign = (
         '<trafficSign id="500"><trafficSignElement><trafficSignID>274</trafficSignID>'
         "<additionalValue>30</additionalValue></trafficSignElement></trafficSign>"
     )
-    body = head + lanelet + sign + (
-        # bicycle, shape centre 0.5 m ahead of the reference point, heading +y (pi/2);
-        # its states are listed out of order in the file
-        '<dynamicObstacle id="100"><type>bicycle</type>'
-        + _rect(2, 0.8, "<orientation>0</orientation><center><x>0.5</x><y>0</y></center>")
-        + _state(0, 0, math.pi / 2, 0, 4, tag="initialState")
-        + "<trajectory>" + _state(0, 0.8, math.pi / 2, 2, 4) + _state(0, 0.4, math.pi / 2, 1, 4)
-        + "</trajectory></dynamicObstacle>"
-        '<staticObstacle id="200"><type>constructionZone</type><shape><polygon>'
-        + _point(10, 1) + _point(14, 1) + _point(14, 3) + _point(10, 3)
-        + "</polygon></shape>" + _state(0, 0, 0, 0, 0, tag="initialState") + "</staticObstacle>"
-        '<staticObstacle id="201"><type>unknown</type><shape><circle><radius>1</radius>'
-        "</circle></shape>" + _state(30, -4, 0, 0, tag="initialState") + "</staticObstacle>"
-        + _planning(300, 1, 0, 0, 5)
+    body = (
+        head
+        + lanelet
+        + sign
+        + (
+            # bicycle, shape centre 0.5 m ahead of the reference point, heading +y (pi/2);
+            # its states are listed out of order in the file
+            '<dynamicObstacle id="100"><type>bicycle</type>'
+            + _rect(2, 0.8, "<orientation>0</orientation><center><x>0.5</x><y>0</y></center>")
+            + _state(0, 0, math.pi / 2, 0, 4, tag="initialState")
+            + "<trajectory>"
+            + _state(0, 0.8, math.pi / 2, 2, 4)
+            + _state(0, 0.4, math.pi / 2, 1, 4)
+            + "</trajectory></dynamicObstacle>"
+            '<staticObstacle id="200"><type>constructionZone</type><shape><polygon>'
+            + _point(10, 1)
+            + _point(14, 1)
+            + _point(14, 3)
+            + _point(10, 3)
+            + "</polygon></shape>"
+            + _state(0, 0, 0, 0, 0, tag="initialState")
+            + "</staticObstacle>"
+            '<staticObstacle id="201"><type>unknown</type><shape><circle><radius>1</radius>'
+            "</circle></shape>"
+            + _state(30, -4, 0, 0, tag="initialState")
+            + "</staticObstacle>"
+            + _planning(300, 1, 0, 0, 5)
+        )
     )
     return _root("2020a", body, dt=0.1)
 
@@ -183,15 +233,20 @@ def xml_2018a(states_123=None, extra_body="", dt=0.1, version="2018a") -> str:
         states_123 = [(10 + i, 2, 0.0, round(0.5 + 0.1 * i, 1), 12) for i in range(6)]
     traj = "".join(_state(*s) for s in states_123)
     body = LANELETS + (
-        '<obstacle id="123"><role>dynamic</role><type>car</type>' + _rect(4.2, 1.7)
+        '<obstacle id="123"><role>dynamic</role><type>car</type>'
+        + _rect(4.2, 1.7)
         + f"<trajectory>{traj}</trajectory></obstacle>"
-        '<obstacle id="124"><role>dynamic</role><type>bus</type>' + _rect(12, 2.5)
-        + "<trajectory>" + _state(0, 0, 0.0, 0, 5) + _state(0.5, 0, 0.0, 0.1, 5)
+        '<obstacle id="124"><role>dynamic</role><type>bus</type>'
+        + _rect(12, 2.5)
+        + "<trajectory>"
+        + _state(0, 0, 0.0, 0, 5)
+        + _state(0.5, 0, 0.0, 0.1, 5)
         + "</trajectory></obstacle>"
         '<obstacle id="130"><role>static</role><type>parkedVehicle</type>'
         + _rect(4, 2, "<orientation>0.3</orientation><center><x>10</x><y>4</y></center>")
         + "</obstacle>"
-        + extra_body + _planning(482, 0, 0, 0.2, 13)
+        + extra_body
+        + _planning(482, 0, 0, 0.2, 13)
     )
     return _root(version, body, dt=dt)
 
@@ -227,7 +282,11 @@ def test_2018b_file(tmp_path):
     _close(s.agent_yaw[0, 4], [-0.5] * 4)
     assert (s.agent_speed[0, 4] == 0).all()
     assert s.agent_type[0].tolist() == [
-        AgentType.CAR, AgentType.TRUCK, AgentType.PEDESTRIAN, AgentType.OTHER, AgentType.STATIC
+        AgentType.CAR,
+        AgentType.TRUCK,
+        AgentType.PEDESTRIAN,
+        AgentType.OTHER,
+        AgentType.STATIC,
     ]
     # masked entries are zero
     assert (s.agent_xy[0][~v] == 0).all()
@@ -266,7 +325,10 @@ def test_2018b_ego_choices(tmp_path):
     assert other.agent_type[0].tolist()[:2] == [AgentType.OTHER, AgentType.TRUCK]
     agents = cr.parse_file(path).agents("vehicle:101")
     assert [(a.kind, a.id) for a in agents] == [
-        ("dynamic", "101"), ("dynamic", "100"), ("dynamic", "102"), ("static", "200")
+        ("dynamic", "101"),
+        ("dynamic", "100"),
+        ("dynamic", "102"),
+        ("static", "200"),
     ]
     assert cr.parse_file(path).agents()[0].kind == "planning_problem"
 
@@ -308,7 +370,10 @@ def test_2018a_synthetic(tmp_path):
     assert s.agent_valid[0, 1].nonzero().flatten().tolist() == list(range(5, 11))
     _close(s.agent_xy[0, 1, 5], [10, -2])
     assert s.agent_type[0].tolist() == [
-        AgentType.CAR, AgentType.CAR, AgentType.BUS, AgentType.STATIC
+        AgentType.CAR,
+        AgentType.CAR,
+        AgentType.BUS,
+        AgentType.STATIC,
     ]
     # 2018a static obstacle: pose from the shape's centre and orientation
     _close(s.agent_xy[0, 3, 7], [10, -4])
@@ -316,9 +381,16 @@ def test_2018a_synthetic(tmp_path):
     _close(s.agent_size[0, 3], [4, 2])
     meta = cr.read_file_meta(path)
     assert meta == {
-        "path": str(path), "version": "2018a", "benchmark_id": "TEST_2018a", "dt": 0.1,
-        "tags": None, "num_lanelets": 3, "num_dynamic_obstacles": 2, "num_static_obstacles": 1,
-        "num_obstacles": 3, "num_planning_problems": 1,
+        "path": str(path),
+        "version": "2018a",
+        "benchmark_id": "TEST_2018a",
+        "dt": 0.1,
+        "tags": None,
+        "num_lanelets": 3,
+        "num_dynamic_obstacles": 2,
+        "num_static_obstacles": 1,
+        "num_obstacles": 3,
+        "num_planning_problems": 1,
     }
     assert s.dtype == torch.float64
     assert cr.load(path).dtype == torch.float32
@@ -411,8 +483,10 @@ def _bad_x_state_4():
             id="unknown-successor",
         ),
         pytest.param(
-            lambda: xml_2018a().replace('<adjacentLeft ref="11" drivingDir="same"/>',
-                                        '<adjacentLeft ref="77" drivingDir="same"/>'),
+            lambda: xml_2018a().replace(
+                '<adjacentLeft ref="11" drivingDir="same"/>',
+                '<adjacentLeft ref="77" drivingDir="same"/>',
+            ),
             "bad.xml: lanelet 10: adjacentLeft ref '77' names no lanelet",
             id="unknown-adjacent",
         ),
@@ -453,8 +527,9 @@ def _bad_x_state_4():
             id="bad-role",
         ),
         pytest.param(
-            lambda: xml_2018b().replace("<time><exact>1</exact></time>",
-                                        "<time><exact>1.5</exact></time>", 1),
+            lambda: xml_2018b().replace(
+                "<time><exact>1</exact></time>", "<time><exact>1.5</exact></time>", 1
+            ),
             "bad.xml: dynamicObstacle 100, state 0: field 'time/exact' = 1.5 is not a step k >= 0 "
             "(integer time steps)",
             id="2018b-fractional-step",

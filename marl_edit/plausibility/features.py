@@ -1,0 +1,392 @@
+"""Agent-centric features for the plausibility models, from a Scenario batch in any frame.
+
+For each scenario b and its target agent a = agent_index[b], everything is moved to the agent's
+frame at ``t_now`` (origin at the agent's position, +x along its yaw; the project's y-right
+convention is kept):
+
+    p' = R(-psi_0) (p - p_0),   psi' = psi - psi_0,   R(-psi) = [[c, s], [-s, c]]
+
+with (p_0, psi_0) the agent's position and yaw at ``t_now``. Every feature below is computed in
+that frame, so the models are invariant to translating or rotating the input scenario (up to float
+rounding). What is extracted:
+
+- ``hist``: the target's own history t_now - h .. t_now (h = ``history_steps``), per step
+  (x, y, cos psi', sin psi', speed, valid). Steps before the scenario's first step are invalid.
+- ``agents``: the ``max_agents`` other agents closest to the target over the history (and within
+  ``agent_radius``), each a polyline of its history steps with (x, y, cos, sin, speed, length,
+  width, relative time, valid).
+- ``lanes``: the ``max_lanes`` lanes closest to the target at t_now (distance to the polyline),
+  each resampled at ``lane_points`` points of equal arc-length spacing from ``lane_back`` metres
+  behind to ``lane_ahead`` metres ahead of the target's projection on the lane (points beyond the
+  lane's ends are invalid), with (x, y, tangent cos, tangent sin, width, valid). Resampling makes
+  the tokens independent of how densely a source samples its polylines (highway-env's straight
+  lanes have two points a kilometre apart, NGSIM lanelets a point every few metres).
+- ``future``: the target's positions at t_now + 1 .. t_now + H in the agent frame [m] with their
+  validity (steps past the scenario's end are invalid), and ``disp``: per-step displacements
+  d_t = x_t - x_{t-1} (x_0 = the origin), valid where both ends are valid.
+
+Scales (:data:`POS_SCALE`, :data:`SPEED_SCALE`) bring inputs to O(1); outputs stay in SI units.
+Everything is batched; no Python loop runs over samples.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import torch
+
+from marl_edit.scenario import Scenario
+
+POS_SCALE = 20.0
+"""Positions are divided by this before entering a network [m]."""
+SPEED_SCALE = 10.0
+"""Speeds are divided by this before entering a network [m/s]."""
+LENGTH_SCALE = 5.0
+"""Box lengths are divided by this [m]."""
+WIDTH_SCALE = 2.0
+"""Box and lane widths are divided by this [m]."""
+
+HIST_DIM = 6
+"""Per-step features of the target's history."""
+AGENT_DIM = 9
+"""Per-step features of another agent's history."""
+LANE_DIM = 6
+"""Per-point features of a resampled lane."""
+
+
+@dataclasses.dataclass(frozen=True)
+class FeatureConfig:
+    """What context the plausibility models see."""
+
+    history_steps: int = 10
+    """Steps of history before t_now (1 s at 10 Hz)."""
+    horizon: int = 50
+    """Future steps scored and sampled (5 s at 10 Hz)."""
+    max_agents: int = 12
+    """Other agents kept, the closest to the target over its history."""
+    agent_radius: float = 60.0
+    """Agents farther than this from the target at every history step are dropped [m]."""
+    max_lanes: int = 8
+    """Lanes kept, the closest to the target at t_now."""
+    lane_points: int = 16
+    """Points per resampled lane polyline."""
+    lane_back: float = 20.0
+    """Resampled lanes start this far behind the target's projection [m]."""
+    lane_ahead: float = 100.0
+    """... and end this far ahead of it [m]."""
+
+    def __post_init__(self):
+        if self.history_steps < 1 or self.horizon < 1:
+            raise ValueError(
+                f"history_steps and horizon must be >= 1, got {self.history_steps}, {self.horizon}"
+            )
+        if self.max_agents < 1 or self.max_lanes < 1 or self.lane_points < 2:
+            raise ValueError(
+                "max_agents, max_lanes >= 1 and lane_points >= 2 required, got "
+                f"{self.max_agents}, {self.max_lanes}, {self.lane_points}"
+            )
+        if not (self.agent_radius > 0 and self.lane_back >= 0 and self.lane_ahead > 0):
+            raise ValueError(
+                "agent_radius > 0, lane_back >= 0 and lane_ahead > 0 required, got "
+                f"{self.agent_radius}, {self.lane_back}, {self.lane_ahead}"
+            )
+
+
+@dataclasses.dataclass(frozen=True)
+class AgentFeatures:
+    """Network inputs for one target agent per scenario. Shapes documented per field."""
+
+    hist: torch.Tensor
+    """Target history features (scaled). Shape: [B, Th, HIST_DIM], Th = history_steps + 1."""
+    hist_valid: torch.Tensor
+    """Shape: [B, Th]."""
+    size: torch.Tensor
+    """Target box (length, width), scaled. Shape: [B, 2]."""
+    agents: torch.Tensor
+    """Other agents' history polylines (scaled). Shape: [B, Ka, Th, AGENT_DIM]."""
+    agents_valid: torch.Tensor
+    """Shape: [B, Ka, Th]."""
+    lanes: torch.Tensor
+    """Resampled lane polylines (scaled). Shape: [B, Kl, M, LANE_DIM]."""
+    lanes_valid: torch.Tensor
+    """Shape: [B, Kl, M]."""
+    future: torch.Tensor
+    """Target future positions in the agent frame [m]. Shape: [B, H, 2]."""
+    future_valid: torch.Tensor
+    """Shape: [B, H]."""
+    disp: torch.Tensor
+    """Per-step future displacements d_t = x_t - x_{t-1} [m], 0 where invalid. Shape: [B, H, 2]."""
+    disp_valid: torch.Tensor
+    """Shape: [B, H]."""
+    last_disp: torch.Tensor
+    """Last history displacement x_now - x_{now-1} [m] (0 if invalid). Shape: [B, 2]."""
+    origin: torch.Tensor
+    """(x, y, yaw) of the agent frame in the scenario frame. Shape: [B, 3]."""
+    dt: float
+
+    @property
+    def batch_size(self) -> int:
+        return self.hist.shape[0]
+
+    def index(self, idx: torch.Tensor) -> AgentFeatures:
+        """Rows ``idx`` (LongTensor) of every tensor field."""
+        out = {}
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            out[f.name] = v.index_select(0, idx) if isinstance(v, torch.Tensor) else v
+        return AgentFeatures(**out)
+
+    @staticmethod
+    def cat(items: list[AgentFeatures]) -> AgentFeatures:
+        """Concatenate along the batch axis (all items come from one FeatureConfig)."""
+        out = {}
+        for f in dataclasses.fields(AgentFeatures):
+            vals = [getattr(x, f.name) for x in items]
+            out[f.name] = torch.cat(vals, 0) if isinstance(vals[0], torch.Tensor) else vals[0]
+        return AgentFeatures(**out)
+
+    def to(self, device: torch.device | str) -> AgentFeatures:
+        out = {}
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            out[f.name] = v.to(device) if isinstance(v, torch.Tensor) else v
+        return AgentFeatures(**out)
+
+
+# ----------------------------------------------------------------------------- frame maths
+def rotate(xy: torch.Tensor, c: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+    """Rotate by -psi: [x', y'] = [c x + s y, -s x + c y] with c = cos psi, s = sin psi.
+
+    c, s broadcast against xy[..., 0].
+    """
+    x, y = xy[..., 0], xy[..., 1]
+    return torch.stack([c * x + s * y, c * y - s * x], -1)
+
+
+def unrotate(xy: torch.Tensor, c: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+    """Rotate by +psi: [x, y] = [c x' - s y', s x' + c y'] (inverse of :func:`rotate`)."""
+    x, y = xy[..., 0], xy[..., 1]
+    return torch.stack([c * x - s * y, s * x + c * y], -1)
+
+
+def wrap_angle(a: torch.Tensor) -> torch.Tensor:
+    """Wrap to [-pi, pi)."""
+    return torch.remainder(a + math.pi, 2 * math.pi) - math.pi
+
+
+def as_agent_index(agent_index: int | torch.Tensor, batch: int, device) -> torch.Tensor:
+    """An int or LongTensor[B] -> LongTensor[B] on ``device``."""
+    if isinstance(agent_index, int):
+        return torch.full((batch,), agent_index, dtype=torch.long, device=device)
+    idx = torch.as_tensor(agent_index, device=device).long().reshape(-1)
+    if idx.numel() == 1 and batch != 1:
+        idx = idx.expand(batch)
+    if idx.shape != (batch,):
+        raise ValueError(f"agent_index must be an int or of shape [{batch}], got {tuple(idx.shape)}")
+    return idx
+
+
+def mirror_y(scenario: Scenario) -> Scenario:
+    """The scenario mirrored about its x axis (y -> -y, yaw -> -yaw); a train-time augmentation.
+
+    Left and right neighbour lanes swap. Region boxes mirror their y and yaw.
+    """
+    flip = torch.tensor([1.0, -1.0], dtype=scenario.dtype, device=scenario.device)
+    box = scenario.region_box.clone()
+    box[..., 1] = -box[..., 1]
+    box[..., 2] = -box[..., 2]
+    return scenario.replace(
+        agent_xy=scenario.agent_xy * flip,
+        agent_yaw=-scenario.agent_yaw,
+        lane_xy=scenario.lane_xy * flip,
+        lane_left=scenario.lane_right,
+        lane_right=scenario.lane_left,
+        region_box=box,
+    )
+
+
+# ----------------------------------------------------------------------------- extraction
+def extract(
+    scenario: Scenario, agent_index: int | torch.Tensor, cfg: FeatureConfig = FeatureConfig()
+) -> AgentFeatures:
+    """Features of agent ``agent_index`` (int or LongTensor[B]) of every scenario of the batch.
+
+    The target should be valid at ``t_now`` (its pose there defines the frame); if it is not, the
+    pose stored at t_now (usually zeros) is used and the result is meaningless but finite.
+    """
+    sc = scenario
+    B, N, T = sc.agent_valid.shape
+    dev, dtype = sc.device, sc.dtype
+    ai = as_agent_index(agent_index, B, dev)
+    ar = torch.arange(B, device=dev)
+    t0 = sc.t_now
+    Th, H = cfg.history_steps + 1, cfg.horizon
+
+    p0 = sc.agent_xy[ar, ai, t0]  # [B, 2]
+    psi0 = sc.agent_yaw[ar, ai, t0]  # [B]
+    c, s = torch.cos(psi0), torch.sin(psi0)
+
+    # -- history window of every agent, in the target frame
+    hsteps = torch.arange(t0 - cfg.history_steps, t0 + 1, device=dev)
+    h_in = (hsteps >= 0) & (hsteps < T)
+    hidx = hsteps.clamp(0, T - 1)
+    a_xy = sc.agent_xy[:, :, hidx]  # [B, N, Th, 2]
+    a_yaw = sc.agent_yaw[:, :, hidx]
+    a_v = sc.agent_speed[:, :, hidx]
+    a_valid = sc.agent_valid[:, :, hidx] & h_in
+    a_xy = rotate(a_xy - p0[:, None, None], c[:, None, None], s[:, None, None])
+    a_dyaw = a_yaw - psi0[:, None, None]
+
+    # -- target history
+    t_xy, t_dyaw = a_xy[ar, ai], a_dyaw[ar, ai]  # [B, Th, 2], [B, Th]
+    t_v, t_valid = a_v[ar, ai], a_valid[ar, ai]
+    hist = torch.cat(
+        [
+            t_xy / POS_SCALE,
+            torch.cos(t_dyaw)[..., None],
+            torch.sin(t_dyaw)[..., None],
+            (t_v / SPEED_SCALE)[..., None],
+            t_valid[..., None].to(dtype),
+        ],
+        -1,
+    ) * t_valid[..., None]
+    size = sc.agent_size[ar, ai] / torch.tensor([LENGTH_SCALE, WIDTH_SCALE], dtype=dtype, device=dev)
+    last_ok = t_valid[:, -1] & t_valid[:, -2] if Th >= 2 else t_valid[:, -1] & False
+    last_disp = (t_xy[:, -1] - t_xy[:, -2]) * last_ok[:, None]
+
+    # -- other agents: nearest over the history
+    dist = a_xy.norm(dim=-1)  # [B, N, Th]
+    dist = torch.where(a_valid, dist, torch.full_like(dist, math.inf)).amin(-1)  # [B, N]
+    dist[ar, ai] = math.inf
+    dist = torch.where(dist <= cfg.agent_radius, dist, torch.full_like(dist, math.inf))
+    ka = min(cfg.max_agents, N)
+    key, order = torch.topk(dist, ka, dim=1, largest=False, sorted=True)  # [B, ka]
+    present = torch.isfinite(key)
+    o_xy = a_xy.gather(1, order[:, :, None, None].expand(-1, -1, Th, 2))
+    o_dyaw = a_dyaw.gather(1, order[:, :, None].expand(-1, -1, Th))
+    o_v = a_v.gather(1, order[:, :, None].expand(-1, -1, Th))
+    o_valid = a_valid.gather(1, order[:, :, None].expand(-1, -1, Th)) & present[..., None]
+    o_size = sc.agent_size.gather(1, order[..., None].expand(-1, -1, 2))  # [B, ka, 2]
+    rel_t = (hsteps - t0).to(dtype) / max(1, cfg.history_steps)  # [Th]
+    agents = torch.cat(
+        [
+            o_xy / POS_SCALE,
+            torch.cos(o_dyaw)[..., None],
+            torch.sin(o_dyaw)[..., None],
+            (o_v / SPEED_SCALE)[..., None],
+            (o_size[..., 0] / LENGTH_SCALE)[:, :, None, None].expand(-1, -1, Th, 1),
+            (o_size[..., 1] / WIDTH_SCALE)[:, :, None, None].expand(-1, -1, Th, 1),
+            rel_t[None, None, :, None].expand(B, ka, Th, 1),
+            o_valid[..., None].to(dtype),
+        ],
+        -1,
+    ) * o_valid[..., None]
+    if ka < cfg.max_agents:  # pad to a fixed token count
+        pad = cfg.max_agents - ka
+        agents = torch.cat([agents, agents.new_zeros(B, pad, Th, AGENT_DIM)], 1)
+        o_valid = torch.cat([o_valid, o_valid.new_zeros(B, pad, Th)], 1)
+
+    lanes, l_valid = _lane_tokens(sc, p0, c, s, cfg)
+
+    # -- future
+    fsteps = torch.arange(t0 + 1, t0 + 1 + H, device=dev)
+    f_in = fsteps < T
+    fidx = fsteps.clamp(max=T - 1)
+    f_xy = sc.agent_xy[ar, ai][:, fidx]  # [B, H, 2]
+    f_valid = sc.agent_valid[ar, ai][:, fidx] & f_in
+    f_xy = rotate(f_xy - p0[:, None], c[:, None], s[:, None]) * f_valid[..., None]
+    now_ok = sc.agent_valid[ar, ai, t0]
+    prev_xy = torch.cat([torch.zeros_like(f_xy[:, :1]), f_xy[:, :-1]], 1)
+    prev_ok = torch.cat([now_ok[:, None], f_valid[:, :-1]], 1)
+    d_valid = f_valid & prev_ok
+    disp = (f_xy - prev_xy) * d_valid[..., None]
+
+    return AgentFeatures(
+        hist=hist,
+        hist_valid=t_valid,
+        size=size,
+        agents=agents,
+        agents_valid=o_valid,
+        lanes=lanes,
+        lanes_valid=l_valid,
+        future=f_xy,
+        future_valid=f_valid,
+        disp=disp,
+        disp_valid=d_valid,
+        last_disp=last_disp,
+        origin=torch.cat([p0, psi0[:, None]], -1),
+        dt=float(sc.dt),
+    )
+
+
+def _lane_tokens(
+    sc: Scenario, p0: torch.Tensor, c: torch.Tensor, s: torch.Tensor, cfg: FeatureConfig
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The ``max_lanes`` closest lanes, resampled around the target. -> [B, Kl, M, 6], [B, Kl, M].
+
+    Distance of the origin p_0 to segment [a, b]: t = clamp((p_0 - a).u / |u|^2, 0, 1),
+    d = |a + t u - p_0|; a lane's distance is the minimum over its real segments, and the
+    projection's arc length s_p = s_0(seg) + t |u| on the closest one.
+    """
+    B, L, P, _ = sc.lane_xy.shape
+    dev, dtype = sc.device, sc.dtype
+    M = cfg.lane_points
+    kl = min(cfg.max_lanes, L)
+    if P < 2:
+        z = torch.zeros(B, cfg.max_lanes, M, LANE_DIM, dtype=dtype, device=dev)
+        return z, torch.zeros(B, cfg.max_lanes, M, dtype=torch.bool, device=dev)
+    a = sc.lane_xy[:, :, :-1] - p0[:, None, None]  # [B, L, Q, 2] relative to the target
+    u = sc.lane_xy[:, :, 1:] - sc.lane_xy[:, :, :-1]
+    seg_ok = sc.lane_valid[:, :, 1:] & sc.lane_valid[:, :, :-1]
+    len2 = (u * u).sum(-1)
+    seg_len = len2.sqrt() * seg_ok
+    t = (-(a * u).sum(-1) / len2.clamp(min=1e-12)).clamp(0.0, 1.0)
+    d2 = ((a + t[..., None] * u) ** 2).sum(-1)
+    d2 = torch.where(seg_ok, d2, torch.full_like(d2, math.inf))
+    best_d2, best = d2.min(-1)  # [B, L]
+    s_cum = torch.cumsum(seg_len, -1)  # arc length at each segment's end
+    s_start = s_cum - seg_len
+    s_proj = s_start.gather(-1, best[..., None])[..., 0] + (
+        t.gather(-1, best[..., None])[..., 0] * seg_len.gather(-1, best[..., None])[..., 0]
+    )
+    key, order = torch.topk(best_d2, kl, dim=1, largest=False, sorted=True)  # [B, kl]
+    lane_ok = torch.isfinite(key)
+    # resample the chosen lanes at equal arc-length steps around the projection
+    Q = P - 1
+    a_k = a.gather(1, order[:, :, None, None].expand(-1, -1, Q, 2))
+    u_k = u.gather(1, order[:, :, None, None].expand(-1, -1, Q, 2))
+    len_k = seg_len.gather(1, order[:, :, None].expand(-1, -1, Q))
+    scum_k = s_cum.gather(1, order[:, :, None].expand(-1, -1, Q))  # non-decreasing
+    nseg = seg_ok.gather(1, order[:, :, None].expand(-1, -1, Q)).sum(-1)  # [B, kl]
+    total = scum_k[..., -1]
+    offs = torch.linspace(-cfg.lane_back, cfg.lane_ahead, M, dtype=dtype, device=dev)
+    q = s_proj.gather(1, order)[..., None] + offs  # [B, kl, M]
+    p_ok = (q >= -1e-3) & (q <= total[..., None] + 1e-3) & lane_ok[..., None]
+    qc = torch.minimum(q.clamp(min=0.0), total[..., None])
+    seg = torch.searchsorted(scum_k.contiguous(), qc.contiguous(), right=False)
+    seg = torch.minimum(seg, (nseg - 1).clamp(min=0)[..., None])
+    a_q = a_k.gather(2, seg[..., None].expand(-1, -1, -1, 2))
+    u_q = u_k.gather(2, seg[..., None].expand(-1, -1, -1, 2))
+    l_q = len_k.gather(2, seg)
+    s0_q = scum_k.gather(2, seg) - l_q
+    frac = ((qc - s0_q) / l_q.clamp(min=1e-6)).clamp(0.0, 1.0)
+    pts = a_q + frac[..., None] * u_q  # [B, kl, M, 2] relative to p0, scenario axes
+    tang = u_q / l_q.clamp(min=1e-6)[..., None]
+    pts = rotate(pts, c[:, None, None], s[:, None, None])
+    tang = rotate(tang, c[:, None, None], s[:, None, None])
+    width = sc.lane_width.gather(1, order)[..., None].expand(-1, -1, M)
+    lanes = torch.cat(
+        [
+            pts / POS_SCALE,
+            tang,
+            (width / WIDTH_SCALE)[..., None] / 2.0,
+            p_ok[..., None].to(dtype),
+        ],
+        -1,
+    ) * p_ok[..., None]
+    if kl < cfg.max_lanes:
+        pad = cfg.max_lanes - kl
+        lanes = torch.cat([lanes, lanes.new_zeros(B, pad, M, LANE_DIM)], 1)
+        p_ok = torch.cat([p_ok, p_ok.new_zeros(B, pad, M)], 1)
+    return lanes, p_ok
