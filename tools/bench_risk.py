@@ -50,7 +50,7 @@ def highway_batch(batch: int, seed: int) -> Scenario:
 
 
 def synthetic_batch(batch: int, seed: int, n_agents: int = 30) -> Scenario:
-    """Seeded random traffic: 3 lanes, agents spread over 250 m at 15-30 m/s, a parked box."""
+    """Seeded random traffic: 3 lanes, agents spread over 600 m at 15-30 m/s, a parked box."""
     from marl_edit.sources.synthetic import AgentSpec, make_scenario
 
     g = torch.Generator().manual_seed(seed)
@@ -60,7 +60,7 @@ def synthetic_batch(batch: int, seed: int, n_agents: int = 30) -> Scenario:
         specs = [AgentSpec(0.0, 4.0 * int(3 * r[0][0]), speed=15 + 15 * r[0][1])]
         for row in r[1:]:
             specs.append(
-                AgentSpec(-50 + 250 * row[0], 4.0 * int(3 * row[1]), speed=15 + 15 * row[2])
+                AgentSpec(-100 + 600 * row[0], 4.0 * int(3 * row[1]), speed=15 + 15 * row[2])
             )
         scenes.append(
             make_scenario(specs, regions=[(150.0, 8.0, 0.0, 5.0, 2.0)], steps=61, t_now=10)

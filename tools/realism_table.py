@@ -53,7 +53,9 @@ def main() -> None:
     ap.add_argument("--data", type=Path, default=None, help="commonroad-ngsim folder")
     ap.add_argument("--highway-n", type=int, default=64)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--dataset", type=Path, default=default_cache_dir() / "datasets" / "ngsim-train")
+    ap.add_argument(
+        "--dataset", type=Path, default=default_cache_dir() / "datasets" / "ngsim-train"
+    )
     args = ap.parse_args()
     root = args.data or commonroad.default_data_dir()
     if root is None:
@@ -68,8 +70,14 @@ def main() -> None:
         "Lankershim heldout": sorted((root / "heldout").glob("USA_Lanker-*.xml")),
     }
     hists = {name: pooled_hist(tracks(files), dt, edges) for name, files in groups.items()}
-    sc = generate("highway", args.highway_n, args.seed, dtype=torch.float64,
-                  cache_dir=default_cache_dir() / "scenarios", workers=2)
+    sc = generate(
+        "highway",
+        args.highway_n,
+        args.seed,
+        dtype=torch.float64,
+        cache_dir=default_cache_dir() / "scenarios",
+        workers=2,
+    )
     hists["highway-env IDM"] = kinematics_histograms(sc.agent_xy, sc.agent_valid, dt, edges)
     rows = [
         ("(a)", "US-101 train", "US-101 heldout"),
@@ -78,11 +86,36 @@ def main() -> None:
         ("(d)", "Lankershim train", "Lankershim heldout"),
         ("(e)", "highway-env IDM", "Lankershim heldout"),
     ]
-    print(f"edges: {edges.fitted_on}; highway-env: {args.highway_n} highway scenarios, seed {args.seed}")
+    print(
+        f"edges: {edges.fitted_on}; highway-env: {args.highway_n} highway scenarios, seed {args.seed}"
+    )
     print(f"{'':4}{'P':<20}{'Q':<20}{'speed':>8}{'accel':>8}{'jerk':>8}")
     for tag, a, b in rows:
         jsd = {q: float(js_divergence(hists[a][q], hists[b][q])) for q in QUANTITIES}
         print(f"{tag:4}{a:<20}{b:<20}{jsd['speed']:8.4f}{jsd['accel']:8.4f}{jsd['jerk']:8.4f}")
+
+    # Rule-violation rates, same definitions for every source: the share of vehicles breaking
+    # a rule at least once, and the share of checked vehicle-steps that break it.
+    from marl_edit.metrics.rule_violations import RULES, rule_violation_rate
+
+    print()
+    print("rule violations: vehicles ever / steps (%)")
+    print(f"{'':<22}" + "".join(f"{r:>20}" for r in RULES))
+    sets = {
+        name: [commonroad.load(f, ego="longest") for f in files]
+        for name, files in groups.items()
+        if "heldout" in name
+    }
+    sets["highway-env IDM"] = [sc.index(i) for i in range(sc.batch_size)]
+    for name, scenes in sets.items():
+        tot = None
+        for scene in scenes:
+            r = rule_violation_rate(scene, t_first=0)
+            tot = r if tot is None else {k: tot[k] + r[k] for k in r}
+        cells = "".join(
+            f"{100 * tot[k].agent_rate:10.1f} /{100 * tot[k].step_rate:7.2f}" for k in RULES
+        )
+        print(f"{name:<22}{cells}")
 
 
 if __name__ == "__main__":

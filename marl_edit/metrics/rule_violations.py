@@ -10,7 +10,7 @@ overlap with another agent or an undrivable region at the first step, kinematic 
 
 from __future__ import annotations
 
-import torch
+import dataclasses
 
 from marl_edit.metrics.registry import register
 from marl_edit.scenario import Scenario
@@ -20,40 +20,70 @@ from marl_edit.sim import rules
 RULES = ("offroad", "initial_overlap", "infeasible", "wrong_way")
 
 
-@register("rule_violations")
-def rule_violations(scenario: Scenario, t_first: int | None = None) -> dict[str, torch.Tensor]:
-    """Per-agent violation flags and checked masks, name -> (violated [B, N], checked [B, N]).
+@dataclasses.dataclass(frozen=True)
+class RuleRate:
+    """Violation counts of one rule over a batch."""
 
-    ``t_first``: the step whose overlaps count as initial (default ``scenario.t_now``).
-    """
+    agents: int
+    """Agents that violate the rule at some checked step."""
+    checked_agents: int
+    steps: int
+    """Checked agent-steps that violate it (initial overlap: agents at the first step)."""
+    checked_steps: int
+
+    @property
+    def agent_rate(self) -> float:
+        return self.agents / self.checked_agents if self.checked_agents else float("nan")
+
+    @property
+    def step_rate(self) -> float:
+        return self.steps / self.checked_steps if self.checked_steps else float("nan")
+
+    def __add__(self, other: RuleRate) -> RuleRate:
+        return RuleRate(
+            *(
+                a + b
+                for a, b in zip(dataclasses.astuple(self), dataclasses.astuple(other), strict=True)
+            )
+        )
+
+
+def _results(scenario: Scenario, t_first: int | None) -> dict[str, rules.RuleResult]:
     geom = L.LaneGeometry.from_scenario(scenario)
-    results = {
+    return {
         "offroad": rules.offroad(scenario, geom),
         "initial_overlap": rules.initial_overlap(scenario, t_first),
         "infeasible": rules.kinematic_infeasibility(scenario),
         "wrong_way": rules.wrong_way(scenario, geom),
     }
+
+
+@register("rule_violations")
+def rule_violations(scenario: Scenario, t_first: int | None = None) -> dict[str, tuple]:
+    """Per-agent violation flags and checked masks, name -> (violated [B, N], checked [B, N]).
+
+    ``t_first``: the step whose overlaps count as initial (default ``scenario.t_now``).
+    """
     out = {}
-    for name, r in results.items():
+    for name, r in _results(scenario, t_first).items():
         checked = r.checked if r.checked.dim() == 2 else r.checked.any(-1)
         out[name] = (r.any, checked)
     return out
 
 
 @register("rule_violation_rate")
-def rule_violation_rate(
-    scenario: Scenario, t_first: int | None = None
-) -> dict[str, tuple[float, int, int]]:
-    """name -> (rate, violating agents, checked agents), plus ``any``."""
-    flags = rule_violations(scenario, t_first)
+def rule_violation_rate(scenario: Scenario, t_first: int | None = None) -> dict[str, RuleRate]:
+    """name -> :class:`RuleRate` (agent and step counts), plus ``any`` (agents only)."""
     out = {}
     any_v = any_c = None
-    for name, (v, c) in flags.items():
-        n_c = int(c.sum())
-        n_v = int((v & c).sum())
-        out[name] = (n_v / n_c if n_c else float("nan"), n_v, n_c)
-        any_v = (v & c) if any_v is None else any_v | (v & c)
-        any_c = c if any_c is None else any_c | c
-    n_c = int(any_c.sum())
-    out["any"] = (int(any_v.sum()) / n_c if n_c else float("nan"), int(any_v.sum()), n_c)
+    for name, r in _results(scenario, t_first).items():
+        v_steps = r.violated & r.checked
+        agent_c = r.checked if r.checked.dim() == 2 else r.checked.any(-1)
+        agent_v = v_steps if v_steps.dim() == 2 else v_steps.any(-1)
+        out[name] = RuleRate(
+            int(agent_v.sum()), int(agent_c.sum()), int(v_steps.sum()), int(r.checked.sum())
+        )
+        any_v = agent_v if any_v is None else any_v | agent_v
+        any_c = agent_c if any_c is None else any_c | agent_c
+    out["any"] = RuleRate(int(any_v.sum()), int(any_c.sum()), 0, 0)
     return out

@@ -183,7 +183,9 @@ def as_agent_index(agent_index: int | torch.Tensor, batch: int, device) -> torch
     if idx.numel() == 1 and batch != 1:
         idx = idx.expand(batch)
     if idx.shape != (batch,):
-        raise ValueError(f"agent_index must be an int or of shape [{batch}], got {tuple(idx.shape)}")
+        raise ValueError(
+            f"agent_index must be an int or of shape [{batch}], got {tuple(idx.shape)}"
+        )
     return idx
 
 
@@ -241,17 +243,22 @@ def extract(
     # -- target history
     t_xy, t_dyaw = a_xy[ar, ai], a_dyaw[ar, ai]  # [B, Th, 2], [B, Th]
     t_v, t_valid = a_v[ar, ai], a_valid[ar, ai]
-    hist = torch.cat(
-        [
-            t_xy / POS_SCALE,
-            torch.cos(t_dyaw)[..., None],
-            torch.sin(t_dyaw)[..., None],
-            (t_v / SPEED_SCALE)[..., None],
-            t_valid[..., None].to(dtype),
-        ],
-        -1,
-    ) * t_valid[..., None]
-    size = sc.agent_size[ar, ai] / torch.tensor([LENGTH_SCALE, WIDTH_SCALE], dtype=dtype, device=dev)
+    hist = (
+        torch.cat(
+            [
+                t_xy / POS_SCALE,
+                torch.cos(t_dyaw)[..., None],
+                torch.sin(t_dyaw)[..., None],
+                (t_v / SPEED_SCALE)[..., None],
+                t_valid[..., None].to(dtype),
+            ],
+            -1,
+        )
+        * t_valid[..., None]
+    )
+    size = sc.agent_size[ar, ai] / torch.tensor(
+        [LENGTH_SCALE, WIDTH_SCALE], dtype=dtype, device=dev
+    )
     last_ok = t_valid[:, -1] & t_valid[:, -2] if Th >= 2 else t_valid[:, -1] & False
     last_disp = (t_xy[:, -1] - t_xy[:, -2]) * last_ok[:, None]
 
@@ -269,19 +276,22 @@ def extract(
     o_valid = a_valid.gather(1, order[:, :, None].expand(-1, -1, Th)) & present[..., None]
     o_size = sc.agent_size.gather(1, order[..., None].expand(-1, -1, 2))  # [B, ka, 2]
     rel_t = (hsteps - t0).to(dtype) / max(1, cfg.history_steps)  # [Th]
-    agents = torch.cat(
-        [
-            o_xy / POS_SCALE,
-            torch.cos(o_dyaw)[..., None],
-            torch.sin(o_dyaw)[..., None],
-            (o_v / SPEED_SCALE)[..., None],
-            (o_size[..., 0] / LENGTH_SCALE)[:, :, None, None].expand(-1, -1, Th, 1),
-            (o_size[..., 1] / WIDTH_SCALE)[:, :, None, None].expand(-1, -1, Th, 1),
-            rel_t[None, None, :, None].expand(B, ka, Th, 1),
-            o_valid[..., None].to(dtype),
-        ],
-        -1,
-    ) * o_valid[..., None]
+    agents = (
+        torch.cat(
+            [
+                o_xy / POS_SCALE,
+                torch.cos(o_dyaw)[..., None],
+                torch.sin(o_dyaw)[..., None],
+                (o_v / SPEED_SCALE)[..., None],
+                (o_size[..., 0] / LENGTH_SCALE)[:, :, None, None].expand(-1, -1, Th, 1),
+                (o_size[..., 1] / WIDTH_SCALE)[:, :, None, None].expand(-1, -1, Th, 1),
+                rel_t[None, None, :, None].expand(B, ka, Th, 1),
+                o_valid[..., None].to(dtype),
+            ],
+            -1,
+        )
+        * o_valid[..., None]
+    )
     if ka < cfg.max_agents:  # pad to a fixed token count
         pad = cfg.max_agents - ka
         agents = torch.cat([agents, agents.new_zeros(B, pad, Th, AGENT_DIM)], 1)
@@ -376,15 +386,18 @@ def _lane_tokens(
     pts = rotate(pts, c[:, None, None], s[:, None, None])
     tang = rotate(tang, c[:, None, None], s[:, None, None])
     width = sc.lane_width.gather(1, order)[..., None].expand(-1, -1, M)
-    lanes = torch.cat(
-        [
-            pts / POS_SCALE,
-            tang,
-            (width / WIDTH_SCALE)[..., None] / 2.0,
-            p_ok[..., None].to(dtype),
-        ],
-        -1,
-    ) * p_ok[..., None]
+    lanes = (
+        torch.cat(
+            [
+                pts / POS_SCALE,
+                tang,
+                (width / WIDTH_SCALE)[..., None] / 2.0,
+                p_ok[..., None].to(dtype),
+            ],
+            -1,
+        )
+        * p_ok[..., None]
+    )
     if kl < cfg.max_lanes:
         pad = cfg.max_lanes - kl
         lanes = torch.cat([lanes, lanes.new_zeros(B, pad, M, LANE_DIM)], 1)

@@ -179,9 +179,11 @@ def virtual_lane_scenario(sc: Scenario) -> Scenario:
     """The scenario's lanes plus two shifted copies of every lane, as lane-following targets.
 
     Lane ``i < L`` is the real lane; ``L + i`` is lane i shifted one lane width to the driver's
-    left (towards -lat), ``2 L + i`` one width to the right. The copies keep the lane's width and
-    successors (shifted the same way) and are each other's and the real lane's neighbours. Only
-    the lane fields are replaced. Shape: lanes [B, L, ...] -> [B, 3 L, ...].
+    left (towards -lat), ``2 L + i`` one width to the right (each point moved along the mean
+    normal of its two segments). The copies keep the lane's width, speed limit and successors
+    (shifted the same way); the left copy's right neighbour and the right copy's left neighbour
+    are the real lane, whose own neighbours are unchanged. Only the lane fields are replaced.
+    Shape: lanes [B, L, ...] -> [B, 3 L, ...].
     """
     n = sc.num_lanes
     shift = (sc.lane_width[:, :, None, None] * _point_normals(sc)) * sc.lane_valid[..., None]

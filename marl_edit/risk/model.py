@@ -21,9 +21,14 @@ with k_m in 1..H the first unsafe step of anchor m: an anchor that fails at once
 Collision checks use the exact SAT (:func:`~marl_edit.sim.collision.overlap_with`). By default
 (``RiskConfig.prefilter``) they run only on the (anchor, agent, time-window) triples whose swept
 bounds meet: per window of ``window`` steps, the axis-aligned box of the centres +- the bounding
-radius (half diagonal) of each trajectory. Two boxes that overlap at a step have centres within
-the sum of their radii, so the prefilter never drops a colliding pair; the result is identical
-to the dense check (tested), only faster.
+radius (half diagonal) of each trajectory, first against the union of a scenario's anchors, then
+per anchor (:func:`sparse_hits`). Two boxes that overlap at a step have centres within the sum of
+their radii, so the prefilter never drops a colliding pair; the result is identical to the dense
+check (tested), only faster. The drivable-area test is ``lanes.on_road`` of the box corners, with
+a bit-identical fast path where every lane is one straight segment (highway worlds).
+
+Anchors depend only on the AV's state at t_now and the lanes; a caller that edits the other
+agents can compute them once (:meth:`AnchorRisk.anchors`) and pass them to every call.
 """
 
 from __future__ import annotations

@@ -19,9 +19,11 @@ def test_rates_count_agents_that_break_each_rule():
     sc = make_scenario(agents, steps=31)
     r = rule_violation_rate(sc, t_first=0)
     assert set(r) == set(RULES) | {"any"}
-    assert r["infeasible"][1] == 1
-    assert r["offroad"][1] == 1
-    assert r["initial_overlap"][1] == 2
-    assert r["wrong_way"][1] == 1
-    assert r["any"] == (5 / 6, 5, 6)
+    assert r["infeasible"].agents == 1
+    assert r["offroad"].agents == 1 and r["offroad"].steps == 31  # off at every step
+    assert r["offroad"].step_rate == 31 / (6 * 31)
+    assert r["initial_overlap"].agents == 2
+    assert r["wrong_way"].agents == 1
+    assert (r["any"].agents, r["any"].checked_agents) == (5, 6)
+    assert r["any"].agent_rate == 5 / 6
     assert registry.get("rule_violation_rate") is rule_violation_rate
