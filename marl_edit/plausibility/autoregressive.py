@@ -2,8 +2,8 @@
 
     c    = ContextEncoder(history, other agents, lanes)       (a narrower one than the CVAE's)
     h_0  = tanh(W c)
-    h_t  = GRU(h_{t-1}, [d_{t-1}, valid_{t-1}, c])
-    p(d_t | d_<t, c) = N(d_{t-1} + mu(h_t), sigma(h_t)),   sigma = min_std + exp(.)
+    h_t  = GRU(h_{t-1}, [d_{t-1}, valid_{t-1}])
+    p(d_t | d_<t, c) = N(d_{t-1} + mu(h_t, c), sigma(h_t, c)),   sigma = min_std + exp(.)
 
 with d_0 the last history displacement (x_now - x_{now-1}). The mean is a residual on "keep the
 previous displacement" (constant velocity), so the network learns accelerations and turns.
@@ -42,7 +42,7 @@ class ARConfig:
     dim: int = 48
     """Width of the context encoder."""
     heads: int = 4
-    hidden: int = 128
+    hidden: int = 64
     """GRU state size."""
     min_std: float = 0.02
     """Floor of the per-step displacement std [m]."""
@@ -66,19 +66,17 @@ class ARModel(PlausibilityModel):
         D, W = config.dim, config.hidden
         self.encoder = ContextEncoder(config.features.history_steps, D, config.heads)
         self.init = nn.Linear(D, W)
-        self.gru = nn.GRU(3 + D, W, batch_first=True)
-        self.head = mlp([W, W, 4])
+        self.gru = nn.GRU(3, W, batch_first=True)
+        self.head = mlp([W + D, W, 4])
 
-    def _inputs(self, prev: torch.Tensor, prev_ok: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
-        """[B, S, 2], [B, S] -> GRU inputs [B, S, 3 + D]."""
-        S = prev.shape[1]
-        return torch.cat(
-            [prev * prev_ok[..., None], prev_ok[..., None].to(prev.dtype), c[:, None].expand(-1, S, -1)],
-            -1,
-        )
+    def _inputs(self, prev: torch.Tensor, prev_ok: torch.Tensor) -> torch.Tensor:
+        """[B, S, 2], [B, S] -> GRU inputs [B, S, 3]."""
+        return torch.cat([prev * prev_ok[..., None], prev_ok[..., None].to(prev.dtype)], -1)
 
-    def _head(self, out: torch.Tensor, prev: torch.Tensor):
-        p = self.head(out)
+    def _head(self, out: torch.Tensor, c: torch.Tensor, prev: torch.Tensor):
+        """GRU outputs [B, S, W] (or [B, W]) + context -> mean, std of d_t [m]."""
+        cc = c[:, None].expand(-1, out.shape[1], -1) if out.dim() == 3 else c
+        p = self.head(torch.cat([out, cc], -1))
         mean = prev + p[..., :2]
         std = self.config.min_std + torch.exp(p[..., 2:].clamp(*LOGSTD_RANGE))
         return mean, std
@@ -89,8 +87,8 @@ class ARModel(PlausibilityModel):
         prev = torch.cat([f.last_disp[:, None], f.disp[:, :-1]], 1)
         prev_ok = torch.cat([last_ok[:, None], f.disp_valid[:, :-1]], 1)
         h0 = torch.tanh(self.init(c))[None]
-        out, _ = self.gru(self._inputs(prev, prev_ok, c), h0)
-        return self._head(out, prev * prev_ok[..., None])
+        out, _ = self.gru(self._inputs(prev, prev_ok), h0)
+        return self._head(out, c, prev * prev_ok[..., None])
 
     def score_features(self, f: AgentFeatures) -> torch.Tensor:
         mean, std = self._teacher_forced(f)
@@ -108,8 +106,8 @@ class ARModel(PlausibilityModel):
         ok = torch.ones(B, dtype=torch.bool, device=c.device)
         out = []
         for t in range(H):  # over steps only; the batch is one tensor
-            o, h = self.gru(self._inputs(prev[:, None], ok[:, None], c), h)
-            mean, std = self._head(o[:, 0], prev)
+            o, h = self.gru(self._inputs(prev[:, None], ok[:, None]), h)
+            mean, std = self._head(o[:, 0], c, prev)
             prev = mean + self.config.temperature * std * z[:, t].to(c.dtype)
             out.append(prev)
         return torch.stack(out, 1)

@@ -1,7 +1,8 @@
 """Scene-context encoder shared by the plausibility models: VectorNet-style polylines + attention.
 
 Each other agent's history and each resampled lane is one polyline. A polyline subgraph (a point
-MLP, then a max-pool over the polyline's valid points, as in VectorNet) turns it into one token.
+MLP, then a max-pool over the polyline's valid points, as in VectorNet's subgraphs, kept to one
+layer for speed) turns it into one token.
 The target agent's own history is embedded by an MLP over its flattened steps (plus its box size)
 into the query ``h``. One multi-head attention layer lets ``h`` read the context tokens (plus a
 learned always-valid "nothing here" token, so an empty scene never attends over an empty set):
@@ -30,31 +31,28 @@ def mlp(sizes: list[int], last_act: bool = False) -> nn.Sequential:
 
 
 def masked_max(x: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Max over axis -2 of the valid rows; 0 where a polyline has no valid point.
+    """Max over axis -2 of the valid rows of a *non-negative* x (ReLU outputs); 0 if none valid.
 
-    x [..., P, D], valid [..., P] -> ([..., D], any-valid [...]).
+    Zeroing the invalid rows cannot raise the max of non-negative values, so one multiply does
+    the masking. x [..., P, D] >= 0, valid [..., P] -> ([..., D], any-valid [...]).
     """
-    neg = torch.finfo(x.dtype).min
-    m = torch.where(valid[..., None], x, torch.full_like(x, neg)).amax(-2)
-    ok = valid.any(-1)
-    return m * ok[..., None], ok
+    return (x * valid[..., None].to(x.dtype)).amax(-2), valid.any(-1)
 
 
 class PolylineEncoder(nn.Module):
-    """Point MLP + max-pool: [..., P, F] polylines -> [..., D] tokens."""
+    """VectorNet-style subgraph: point MLP, max-pool over the polyline, linear map.
 
-    def __init__(self, in_dim: int, dim: int):
+    [..., P, F] polylines with valid [..., P] -> ([..., D] tokens, any-valid [...]).
+    """
+
+    def __init__(self, in_dim: int, dim: int, point_dim: int = 32):
         super().__init__()
-        self.point = mlp([in_dim, dim, dim], last_act=True)
-        self.out = nn.Linear(2 * dim, dim)
+        self.point = mlp([in_dim, point_dim, dim], last_act=True)
+        self.out = nn.Linear(dim, dim)
 
     def forward(self, x: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        h = self.point(x)
-        g, ok = masked_max(h, valid)
-        # one VectorNet-style "concat the pooled feature back" step, then pool again
-        h2 = torch.cat([h, g[..., None, :].expand_as(h)], -1)
-        tok, _ = masked_max(self.out(h2), valid)
-        return tok, ok
+        g, ok = masked_max(self.point(x), valid)
+        return self.out(g), ok
 
 
 class ContextEncoder(nn.Module):

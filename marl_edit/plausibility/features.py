@@ -65,21 +65,27 @@ class FeatureConfig:
     """Future steps scored and sampled (5 s at 10 Hz)."""
     max_agents: int = 12
     """Other agents kept, the closest to the target over its history."""
+    agent_stride: int = 2
+    """Other agents' histories are sampled every this many steps (t_now, t_now - stride, ...)."""
     agent_radius: float = 60.0
     """Agents farther than this from the target at every history step are dropped [m]."""
-    max_lanes: int = 8
+    max_lanes: int = 12
     """Lanes kept, the closest to the target at t_now."""
-    lane_points: int = 16
+    lane_points: int = 10
     """Points per resampled lane polyline."""
-    lane_back: float = 20.0
+    lane_back: float = 10.0
     """Resampled lanes start this far behind the target's projection [m]."""
-    lane_ahead: float = 100.0
+    lane_ahead: float = 60.0
     """... and end this far ahead of it [m]."""
 
     def __post_init__(self):
         if self.history_steps < 1 or self.horizon < 1:
             raise ValueError(
                 f"history_steps and horizon must be >= 1, got {self.history_steps}, {self.horizon}"
+            )
+        if self.agent_stride < 1 or self.agent_stride > self.history_steps:
+            raise ValueError(
+                f"agent_stride must be in [1, history_steps], got {self.agent_stride}"
             )
         if self.max_agents < 1 or self.max_lanes < 1 or self.lane_points < 2:
             raise ValueError(
@@ -104,9 +110,10 @@ class AgentFeatures:
     size: torch.Tensor
     """Target box (length, width), scaled. Shape: [B, 2]."""
     agents: torch.Tensor
-    """Other agents' history polylines (scaled). Shape: [B, Ka, Th, AGENT_DIM]."""
+    """Other agents' history polylines (scaled). Shape: [B, Ka, Ta, AGENT_DIM], Ta = the
+    history steps t_now, t_now - stride, ... (oldest first)."""
     agents_valid: torch.Tensor
-    """Shape: [B, Ka, Th]."""
+    """Shape: [B, Ka, Ta]."""
     lanes: torch.Tensor
     """Resampled lane polylines (scaled). Shape: [B, Kl, M, LANE_DIM]."""
     lanes_valid: torch.Tensor
@@ -267,15 +274,18 @@ def extract(
     dist = torch.where(a_valid, dist, torch.full_like(dist, math.inf)).amin(-1)  # [B, N]
     dist[ar, ai] = math.inf
     dist = torch.where(dist <= cfg.agent_radius, dist, torch.full_like(dist, math.inf))
+    sub = torch.arange(Th - 1, -1, -cfg.agent_stride, device=dev).flip(0)  # history rows kept
+    Ta = sub.numel()
     ka = min(cfg.max_agents, N)
     key, order = torch.topk(dist, ka, dim=1, largest=False, sorted=True)  # [B, ka]
     present = torch.isfinite(key)
-    o_xy = a_xy.gather(1, order[:, :, None, None].expand(-1, -1, Th, 2))
-    o_dyaw = a_dyaw.gather(1, order[:, :, None].expand(-1, -1, Th))
-    o_v = a_v.gather(1, order[:, :, None].expand(-1, -1, Th))
-    o_valid = a_valid.gather(1, order[:, :, None].expand(-1, -1, Th)) & present[..., None]
+    o_xy = a_xy[:, :, sub].gather(1, order[:, :, None, None].expand(-1, -1, Ta, 2))
+    o_dyaw = a_dyaw[:, :, sub].gather(1, order[:, :, None].expand(-1, -1, Ta))
+    o_v = a_v[:, :, sub].gather(1, order[:, :, None].expand(-1, -1, Ta))
+    o_valid = a_valid[:, :, sub].gather(1, order[:, :, None].expand(-1, -1, Ta))
+    o_valid = o_valid & present[..., None]
     o_size = sc.agent_size.gather(1, order[..., None].expand(-1, -1, 2))  # [B, ka, 2]
-    rel_t = (hsteps - t0).to(dtype) / max(1, cfg.history_steps)  # [Th]
+    rel_t = (hsteps[sub] - t0).to(dtype) / max(1, cfg.history_steps)  # [Ta]
     agents = (
         torch.cat(
             [
@@ -283,9 +293,9 @@ def extract(
                 torch.cos(o_dyaw)[..., None],
                 torch.sin(o_dyaw)[..., None],
                 (o_v / SPEED_SCALE)[..., None],
-                (o_size[..., 0] / LENGTH_SCALE)[:, :, None, None].expand(-1, -1, Th, 1),
-                (o_size[..., 1] / WIDTH_SCALE)[:, :, None, None].expand(-1, -1, Th, 1),
-                rel_t[None, None, :, None].expand(B, ka, Th, 1),
+                (o_size[..., 0] / LENGTH_SCALE)[:, :, None, None].expand(-1, -1, Ta, 1),
+                (o_size[..., 1] / WIDTH_SCALE)[:, :, None, None].expand(-1, -1, Ta, 1),
+                rel_t[None, None, :, None].expand(B, ka, Ta, 1),
                 o_valid[..., None].to(dtype),
             ],
             -1,
@@ -294,8 +304,8 @@ def extract(
     )
     if ka < cfg.max_agents:  # pad to a fixed token count
         pad = cfg.max_agents - ka
-        agents = torch.cat([agents, agents.new_zeros(B, pad, Th, AGENT_DIM)], 1)
-        o_valid = torch.cat([o_valid, o_valid.new_zeros(B, pad, Th)], 1)
+        agents = torch.cat([agents, agents.new_zeros(B, pad, Ta, AGENT_DIM)], 1)
+        o_valid = torch.cat([o_valid, o_valid.new_zeros(B, pad, Ta)], 1)
 
     lanes, l_valid = _lane_tokens(sc, p0, c, s, cfg)
 
@@ -335,69 +345,85 @@ def _lane_tokens(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The ``max_lanes`` closest lanes, resampled around the target. -> [B, Kl, M, 6], [B, Kl, M].
 
-    Distance of the origin p_0 to segment [a, b]: t = clamp((p_0 - a).u / |u|^2, 0, 1),
-    d = |a + t u - p_0|; a lane's distance is the minimum over its real segments, and the
-    projection's arc length s_p = s_0(seg) + t |u| on the closest one.
+    Distance of the origin p_0 to segment [a, b] with u = b - a:
+    t = clamp((p_0 - a) . u / |u|^2, 0, 1), d = |a + t u - p_0|; a lane's distance is the minimum
+    over its real segments, and the projection's arc length s_p = s_0(seg) + t |u| on the closest
+    one. Padded segments are skipped altogether (most of a batch's [L, P] grid is padding), so
+    the geometry costs O(real segments), not O(B L P).
     """
     B, L, P, _ = sc.lane_xy.shape
     dev, dtype = sc.device, sc.dtype
     M = cfg.lane_points
     kl = min(cfg.max_lanes, L)
-    if P < 2:
+    n_pts = sc.lane_valid.sum(-1)  # [B, L] (valid points are a prefix)
+    nseg = (n_pts - 1).clamp(min=0)
+    if P < 2 or not bool((nseg > 0).any()):
         z = torch.zeros(B, cfg.max_lanes, M, LANE_DIM, dtype=dtype, device=dev)
         return z, torch.zeros(B, cfg.max_lanes, M, dtype=torch.bool, device=dev)
-    a = sc.lane_xy[:, :, :-1] - p0[:, None, None]  # [B, L, Q, 2] relative to the target
-    u = sc.lane_xy[:, :, 1:] - sc.lane_xy[:, :, :-1]
-    seg_ok = sc.lane_valid[:, :, 1:] & sc.lane_valid[:, :, :-1]
-    len2 = (u * u).sum(-1)
-    seg_len = len2.sqrt() * seg_ok
-    t = (-(a * u).sum(-1) / len2.clamp(min=1e-12)).clamp(0.0, 1.0)
-    d2 = ((a + t[..., None] * u) ** 2).sum(-1)
-    d2 = torch.where(seg_ok, d2, torch.full_like(d2, math.inf))
-    best_d2, best = d2.min(-1)  # [B, L]
-    s_cum = torch.cumsum(seg_len, -1)  # arc length at each segment's end
-    s_start = s_cum - seg_len
-    s_proj = s_start.gather(-1, best[..., None])[..., 0] + (
-        t.gather(-1, best[..., None])[..., 0] * seg_len.gather(-1, best[..., None])[..., 0]
-    )
-    key, order = torch.topk(best_d2, kl, dim=1, largest=False, sorted=True)  # [B, kl]
-    lane_ok = torch.isfinite(key)
-    # resample the chosen lanes at equal arc-length steps around the projection
     Q = P - 1
-    a_k = a.gather(1, order[:, :, None, None].expand(-1, -1, Q, 2))
-    u_k = u.gather(1, order[:, :, None, None].expand(-1, -1, Q, 2))
-    len_k = seg_len.gather(1, order[:, :, None].expand(-1, -1, Q))
-    scum_k = s_cum.gather(1, order[:, :, None].expand(-1, -1, Q))  # non-decreasing
-    nseg = seg_ok.gather(1, order[:, :, None].expand(-1, -1, Q)).sum(-1)  # [B, kl]
-    total = scum_k[..., -1]
-    offs = torch.linspace(-cfg.lane_back, cfg.lane_ahead, M, dtype=dtype, device=dev)
+    # compact list of the real segments, ordered by (scenario, lane, segment)
+    counts = nseg.reshape(-1)  # [B L]
+    first = torch.cumsum(counts, 0) - counts  # position of each lane's first segment
+    K = int(counts.sum())
+    lane_id = torch.repeat_interleave(torch.arange(B * L, device=dev), counts)  # [K]
+    q_id = torch.arange(K, device=dev) - first.index_select(0, lane_id)
+    b_id = lane_id // L
+    pt = lane_id * P + q_id  # flat index of the segment's start point
+    pts = sc.lane_xy.reshape(-1, 2)
+    start, end = pts.index_select(0, pt), pts.index_select(0, pt + 1)
+    ax, ay = (start - p0.index_select(0, b_id)).unbind(-1)
+    ux, uy = (end - start).unbind(-1)
+    len2 = ux * ux + uy * uy
+    t = (-(ax * ux + ay * uy) / len2.clamp(min=1e-12)).clamp(0.0, 1.0)
+    dx, dy = ax + t * ux, ay + t * uy
+    d2 = dx * dx + dy * dy
+    seg_len = len2.sqrt()
+    # arc length at each segment's end, per lane: global cumsum minus the lane's start offset
+    csum = torch.cumsum(seg_len.double(), 0)
+    base = (csum - seg_len).index_select(0, first.clamp(max=max(K - 1, 0)))  # [B L]
+    s_end = csum - base.index_select(0, lane_id)  # [K] float64
+    s_start = s_end - seg_len
+    inf = torch.full((B * L,), math.inf, dtype=dtype, device=dev)
+    lane_d2 = inf.scatter_reduce(0, lane_id, d2, "amin")
+    pos = torch.arange(K, device=dev)
+    is_best = d2 <= lane_d2.index_select(0, lane_id)
+    big = torch.full((B * L,), K, dtype=torch.long, device=dev)
+    best = big.scatter_reduce(0, lane_id, torch.where(is_best, pos, K), "amin").clamp(max=K - 1)
+    s_proj = (s_start.index_select(0, best) + (t * seg_len).double().index_select(0, best)).view(B, L)
+
+    key, order = torch.topk(lane_d2.view(B, L), kl, dim=1, largest=False, sorted=True)  # [B, kl]
+    lane_ok = torch.isfinite(key)
+    gl = order + torch.arange(B, device=dev)[:, None] * L  # global lane ids [B, kl]
+    total = (s_end.index_select(0, (first + counts - 1).clamp(0, K - 1)) * (counts > 0)).view(B, L)
+    total = total.gather(1, order)
+    offs = torch.linspace(-cfg.lane_back, cfg.lane_ahead, M, dtype=torch.float64, device=dev)
     q = s_proj.gather(1, order)[..., None] + offs  # [B, kl, M]
     p_ok = (q >= -1e-3) & (q <= total[..., None] + 1e-3) & lane_ok[..., None]
     qc = torch.minimum(q.clamp(min=0.0), total[..., None])
-    seg = torch.searchsorted(scum_k.contiguous(), qc.contiguous(), right=False)
-    seg = torch.minimum(seg, (nseg - 1).clamp(min=0)[..., None])
-    a_q = a_k.gather(2, seg[..., None].expand(-1, -1, -1, 2))
-    u_q = u_k.gather(2, seg[..., None].expand(-1, -1, -1, 2))
-    l_q = len_k.gather(2, seg)
-    s0_q = scum_k.gather(2, seg) - l_q
-    frac = ((qc - s0_q) / l_q.clamp(min=1e-6)).clamp(0.0, 1.0)
-    pts = a_q + frac[..., None] * u_q  # [B, kl, M, 2] relative to p0, scenario axes
-    tang = u_q / l_q.clamp(min=1e-6)[..., None]
-    pts = rotate(pts, c[:, None, None], s[:, None, None])
-    tang = rotate(tang, c[:, None, None], s[:, None, None])
+    # one search over all lanes: key = lane id * span + s is increasing along the compact list
+    span = float(s_end.max()) + 1.0 if K else 1.0
+    seg_key = lane_id.double() * span + s_end
+    j = torch.searchsorted(seg_key, (gl.double()[..., None] * span + qc).reshape(-1))
+    j = j.view(B, kl, M)
+    lo = first.index_select(0, gl.reshape(-1)).view(B, kl, 1)
+    hi = lo + counts.index_select(0, gl.reshape(-1)).view(B, kl, 1) - 1
+    j = torch.minimum(torch.maximum(j, lo), hi.clamp(min=0)).clamp(0, K - 1)
+    a_q = start[j]  # [B, kl, M, 2]
+    u_q = end[j] - a_q
+    l_q = seg_len[j]
+    frac = ((qc - s_start[j]).to(dtype) / l_q.clamp(min=1e-6)).clamp(0.0, 1.0)
+    xy = rotate(a_q + frac[..., None] * u_q - p0[:, None, None], c[:, None, None], s[:, None, None])
+    tang = rotate(u_q / l_q.clamp(min=1e-6)[..., None], c[:, None, None], s[:, None, None])
     width = sc.lane_width.gather(1, order)[..., None].expand(-1, -1, M)
-    lanes = (
-        torch.cat(
-            [
-                pts / POS_SCALE,
-                tang,
-                (width / WIDTH_SCALE)[..., None] / 2.0,
-                p_ok[..., None].to(dtype),
-            ],
-            -1,
-        )
-        * p_ok[..., None]
-    )
+    lanes = torch.cat(
+        [
+            xy / POS_SCALE,
+            tang,
+            (width / WIDTH_SCALE)[..., None] / 2.0,
+            p_ok[..., None].to(dtype),
+        ],
+        -1,
+    ) * p_ok[..., None]
     if kl < cfg.max_lanes:
         pad = cfg.max_lanes - kl
         lanes = torch.cat([lanes, lanes.new_zeros(B, pad, M, LANE_DIM)], 1)

@@ -12,6 +12,7 @@ highway-env's frame (y to the right of +x) is the project's frame; nothing is mi
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import os
 from collections.abc import Callable
@@ -185,8 +186,27 @@ def _make_env(world: str, rng: np.random.Generator, cfg: TrafficConfig):
     elif world == "intersection":
         config.update(initial_vehicle_count=10, spawn_probability=0.6)
     env = cls(config=config)
-    env.reset(seed=int(rng.integers(2**31 - 1)))
+    with preserve_idm_class_params():
+        env.reset(seed=int(rng.integers(2**31 - 1)))
     return env
+
+
+@contextlib.contextmanager
+def preserve_idm_class_params():
+    """Restore ``IDMVehicle``'s class-level parameters on exit.
+
+    ``MergeEnv._make_vehicles`` assigns IDMVehicle *class* attributes (DISTANCE_WANTED,
+    COMFORT_ACC_MAX, ...), which would leak into every later highway-env simulation in the
+    process. Wrap merge resets in this.
+    """
+    from highway_env.vehicle.behavior import IDMVehicle
+
+    saved = {k: v for k, v in vars(IDMVehicle).items() if k.isupper()}
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            setattr(IDMVehicle, k, v)
 
 
 def _populate_merge(env, rng: np.random.Generator, cfg: TrafficConfig) -> None:

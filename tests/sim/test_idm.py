@@ -30,7 +30,7 @@ from marl_edit.sim import idm
 from marl_edit.sim import lanes as L
 from marl_edit.sim.kinematics import bicycle_step
 from marl_edit.sim.rollout import rollout
-from marl_edit.sources.highway import road_to_map
+from marl_edit.sources.highway import preserve_idm_class_params, road_to_map
 
 F64 = torch.float64
 DT = 0.1
@@ -441,7 +441,8 @@ CURVE_STEPS = 50
 
 def _curved_deviation(world, lane_index, s0, lat0, speed, destination):
     net = {"merge": MergeEnv, "intersection": IntersectionEnv}[world]()
-    net.reset(seed=0)
+    with preserve_idm_class_params():  # MergeEnv.reset rewrites IDMVehicle class attributes
+        net.reset(seed=0)
     net = net.unwrapped.road.network
     speeds = (0.0, 4.5, 9.0) if world == "intersection" else (20.0, 25.0, 30.0)
     road = Road(net, np_random=np.random.RandomState(0))

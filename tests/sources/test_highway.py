@@ -291,3 +291,12 @@ def test_road_to_map_links_consecutive_segments():
         assert (m.succ[second[i]] == -1).all()
     # neighbours stay within one road
     assert m.right[first[0]] == first[1] and m.left[second[1]] == second[0]
+
+
+def test_merge_world_does_not_leak_highway_env_class_parameters():
+    from highway_env.vehicle.behavior import IDMVehicle
+
+    before = {k: v for k, v in vars(IDMVehicle).items() if k.isupper()}
+    generate("merge", 1, 11)
+    after = {k: v for k, v in vars(IDMVehicle).items() if k.isupper()}
+    assert before == after
