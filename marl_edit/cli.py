@@ -204,6 +204,37 @@ def cmd_data_build(args) -> int:
     return 0
 
 
+def _train_windows(args):
+    """The train dataset (built or cached) from NGSIM train/, else the highway-env fallback."""
+    from marl_edit.sources import dataset
+    from marl_edit.sources.commonroad import default_data_dir
+    from marl_edit.sources.highway import default_cache_dir
+
+    if args.dataset:
+        return dataset.load(args.dataset, split=dataset.Split.TRAIN)
+    root = default_data_dir()
+    if root is not None:
+        out = default_cache_dir() / "datasets" / "ngsim-train"
+        return dataset.build([root / "train"], out, split=dataset.Split.TRAIN)[0]
+    out = default_cache_dir() / "datasets" / "highway-highway-n64-s0"
+    return dataset.build_highway(out, n=64, seed=0, workers=2)[0]
+
+
+def cmd_pretrain_anchors(args) -> int:
+    from marl_edit.risk import default_prototypes_path, fit_prototypes, save_prototypes
+
+    ds = _train_windows(args)
+    t0 = time.perf_counter()
+    result = fit_prototypes(ds.windows, args.k, seed=args.seed)
+    out = args.out or default_prototypes_path()
+    save_prototypes(out, result, fitted_on=f"{ds.path.name} ({len(ds)} windows)", seed=args.seed)
+    print(
+        f"{args.k} anchor prototypes from {int(result.counts.sum())} real futures of "
+        f"{ds.path.name} -> {out} in {time.perf_counter() - t0:.1f} s"
+    )
+    return 0
+
+
 def cmd_config(args) -> int:
     cfg = load_config(args.path, SimulateConfig)
     print(json.dumps(to_dict(cfg), indent=2))
@@ -246,6 +277,15 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--json", action="store_true")
     b.add_argument("--quiet", action="store_true")
     b.set_defaults(func=cmd_data_build)
+
+    pt = sub.add_parser("pretrain", help="fit the models the editor's reward needs")
+    ptsub = pt.add_subparsers(dest="pretrain_command", required=True)
+    a = ptsub.add_parser("anchors", help="k-means anchor prototypes of real train futures")
+    a.add_argument("--k", type=int, default=9)
+    a.add_argument("--seed", type=int, default=0)
+    a.add_argument("--dataset", help="a built train dataset folder (default: NGSIM train/)")
+    a.add_argument("--out", help="output file (default: the package's shipped prototypes)")
+    a.set_defaults(func=cmd_pretrain_anchors)
 
     c = sub.add_parser("check-config", help="validate a simulate config and print it resolved")
     c.add_argument("path")

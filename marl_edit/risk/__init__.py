@@ -5,15 +5,20 @@ from marl_edit.risk.anchors import (
     GridAnchorConfig,
     KMeansResult,
     Lateral,
+    default_prototypes_path,
     ego_futures,
+    fit_prototypes,
     grid_anchors,
     kmeans,
+    load_prototypes,
     place_prototypes,
+    save_prototypes,
     virtual_lane_scenario,
 )
-from marl_edit.risk.model import AnchorRisk, RiskConfig, RiskResult, reward
+from marl_edit.risk.model import AnchorKind, AnchorRisk, RiskConfig, RiskResult, reward
 
 __all__ = [
+    "AnchorKind",
     "AnchorRisk",
     "Anchors",
     "GridAnchorConfig",
@@ -21,10 +26,14 @@ __all__ = [
     "Lateral",
     "RiskConfig",
     "RiskResult",
+    "default_prototypes_path",
     "ego_futures",
+    "fit_prototypes",
     "grid_anchors",
     "kmeans",
+    "load_prototypes",
     "place_prototypes",
+    "save_prototypes",
     "reward",
     "virtual_lane_scenario",
 ]

@@ -465,3 +465,75 @@ def place_prototypes(
         raise ValueError(f"place_prototypes: {len(names)} names for {m} prototypes")
     exists = torch.ones(sc.batch_size, m, dtype=torch.bool, device=sc.device)
     return Anchors(state=state, exists=exists, names=tuple(names), dt=sc.dt)
+
+
+# ------------------------------------------------------------------------- fitted prototypes
+PROTOTYPE_FORMAT = "marl-edit-anchor-prototypes"
+
+
+def fit_prototypes(
+    windows: Scenario, k: int = 9, *, horizon: int = 50, seed: int = 0, min_speed: float = 1.0
+) -> KMeansResult:
+    """k-means prototypes of real futures: agent 0 of each window, in its frame at t_now.
+
+    Windows whose agent 0 is slower than ``min_speed`` at t_now are skipped (a parked car's
+    future says nothing about how an AV can move). Fit on *train* windows only.
+    """
+    fut, ok = ego_futures(windows, horizon)
+    ok = ok & (windows.agent_speed[:, 0, windows.t_now] >= min_speed)
+    return kmeans(fut, k, seed=seed, valid=ok)
+
+
+def save_prototypes(path, result: KMeansResult, *, fitted_on: str, seed: int) -> None:
+    """Write prototypes as a dict of tensors + strings (loads with ``weights_only=True``)."""
+    import os
+    from pathlib import Path
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    order = torch.argsort(result.centers[:, -1, 0])  # slowest (shortest) first
+    blob = {
+        "format": PROTOTYPE_FORMAT,
+        "version": 1,
+        "fitted_on": fitted_on,
+        "seed": seed,
+        "centers": result.centers[order].float().contiguous(),
+        "counts": result.counts[order].contiguous(),
+    }
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(blob, tmp)
+    os.replace(tmp, path)
+
+
+def load_prototypes(path) -> torch.Tensor:
+    """Prototypes [M, H, D] from :func:`save_prototypes`; clear errors naming file and field."""
+    from pathlib import Path
+
+    path = Path(path)
+    try:
+        blob = torch.load(path, weights_only=True, map_location="cpu")
+    except FileNotFoundError:
+        raise ValueError(f"{path}: no such anchor prototype file") from None
+    except Exception as e:  # noqa: BLE001 - torch raises many types for corrupt files
+        raise ValueError(f"{path}: not a readable anchor prototype file ({e})") from None
+    if not isinstance(blob, dict) or blob.get("format") != PROTOTYPE_FORMAT:
+        got = blob.get("format") if isinstance(blob, dict) else type(blob).__name__
+        raise ValueError(f"{path}: field 'format' is {got!r}, expected {PROTOTYPE_FORMAT!r}")
+    centers = blob.get("centers")
+    if (
+        not isinstance(centers, torch.Tensor)
+        or centers.dim() != 3
+        or centers.shape[-1] not in (2, 3)
+    ):
+        raise ValueError(f"{path}: field 'centers' must be a [M, H, 2|3] tensor")
+    if not torch.isfinite(centers).all():
+        raise ValueError(f"{path}: field 'centers' holds non-finite values")
+    return centers
+
+
+def default_prototypes_path():
+    """The shipped prototypes (k = 9, fitted on NGSIM train/ windows by
+    ``marl-edit pretrain anchors``)."""
+    from pathlib import Path
+
+    return Path(__file__).resolve().parent.parent / "assets" / "anchors_ngsim_k9.pt"

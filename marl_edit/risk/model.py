@@ -34,23 +34,44 @@ agents can compute them once (:meth:`AnchorRisk.anchors`) and pass them to every
 from __future__ import annotations
 
 import dataclasses
+import enum
 
 import torch
 
-from marl_edit.risk.anchors import Anchors, GridAnchorConfig, grid_anchors, virtual_lane_scenario
+from marl_edit.risk.anchors import (
+    Anchors,
+    GridAnchorConfig,
+    default_prototypes_path,
+    grid_anchors,
+    load_prototypes,
+    place_prototypes,
+    virtual_lane_scenario,
+)
 from marl_edit.scenario import Scenario
 from marl_edit.sim import lanes as L
 from marl_edit.sim.collision import _CORNER_SIGNS, box_corners, overlap_with
 
-__all__ = ["AnchorRisk", "RiskConfig", "RiskResult", "reward"]
+__all__ = ["AnchorKind", "AnchorRisk", "RiskConfig", "RiskResult", "reward"]
+
+
+class AnchorKind(enum.Enum):
+    """Which anchors :class:`AnchorRisk` generates when none are passed."""
+
+    GRID = "grid"
+    """Lane keep / left / right x brake / hold / accelerate, on the scenario's lanes."""
+    CLUSTERED = "clustered"
+    """k-means prototypes of real train futures, placed at the AV's pose."""
 
 
 @dataclasses.dataclass(frozen=True)
 class RiskConfig:
     """Knobs of the anchor risk model."""
 
+    anchor_kind: AnchorKind = AnchorKind.GRID
     anchors: GridAnchorConfig = GridAnchorConfig()
     """Grid anchors generated when none are passed (M = 9, H = 50 by default)."""
+    prototypes: str | None = None
+    """Clustered anchors' prototype file; None = the shipped NGSIM k = 9 prototypes."""
     unsolvable_penalty: float = -1.0
     """Reward of a scenario with no safe anchor (see :func:`reward`)."""
     road_margin: float = 0.0
@@ -365,9 +386,15 @@ class AnchorRisk:
 
     def __init__(self, config: RiskConfig = RiskConfig()):
         self.config = config
+        self._prototypes = None
 
     def anchors(self, scenario: Scenario) -> Anchors:
-        """The grid anchors of ``config.anchors`` for every scenario."""
+        """The configured anchors (grid, or placed prototypes) for every scenario."""
+        if self.config.anchor_kind is AnchorKind.CLUSTERED:
+            if self._prototypes is None:
+                path = self.config.prototypes or default_prototypes_path()
+                self._prototypes = load_prototypes(path)
+            return place_prototypes(self._prototypes, scenario)
         geometry = L.LaneGeometry.from_scenario(virtual_lane_scenario(scenario))
         return grid_anchors(scenario, self.config.anchors, geometry=geometry)
 

@@ -72,13 +72,28 @@ class LaneGeometry:
         )
 
 
+_OFFSETS: dict = {}
+
+
+def _batch_offsets(B: int, n_lanes: int, device: torch.device) -> torch.Tensor:
+    """Cached row offsets b * L of a flattened [B * L, ...] table. Shape: [B]."""
+    key = (B, n_lanes, device)
+    off = _OFFSETS.get(key)
+    if off is None:
+        if len(_OFFSETS) > 64:
+            _OFFSETS.clear()
+        off = _OFFSETS[key] = torch.arange(0, B * n_lanes, n_lanes, device=device)
+    return off
+
+
 def _gather_lane(t: torch.Tensor, lane: torch.Tensor) -> torch.Tensor:
     """t [B, L, ...], lane [B, K...] -> [B, K..., ...] (lane -1 reads lane 0; mask it yourself)."""
     B, n_lanes = t.shape[:2]
-    offset = torch.arange(0, B * n_lanes, n_lanes, device=t.device)
-    flat = (lane.clamp(min=0) + offset.view(-1, *([1] * (lane.dim() - 1)))).reshape(-1)
-    out = t.reshape(B * n_lanes, *t.shape[2:]).index_select(0, flat)
-    return out.view(*lane.shape, *t.shape[2:])
+    offset = _batch_offsets(B, n_lanes, t.device).view(-1, *([1] * (lane.dim() - 1)))
+    flat = (lane.clamp(min=0) + offset).view(-1)
+    return (
+        t.reshape(B * n_lanes, *t.shape[2:]).index_select(0, flat).view(*lane.shape, *t.shape[2:])
+    )
 
 
 def _project_segments(g: torch.Tensor, point: torch.Tensor):

@@ -128,6 +128,9 @@ def rollout(
         ts = torch.tensor(target_speeds, dtype=dtype, device=dev)
         meta_state = C.init_meta_state(state[:, :1, 3], ego_lane[:, None], ts)
 
+    # rows 0..N-1: agents (AV first), rows N..N+R-1: undrivable regions
+    box_buf = torch.cat([torch.cat([state[..., :3], size], -1), regions], 1)
+    valid_buf = torch.cat([valid, sc.region_valid], 1)
     ego_hist = [state[:, 0]]
     agents_hist, valid_hist = [state], [valid]
     actions, collisions, offroads = [], [], []
@@ -193,17 +196,18 @@ def rollout(
             next_valid = next_valid | reactive_mask
             cand = L.lane_candidates(r_lane, r_target, sc.lane_left, sc.lane_right, sc.lane_succ)
             r_lane = L.track_lane(geom, r_lane, cand, next_state[..., :2])
-        next_state = torch.cat([ego_next[:, None], next_state[:, 1:]], 1)
-        next_valid = torch.cat([torch.ones_like(next_valid[:, :1]), next_valid[:, 1:]], 1)
+        next_state = next_state.clone()
+        next_state[:, 0] = ego_next
+        next_valid = next_valid.clone()
+        next_valid[:, 0] = True
 
-        # Safety checks of the AV after the step.
-        ego_box = torch.cat([ego_next[:, None, :3], size[:, :1]], -1)  # [B, 1, 5]
-        agent_box = torch.cat([next_state[:, 1:, :3], size[:, 1:]], -1)
-        targets = torch.cat([agent_box, regions], 1)
-        targets_valid = torch.cat([next_valid[:, 1:], sc.region_valid], 1)
-        overlap = overlap_with(ego_box, targets, targets_valid)[:, 0]  # [B, N - 1 + R]
+        # Safety checks of the AV after the step: one [B, N + R] box table, refreshed in place.
+        box_buf[:, 0, :3] = ego_next[:, :3]
+        box_buf[:, 1:N, :3] = next_state[:, 1:, :3]
+        valid_buf[:, :N] = next_valid
+        overlap = overlap_with(box_buf[:, :1], box_buf[:, 1:], valid_buf[:, 1:])[:, 0]
         coll = overlap.any(-1) & ~done
-        corners = box_corners(ego_box)[:, 0]  # [B, 4, 2]
+        corners = box_corners(box_buf[:, :1])[:, 0]  # [B, 4, 2]
         off = ~L.on_road(geom, corners).all(-1)
         new_hit = overlap.long().argmax(-1)
         code = torch.where(new_hit < N - 1, new_hit + 1, -(1 + new_hit - (N - 1)))
