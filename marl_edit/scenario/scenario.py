@@ -426,20 +426,3 @@ class Scenario:
             loc = tuple(int(i) for i in (lv[..., 1:] > lv[..., :-1]).nonzero()[0].tolist())
             raise ScenarioError(f"{where}field 'lane_valid' is not a prefix mask at {loc}")
         return self
-
-
-def empty_map(
-    batch: int, *, device: torch.device | str = "cpu", dtype: torch.dtype = torch.float32
-) -> dict:
-    """Map fields for B scenarios with no lanes and no regions (one padded lane/region slot)."""
-    return {
-        "lane_xy": torch.zeros(batch, 1, 2, 2, dtype=dtype, device=device),
-        "lane_valid": torch.zeros(batch, 1, 2, dtype=torch.bool, device=device),
-        "lane_width": torch.zeros(batch, 1, dtype=dtype, device=device),
-        "lane_speed_limit": torch.zeros(batch, 1, dtype=dtype, device=device),
-        "lane_left": torch.full((batch, 1), -1, dtype=torch.long, device=device),
-        "lane_right": torch.full((batch, 1), -1, dtype=torch.long, device=device),
-        "lane_succ": torch.full((batch, 1, 1), -1, dtype=torch.long, device=device),
-        "region_box": torch.zeros(batch, 1, 5, dtype=dtype, device=device),
-        "region_valid": torch.zeros(batch, 1, dtype=torch.bool, device=device),
-    }

@@ -253,12 +253,6 @@ def _swap_ego_for_idm(env, rng, cfg: TrafficConfig):
     return idm
 
 
-def _vehicle_type(v) -> int:
-    from highway_env.vehicle.objects import Obstacle
-
-    return int(AgentType.STATIC if isinstance(v, Obstacle) else AgentType.CAR)
-
-
 def record(world: str, seed: int, cfg: TrafficConfig = TrafficConfig()) -> dict:
     """Simulate one highway-env scenario and return numpy arrays of one window (B axis absent)."""
     rng = np.random.default_rng(seed)
