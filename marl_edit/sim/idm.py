@@ -125,10 +125,11 @@ def _gather(t: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
 
 
 def _closing(
-    vel_self: torch.Tensor, vel_front: torch.Tensor, yaw_self: torch.Tensor
+    v_self: torch.Tensor, v_front: torch.Tensor, yaw_self: torch.Tensor, yaw_front: torch.Tensor
 ) -> torch.Tensor:
-    e = torch.stack([torch.cos(yaw_self), torch.sin(yaw_self)], -1)
-    return ((vel_self - vel_front) * e).sum(-1)
+    """Closing speed projected on the follower's heading (``IDMVehicle.desired_gap``):
+    dv = (v_s e_s - v_f e_f) . e_s = v_s - v_f cos(psi_f - psi_s)."""
+    return v_self - v_front * torch.cos(yaw_front - yaw_self)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -140,11 +141,6 @@ class TrafficView:
     speed: torch.Tensor  # [B, N]
     valid: torch.Tensor  # [B, N]
     target_speed: torch.Tensor  # [B, N] (replayed agents: their own speed)
-    velocity: torch.Tensor = dataclasses.field(init=False)  # [B, N, 2] speed * (cos, sin)
-
-    def __post_init__(self):
-        heading = torch.stack([torch.cos(self.yaw), torch.sin(self.yaw)], -1)
-        object.__setattr__(self, "velocity", self.speed[..., None] * heading)
 
 
 def _pair_accel(
@@ -157,11 +153,11 @@ def _pair_accel(
     p: IDMParams,
 ) -> torch.Tensor:
     """IDM acceleration of agents ``ego`` [B, K] behind ``front`` [B, K]; 0 where not ego_ok."""
-    vel = view.velocity
-    closing = _closing(_gather(vel, ego), _gather(vel, front), _gather(view.yaw, ego))
-    a = idm_acceleration(
-        _gather(view.speed, ego), _gather(view.target_speed, ego), front_gap, closing, has_front, p
+    speed = _gather(view.speed, ego)
+    closing = _closing(
+        speed, _gather(view.speed, front), _gather(view.yaw, ego), _gather(view.yaw, front)
     )
+    a = idm_acceleration(speed, _gather(view.target_speed, ego), front_gap, closing, has_front, p)
     return torch.where(ego_ok, a, torch.zeros_like(a))
 
 

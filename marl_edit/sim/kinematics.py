@@ -41,12 +41,17 @@ def bicycle_step(
     Shape: state [..., 4]; accel, steer broadcastable to [...]. Returns [..., 4].
     """
     x, y, yaw, v = state.unbind(-1)
-    accel = clip_accel(v, torch.as_tensor(accel, dtype=state.dtype, device=state.device))
-    beta = torch.atan(
-        0.5 * torch.tan(torch.as_tensor(steer, dtype=state.dtype, device=state.device))
-    )
-    x = x + v * torch.cos(yaw + beta) * dt
-    y = y + v * torch.sin(yaw + beta) * dt
+    if not isinstance(accel, torch.Tensor):
+        accel = torch.as_tensor(accel, dtype=state.dtype, device=state.device)
+    if not isinstance(steer, torch.Tensor):
+        steer = torch.as_tensor(steer, dtype=state.dtype, device=state.device)
+    accel = clip_accel(v, accel)
+    beta = torch.atan(0.5 * torch.tan(steer))
+    heading = yaw + beta
+    x = x + v * torch.cos(heading) * dt
+    y = y + v * torch.sin(heading) * dt
     yaw = yaw + v * torch.sin(beta) / half_length * dt
     v = v + accel * dt
+    if x.shape == y.shape == yaw.shape == v.shape:
+        return torch.stack((x, y, yaw, v), -1)
     return torch.stack(torch.broadcast_tensors(x, y, yaw, v), -1)

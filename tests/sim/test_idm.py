@@ -201,9 +201,10 @@ def test_idm_matches_highway_env_on_scripted_scenes(p):
     # the unclipped IDM law on the leader found by neighbours_on_lane
     nb = idm.neighbours_on_lane(geom, lane, view.xy[:, :1], index, view.xy, view.valid)
     assert torch.where(nb.has_front, nb.front, -1)[:, 0].tolist() == leader  # the same leader
-    front_vel = view.velocity.gather(1, nb.front[..., None].expand(B, 1, 2))
+    velocity = view.speed[..., None] * torch.stack([torch.cos(view.yaw), torch.sin(view.yaw)], -1)
+    front_vel = velocity.gather(1, nb.front[..., None].expand(B, 1, 2))
     heading = torch.stack([torch.cos(view.yaw[:, :1]), torch.sin(view.yaw[:, :1])], -1)
-    closing = ((view.velocity[:, :1] - front_vel) * heading).sum(-1)  # dv . e_self
+    closing = ((velocity[:, :1] - front_vel) * heading).sum(-1)  # dv . e_self (vector form)
     raw = idm.idm_acceleration(
         view.speed[:, :1], view.target_speed[:, :1], nb.front_gap, closing, nb.has_front, p
     )[:, 0].numpy()
