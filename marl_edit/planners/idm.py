@@ -57,7 +57,9 @@ class IDMPlanner:
         if self._target_lane is None:
             self._target_lane = lane.clone()
         state = obs.ego[:, None]
-        target = C.follow_road(geom, sc.lane_succ, self._target_lane, state[..., :2], self._route)
+        xy = state[..., :2]
+        s_t, lat_t, _ = L.project(geom, self._target_lane, xy)  # reused while the target holds
+        target = C.follow_road(geom, sc.lane_succ, self._target_lane, xy, self._route, s=s_t)
         limit = L._gather_lane(sc.lane_speed_limit, lane)[:, 0]
         v0 = torch.where(limit > 0, torch.minimum(self._v0, limit), self._v0)
         target_speed = obs.agent_state[..., 3].clone()
@@ -75,7 +77,9 @@ class IDMPlanner:
             target = idm.mobil_decision(
                 geom, sc.lane_left, sc.lane_right, lane, target, index, view, self.params, decide
             )
+        if bool((target != self._target_lane).any()):  # a new target lane: project again
+            s_t, lat_t, _ = L.project(geom, target, xy)
         accel = idm.idm_step(geom, lane, target, index, view, self.params)
-        steer = C.steering_control(geom, target, state)
+        steer = C.steering_control(geom, target, state, coords=(s_t, lat_t))
         self._target_lane = target
         return torch.stack([accel[:, 0], steer[:, 0]], -1)

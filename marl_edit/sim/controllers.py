@@ -60,7 +60,10 @@ def speed_control(speed: torch.Tensor, target_speed: torch.Tensor) -> torch.Tens
 
 
 def steering_control(
-    geom: L.LaneGeometry, target_lane: torch.Tensor, state: torch.Tensor
+    geom: L.LaneGeometry,
+    target_lane: torch.Tensor,
+    state: torch.Tensor,
+    coords: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> torch.Tensor:
     """highway-env's cascaded lateral controller on the target lane. state [B, K, 4] -> steer [B, K].
 
@@ -70,7 +73,7 @@ def steering_control(
     beta = asin(clip(l/2 / v * psi_dot_cmd, -1, 1));  delta = atan(2 tan beta), clipped
     """
     xy, yaw, v = state[..., :2], state[..., 2], state[..., 3]
-    s, lat, _ = L.project(geom, target_lane, xy)
+    s, lat = coords if coords is not None else L.project(geom, target_lane, xy)[:2]
     future_heading = L.heading_at(geom, target_lane, s + v * TAU_PURSUIT)
     lat_speed_cmd = -KP_LATERAL * lat
     heading_cmd = torch.asin(torch.clamp(lat_speed_cmd / not_zero(v), -1, 1))
@@ -87,13 +90,16 @@ def follow_road(
     target_lane: torch.Tensor,
     xy: torch.Tensor,
     route_choice: torch.Tensor | None = None,
+    s: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Switch the target lane to a successor past ``length - VEHICLE_LENGTH / 2`` (``follow_road``).
 
     lane_succ [B, L, S]; target_lane [B, K]; xy [B, K, 2]; route_choice [B, K, L] optional score
-    (lower = preferred) to pick among several successors (default: the first). Returns [B, K].
+    (lower = preferred) to pick among several successors (default: the first); ``s`` [B, K] the
+    arc length of xy on target_lane if already known. Returns [B, K].
     """
-    s, _, _ = L.project(geom, target_lane, xy)
+    if s is None:
+        s = L.project(geom, target_lane, xy)[0]
     length = L._gather_lane(geom.lane_length, target_lane)
     succ = L._gather_lane(lane_succ, target_lane)  # [B, K, S]
     has = succ >= 0

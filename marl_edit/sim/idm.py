@@ -61,9 +61,13 @@ def neighbours_on_lane(
     agent_xy: torch.Tensor,
     agent_valid: torch.Tensor,
 ) -> Neighbours:
-    """lane, self_index [B, K]; self_xy [B, K, 2]; agent_xy [B, N, 2]; agent_valid [B, N]."""
-    s_self, _, _ = L.project(geom, lane, self_xy)  # [B, K]
+    """lane, self_index [B, K]; self_xy [B, K, 2]; agent_xy [B, N, 2]; agent_valid [B, N].
+
+    ``self_xy`` must be ``agent_xy`` at ``self_index`` (the vehicle is one of the agents); its own
+    arc length is read from the projection of all agents.
+    """
     s, lat = L.project_many(geom, lane, agent_xy)  # [B, K, N]
+    s_self = s.gather(-1, self_index[..., None]).squeeze(-1)  # [B, K]
     width = L._gather_lane(geom.width, lane)[..., None]
     length = L._gather_lane(geom.lane_length, lane)[..., None]
     n = agent_xy.shape[1]
