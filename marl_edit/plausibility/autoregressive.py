@@ -2,11 +2,14 @@
 
     c    = ContextEncoder(history, other agents, lanes)       (a narrower one than the CVAE's)
     h_0  = tanh(W c)
-    h_t  = GRU(h_{t-1}, [d_{t-1}, valid_{t-1}])
+    h_t  = GRU(h_{t-1}, [d_{t-1}, valid_{t-1}, x_{t-1} / 20 m, t / H])
     p(d_t | d_<t, c) = N(d_{t-1} + mu(h_t, c), sigma(h_t, c)),   sigma = min_std + exp(.)
 
-with d_0 the last history displacement (x_now - x_{now-1}). The mean is a residual on "keep the
-previous displacement" (constant velocity), so the network learns accelerations and turns.
+with d_0 the last history displacement (x_now - x_{now-1}) and x_{t-1} the previous position in
+the agent frame (x_0 = 0). The mean is a residual on "keep the previous displacement" (constant
+velocity), so the network learns accelerations and turns; the position input lets it notice a
+sustained departure from what the history implies (driving backwards, running far ahead), which
+the displacement alone shows only at its first step.
 Invalid previous steps enter as zeros with their valid flag 0; invalid targets are masked.
 
 **Score** = negative log-likelihood of the observed future [nats],
@@ -29,7 +32,7 @@ from torch import nn
 
 from marl_edit.plausibility.base import ModelKind, PlausibilityModel, gaussian_nll
 from marl_edit.plausibility.context import ContextEncoder, mlp
-from marl_edit.plausibility.features import AgentFeatures, FeatureConfig
+from marl_edit.plausibility.features import POS_SCALE, AgentFeatures, FeatureConfig
 
 LOGSTD_RANGE = (-6.0, 3.0)
 
@@ -51,7 +54,9 @@ class ARConfig:
 
     def __post_init__(self):
         if self.dim < 1 or self.heads < 1 or self.dim % self.heads:
-            raise ValueError(f"dim must be a positive multiple of heads, got {self.dim}, {self.heads}")
+            raise ValueError(
+                f"dim must be a positive multiple of heads, got {self.dim}, {self.heads}"
+            )
         if self.hidden < 1 or not self.min_std > 0 or self.temperature < 0:
             raise ValueError("hidden >= 1, min_std > 0 and temperature >= 0 required")
 
@@ -66,17 +71,27 @@ class ARModel(PlausibilityModel):
         D, W = config.dim, config.hidden
         self.encoder = ContextEncoder(config.features.history_steps, D, config.heads)
         self.init = nn.Linear(D, W)
-        self.gru = nn.GRU(3, W, batch_first=True)
-        self.head = mlp([W + D, W, 4])
+        self.gru = nn.GRU(6, W, batch_first=True)
+        # head MLP on [h_t, c]; its first layer is split as W_h h_t + W_c c so that the context
+        # part is computed once per sample, not once per step
+        self.head_h = nn.Linear(W, W)
+        self.head_c = nn.Linear(D, W, bias=False)
+        self.head = mlp([W, W, 4])
 
-    def _inputs(self, prev: torch.Tensor, prev_ok: torch.Tensor) -> torch.Tensor:
-        """[B, S, 2], [B, S] -> GRU inputs [B, S, 3]."""
-        return torch.cat([prev * prev_ok[..., None], prev_ok[..., None].to(prev.dtype)], -1)
+    def _inputs(
+        self, prev: torch.Tensor, prev_ok: torch.Tensor, pos: torch.Tensor, t: torch.Tensor
+    ) -> torch.Tensor:
+        """prev displacement [B, S, 2], its validity [B, S], previous position [B, S, 2] [m],
+        step index [S] -> GRU inputs [B, S, 6]."""
+        ok = prev_ok[..., None].to(prev.dtype)
+        tt = (t.to(prev.dtype) / self.horizon)[None, :, None].expand(prev.shape[0], -1, 1)
+        return torch.cat([prev * ok, ok, pos * ok / POS_SCALE, tt], -1)
 
     def _head(self, out: torch.Tensor, c: torch.Tensor, prev: torch.Tensor):
         """GRU outputs [B, S, W] (or [B, W]) + context -> mean, std of d_t [m]."""
-        cc = c[:, None].expand(-1, out.shape[1], -1) if out.dim() == 3 else c
-        p = self.head(torch.cat([out, cc], -1))
+        cc = self.head_c(c)
+        cc = cc[:, None] if out.dim() == 3 else cc
+        p = self.head(torch.relu(self.head_h(out) + cc))
         mean = prev + p[..., :2]
         std = self.config.min_std + torch.exp(p[..., 2:].clamp(*LOGSTD_RANGE))
         return mean, std
@@ -86,8 +101,10 @@ class ARModel(PlausibilityModel):
         last_ok = f.hist_valid[:, -1] & f.hist_valid[:, -2]
         prev = torch.cat([f.last_disp[:, None], f.disp[:, :-1]], 1)
         prev_ok = torch.cat([last_ok[:, None], f.disp_valid[:, :-1]], 1)
+        pos = torch.cat([torch.zeros_like(f.future[:, :1]), f.future[:, :-1]], 1)
+        t = torch.arange(self.horizon, device=c.device)
         h0 = torch.tanh(self.init(c))[None]
-        out, _ = self.gru(self._inputs(prev, prev_ok), h0)
+        out, _ = self.gru(self._inputs(prev, prev_ok, pos, t), h0)
         return self._head(out, c, prev * prev_ok[..., None])
 
     def score_features(self, f: AgentFeatures) -> torch.Tensor:
@@ -100,15 +117,20 @@ class ARModel(PlausibilityModel):
         if z is None:
             z = torch.randn((B, H, 2), generator=generator, dtype=c.dtype, device=c.device)
         elif z.shape != (B, H, 2):
-            raise ValueError(f"z must have shape [{B}, {H}, 2] (noise per step), got {tuple(z.shape)}")
+            raise ValueError(
+                f"z must have shape [{B}, {H}, 2] (noise per step), got {tuple(z.shape)}"
+            )
         h = torch.tanh(self.init(c))[None]
         prev = f.last_disp
-        ok = torch.ones(B, dtype=torch.bool, device=c.device)
+        pos = torch.zeros_like(prev)
+        ok = torch.ones(B, 1, dtype=torch.bool, device=c.device)
         out = []
         for t in range(H):  # over steps only; the batch is one tensor
-            o, h = self.gru(self._inputs(prev[:, None], ok[:, None]), h)
+            tt = torch.full((1,), t, device=c.device)
+            o, h = self.gru(self._inputs(prev[:, None], ok, pos[:, None], tt), h)
             mean, std = self._head(o[:, 0], c, prev)
             prev = mean + self.config.temperature * std * z[:, t].to(c.dtype)
+            pos = pos + prev
             out.append(prev)
         return torch.stack(out, 1)
 

@@ -130,11 +130,11 @@ class PlausibilityModel(nn.Module, abc.ABC):
         return self.config.features.horizon
 
     def features(self, scenario: Scenario, agent_index: int | torch.Tensor) -> AgentFeatures:
-        """Agent-frame network inputs (cast to the model's dtype)."""
-        dtype = next(self.parameters()).dtype
-        if scenario.dtype != dtype:
-            scenario = scenario.to(dtype=dtype)
-        return extract(scenario, agent_index, self.feature_config)
+        """Agent-frame network inputs, extracted in the scenario's dtype (so float64 world
+        coordinates far from the origin lose nothing), then cast to the model's dtype."""
+        p = next(self.parameters())
+        f = extract(scenario.to(p.device), agent_index, self.feature_config)
+        return f if f.hist.dtype == p.dtype else f.to(dtype=p.dtype)
 
     # -- per-feature implementations
     @abc.abstractmethod
@@ -207,6 +207,9 @@ def atomic_save(obj, path: str | os.PathLike) -> Path:
     try:
         with os.fdopen(fd, "wb") as f:
             torch.save(obj, f)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp creates 0600; give the usual file mode
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

@@ -47,8 +47,8 @@ class PolylineEncoder(nn.Module):
 
     def __init__(self, in_dim: int, dim: int, point_dim: int = 32):
         super().__init__()
-        self.point = mlp([in_dim, point_dim, dim], last_act=True)
-        self.out = nn.Linear(dim, dim)
+        self.point = mlp([in_dim, point_dim, point_dim], last_act=True)
+        self.out = nn.Linear(point_dim, dim)
 
     def forward(self, x: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         g, ok = masked_max(self.point(x), valid)

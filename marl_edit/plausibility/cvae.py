@@ -32,8 +32,11 @@ any latent (a 3 m teleport, a 1 Hz zig-zag) pays in the reconstruction term; one
 only from a latent the prior finds unlikely given the history (x1.8 speed, driving backwards)
 pays in the KL term.
 
-**Sampling** draws z from the prior (or takes a given z) and returns the decoder's *mean*
-displacements: a smooth trajectory, the observation noise is not added.
+**Sampling** draws z from the prior (or takes a given z) and decodes it:
+d_t = mean_t + tau sigma_t eps_t with tau = ``sample_noise`` (default 0.5; 0 gives the smooth
+decoder mean). Real logs carry measurement noise that survives the realism metric's smoothing;
+a little decoder noise makes the sampled accel/jerk histograms match them better (tau was chosen
+on a validation split of train/ files).
 """
 
 from __future__ import annotations
@@ -69,14 +72,20 @@ class CVAEConfig:
     """Free-bits floor per latent dimension [nats] (training only)."""
     kl_warmup: float = 5.0
     """Epochs over which the KL weight ramps from 0 to 1 (training only; 0 = no annealing)."""
+    sample_noise: float = 0.5
+    """tau in ``sample``: d = mean + tau sigma eps (0 = the decoder mean, a smooth path)."""
 
     def __post_init__(self):
         if self.dim < 1 or self.heads < 1 or self.dim % self.heads:
-            raise ValueError(f"dim must be a positive multiple of heads, got {self.dim}, {self.heads}")
+            raise ValueError(
+                f"dim must be a positive multiple of heads, got {self.dim}, {self.heads}"
+            )
         if self.hidden < 1 or self.z_dim < 1:
             raise ValueError(f"hidden and z_dim must be >= 1, got {self.hidden}, {self.z_dim}")
         if not (self.min_std > 0 and self.free_bits >= 0 and self.kl_warmup >= 0):
             raise ValueError("min_std > 0, free_bits >= 0 and kl_warmup >= 0 required")
+        if self.sample_noise < 0:
+            raise ValueError(f"sample_noise must be >= 0, got {self.sample_noise}")
 
 
 class CVAE(PlausibilityModel):
@@ -128,8 +137,13 @@ class CVAE(PlausibilityModel):
             eps = torch.randn(mu_p.shape, generator=generator, dtype=mu_p.dtype, device=mu_p.device)
             z = mu_p + torch.exp(ls_p) * eps
         elif z.shape != (f.batch_size, self.config.z_dim):
-            raise ValueError(f"z must have shape [{f.batch_size}, {self.config.z_dim}], got {tuple(z.shape)}")
-        mean, _ = self.decode(z.to(c.dtype), c, f)
+            raise ValueError(
+                f"z must have shape [{f.batch_size}, {self.config.z_dim}], got {tuple(z.shape)}"
+            )
+        mean, std = self.decode(z.to(c.dtype), c, f)
+        if self.config.sample_noise > 0:
+            eps = torch.randn(mean.shape, generator=generator, dtype=mean.dtype, device=mean.device)
+            mean = mean + self.config.sample_noise * std * eps
         return mean
 
     def loss(self, f: AgentFeatures, generator: torch.Generator, progress: float) -> dict:

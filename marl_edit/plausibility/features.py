@@ -84,9 +84,7 @@ class FeatureConfig:
                 f"history_steps and horizon must be >= 1, got {self.history_steps}, {self.horizon}"
             )
         if self.agent_stride < 1 or self.agent_stride > self.history_steps:
-            raise ValueError(
-                f"agent_stride must be in [1, history_steps], got {self.agent_stride}"
-            )
+            raise ValueError(f"agent_stride must be in [1, history_steps], got {self.agent_stride}")
         if self.max_agents < 1 or self.max_lanes < 1 or self.lane_points < 2:
             raise ValueError(
                 "max_agents, max_lanes >= 1 and lane_points >= 2 required, got "
@@ -153,11 +151,18 @@ class AgentFeatures:
             out[f.name] = torch.cat(vals, 0) if isinstance(vals[0], torch.Tensor) else vals[0]
         return AgentFeatures(**out)
 
-    def to(self, device: torch.device | str) -> AgentFeatures:
+    def to(
+        self, device: torch.device | str | None = None, dtype: torch.dtype | None = None
+    ) -> AgentFeatures:
+        """Move to a device; ``dtype`` converts the float fields only."""
         out = {}
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
-            out[f.name] = v.to(device) if isinstance(v, torch.Tensor) else v
+            if isinstance(v, torch.Tensor):
+                v = v.to(device) if device is not None else v
+                if dtype is not None and v.is_floating_point():
+                    v = v.to(dtype)
+            out[f.name] = v
         return AgentFeatures(**out)
 
 
@@ -236,14 +241,20 @@ def extract(
     psi0 = sc.agent_yaw[ar, ai, t0]  # [B]
     c, s = torch.cos(psi0), torch.sin(psi0)
 
-    # -- history window of every agent, in the target frame
+    # -- history window of every agent, in the target frame (a slice, padded where it starts
+    #    before the scenario's first step)
     hsteps = torch.arange(t0 - cfg.history_steps, t0 + 1, device=dev)
-    h_in = (hsteps >= 0) & (hsteps < T)
-    hidx = hsteps.clamp(0, T - 1)
-    a_xy = sc.agent_xy[:, :, hidx]  # [B, N, Th, 2]
-    a_yaw = sc.agent_yaw[:, :, hidx]
-    a_v = sc.agent_speed[:, :, hidx]
-    a_valid = sc.agent_valid[:, :, hidx] & h_in
+    lo = max(0, t0 - cfg.history_steps)
+    n_pad = Th - (t0 + 1 - lo)
+    a_xy = sc.agent_xy[:, :, lo : t0 + 1]  # [B, N, Th', 2]
+    a_yaw = sc.agent_yaw[:, :, lo : t0 + 1]
+    a_v = sc.agent_speed[:, :, lo : t0 + 1]
+    a_valid = sc.agent_valid[:, :, lo : t0 + 1]
+    if n_pad:
+        a_xy = torch.cat([a_xy.new_zeros(B, N, n_pad, 2), a_xy], 2)
+        a_yaw = torch.cat([a_yaw.new_zeros(B, N, n_pad), a_yaw], 2)
+        a_v = torch.cat([a_v.new_zeros(B, N, n_pad), a_v], 2)
+        a_valid = torch.cat([a_valid.new_zeros(B, N, n_pad), a_valid], 2)
     a_xy = rotate(a_xy - p0[:, None, None], c[:, None, None], s[:, None, None])
     a_dyaw = a_yaw - psi0[:, None, None]
 
@@ -270,19 +281,19 @@ def extract(
     last_disp = (t_xy[:, -1] - t_xy[:, -2]) * last_ok[:, None]
 
     # -- other agents: nearest over the history
-    dist = a_xy.norm(dim=-1)  # [B, N, Th]
+    dist = (a_xy * a_xy).sum(-1)  # squared distances [B, N, Th]
     dist = torch.where(a_valid, dist, torch.full_like(dist, math.inf)).amin(-1)  # [B, N]
     dist[ar, ai] = math.inf
-    dist = torch.where(dist <= cfg.agent_radius, dist, torch.full_like(dist, math.inf))
+    dist = torch.where(dist <= cfg.agent_radius**2, dist, torch.full_like(dist, math.inf))
     sub = torch.arange(Th - 1, -1, -cfg.agent_stride, device=dev).flip(0)  # history rows kept
     Ta = sub.numel()
     ka = min(cfg.max_agents, N)
     key, order = torch.topk(dist, ka, dim=1, largest=False, sorted=True)  # [B, ka]
     present = torch.isfinite(key)
-    o_xy = a_xy[:, :, sub].gather(1, order[:, :, None, None].expand(-1, -1, Ta, 2))
-    o_dyaw = a_dyaw[:, :, sub].gather(1, order[:, :, None].expand(-1, -1, Ta))
-    o_v = a_v[:, :, sub].gather(1, order[:, :, None].expand(-1, -1, Ta))
-    o_valid = a_valid[:, :, sub].gather(1, order[:, :, None].expand(-1, -1, Ta))
+    o_xy = a_xy.gather(1, order[:, :, None, None].expand(-1, -1, Th, 2))[:, :, sub]
+    o_dyaw = a_dyaw.gather(1, order[:, :, None].expand(-1, -1, Th))[:, :, sub]
+    o_v = a_v.gather(1, order[:, :, None].expand(-1, -1, Th))[:, :, sub]
+    o_valid = a_valid.gather(1, order[:, :, None].expand(-1, -1, Th))[:, :, sub]
     o_valid = o_valid & present[..., None]
     o_size = sc.agent_size.gather(1, order[..., None].expand(-1, -1, 2))  # [B, ka, 2]
     rel_t = (hsteps[sub] - t0).to(dtype) / max(1, cfg.history_steps)  # [Ta]
@@ -355,12 +366,12 @@ def _lane_tokens(
     dev, dtype = sc.device, sc.dtype
     M = cfg.lane_points
     kl = min(cfg.max_lanes, L)
-    n_pts = sc.lane_valid.sum(-1)  # [B, L] (valid points are a prefix)
+    # valid points are a prefix of each row; a uint8 view of the bools avoids a cast copy
+    n_pts = sc.lane_valid.view(torch.uint8).sum(-1, dtype=torch.int32).long()  # [B, L]
     nseg = (n_pts - 1).clamp(min=0)
     if P < 2 or not bool((nseg > 0).any()):
         z = torch.zeros(B, cfg.max_lanes, M, LANE_DIM, dtype=dtype, device=dev)
         return z, torch.zeros(B, cfg.max_lanes, M, dtype=torch.bool, device=dev)
-    Q = P - 1
     # compact list of the real segments, ordered by (scenario, lane, segment)
     counts = nseg.reshape(-1)  # [B L]
     first = torch.cumsum(counts, 0) - counts  # position of each lane's first segment
@@ -389,7 +400,9 @@ def _lane_tokens(
     is_best = d2 <= lane_d2.index_select(0, lane_id)
     big = torch.full((B * L,), K, dtype=torch.long, device=dev)
     best = big.scatter_reduce(0, lane_id, torch.where(is_best, pos, K), "amin").clamp(max=K - 1)
-    s_proj = (s_start.index_select(0, best) + (t * seg_len).double().index_select(0, best)).view(B, L)
+    s_proj = (s_start.index_select(0, best) + (t * seg_len).double().index_select(0, best)).view(
+        B, L
+    )
 
     key, order = torch.topk(lane_d2.view(B, L), kl, dim=1, largest=False, sorted=True)  # [B, kl]
     lane_ok = torch.isfinite(key)
@@ -415,15 +428,18 @@ def _lane_tokens(
     xy = rotate(a_q + frac[..., None] * u_q - p0[:, None, None], c[:, None, None], s[:, None, None])
     tang = rotate(u_q / l_q.clamp(min=1e-6)[..., None], c[:, None, None], s[:, None, None])
     width = sc.lane_width.gather(1, order)[..., None].expand(-1, -1, M)
-    lanes = torch.cat(
-        [
-            xy / POS_SCALE,
-            tang,
-            (width / WIDTH_SCALE)[..., None] / 2.0,
-            p_ok[..., None].to(dtype),
-        ],
-        -1,
-    ) * p_ok[..., None]
+    lanes = (
+        torch.cat(
+            [
+                xy / POS_SCALE,
+                tang,
+                (width / WIDTH_SCALE)[..., None] / 2.0,
+                p_ok[..., None].to(dtype),
+            ],
+            -1,
+        )
+        * p_ok[..., None]
+    )
     if kl < cfg.max_lanes:
         pad = cfg.max_lanes - kl
         lanes = torch.cat([lanes, lanes.new_zeros(B, pad, M, LANE_DIM)], 1)
