@@ -235,6 +235,38 @@ def cmd_pretrain_anchors(args) -> int:
     return 0
 
 
+def cmd_pretrain_plausibility(args) -> int:
+    import os
+    import shutil
+
+    import yaml
+
+    from marl_edit.plausibility import base
+    from marl_edit.plausibility.base import ModelKind
+    from marl_edit.plausibility.train import pretrain, resolve_config
+
+    overrides = {}
+    for item in args.overrides:
+        if "=" not in item:
+            raise ConfigError(f"override {item!r} is not key=value (e.g. epochs=5)")
+        key, value = item.split("=", 1)
+        overrides[key] = yaml.safe_load(value)
+    cfg = resolve_config(args.config, overrides)
+    t0 = time.perf_counter()
+    paths = pretrain(cfg)
+    for kind, path in paths.items():
+        line = f"{kind.value}: {path}"
+        if args.install:
+            dest = base.default_model_path(ModelKind(kind))
+            tmp = dest.with_name(dest.name + ".tmp")
+            shutil.copyfile(path, tmp)
+            os.replace(tmp, dest)
+            line += f" -> installed as {dest}"
+        print(line)
+    print(f"trained in {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
 def cmd_config(args) -> int:
     cfg = load_config(args.path, SimulateConfig)
     print(json.dumps(to_dict(cfg), indent=2))
@@ -286,6 +318,16 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--dataset", help="a built train dataset folder (default: NGSIM train/)")
     a.add_argument("--out", help="output file (default: the package's shipped prototypes)")
     a.set_defaults(func=cmd_pretrain_anchors)
+
+    pp = ptsub.add_parser("plausibility", help="train the CVAE and autoregressive models")
+    pp.add_argument("--config", help="YAML config (default: configs/plausibility.yaml values)")
+    pp.add_argument(
+        "--install",
+        action="store_true",
+        help="copy the trained model files over the package's shipped defaults",
+    )
+    pp.add_argument("overrides", nargs="*", help="dotted key=value overrides, e.g. epochs=5")
+    pp.set_defaults(func=cmd_pretrain_plausibility)
 
     c = sub.add_parser("check-config", help="validate a simulate config and print it resolved")
     c.add_argument("path")

@@ -95,3 +95,26 @@ def test_shipped_config_loads():
 def test_bad_flag_value_exits_cleanly(capsys):
     assert main(["simulate", "--n", "0"]) == 2
     assert "n must be >= 1" in capsys.readouterr().err
+
+
+@pytest.mark.data
+def test_pretrain_commands_write_loadable_files(tmp_path, capsys, monkeypatch):
+    import torch
+
+    from marl_edit.plausibility.base import load_model
+    from marl_edit.risk import load_prototypes
+    from marl_edit.sources.commonroad import default_data_dir
+
+    if default_data_dir() is None:
+        pytest.skip("NGSIM data not found; set MARL_EDIT_DATA")
+    monkeypatch.setenv("MARL_EDIT_CACHE", str(tmp_path / "cache"))
+    assert main(["pretrain", "anchors", "--k", "4", "--out", str(tmp_path / "a.pt")]) == 0
+    assert load_prototypes(tmp_path / "a.pt").shape == (4, 50, 3)
+    args = ["pretrain", "plausibility", "kind=cvae", "epochs=1", "max_samples=64",
+            "progress=false", f"output={tmp_path / 'pp'}"]
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert "cvae:" in out and "installed" not in out
+    model = load_model(tmp_path / "pp" / "plausibility_cvae.pt")
+    assert isinstance(model, torch.nn.Module)
+    assert main(["pretrain", "plausibility", "epochs=many"]) == 2
