@@ -23,11 +23,10 @@ from highway_env.envs.merge_env import MergeEnv
 from highway_env.road.road import Road, RoadNetwork
 from highway_env.vehicle.controller import MDPVehicle
 
-from marl_edit.scenario import Scenario
 from marl_edit.sim import controllers as C
 from marl_edit.sim import lanes as L
 from marl_edit.sim.kinematics import bicycle_step
-from marl_edit.sources.highway import road_to_map
+from marl_edit.sources.highway import map_scenario
 
 STEPS = 50
 DT = 0.1
@@ -66,30 +65,7 @@ def network(world: str):
     return env.unwrapped.road.network
 
 
-def map_scenario(net) -> tuple[Scenario, object]:
-    """A one-agent placeholder scenario holding the lane map of ``net``."""
-    m = road_to_map(net)
-    f64 = torch.float64
-    one = lambda a, dt=None: torch.as_tensor(a, dtype=dt)[None]  # noqa: E731
-    sc = Scenario(
-        agent_xy=torch.zeros(1, 1, 1, 2, dtype=f64),
-        agent_yaw=torch.zeros(1, 1, 1, dtype=f64),
-        agent_speed=torch.zeros(1, 1, 1, dtype=f64),
-        agent_valid=torch.ones(1, 1, 1, dtype=torch.bool),
-        agent_size=torch.tensor([[[5.0, 2.0]]], dtype=f64),
-        agent_type=torch.zeros(1, 1, dtype=torch.long),
-        lane_xy=one(m.xy, f64),
-        lane_valid=one(m.valid),
-        lane_width=one(m.width, f64),
-        lane_speed_limit=one(m.speed_limit, f64),
-        lane_left=one(m.left),
-        lane_right=one(m.right),
-        lane_succ=one(m.succ),
-        region_box=torch.zeros(1, 1, 5, dtype=f64),
-        region_valid=torch.zeros(1, 1, dtype=torch.bool),
-        t_now=0,
-    )
-    return sc, m
+map_scenario = map_scenario  # (network) -> (Scenario, LaneMap)
 
 
 def highway_env_run(net, lane_index, s0, lat0, speed, speeds, destination):

@@ -448,3 +448,33 @@ def generate(
 
         save(out, cache_path)
     return out.to(device, dtype=dtype)
+
+
+def map_scenario(network, dtype: torch.dtype = torch.float64) -> tuple[Scenario, LaneMap]:
+    """A one-agent placeholder scenario (B = 1) holding the lane map of a highway-env
+    ``RoadNetwork``, with the :class:`LaneMap` that indexes its lanes. For parity checks
+    against highway-env vehicles driving on ``network``."""
+    m = road_to_map(network)
+
+    def one(a, dt=None):
+        return torch.as_tensor(a, dtype=dt)[None]
+
+    sc = Scenario(
+        agent_xy=torch.zeros(1, 1, 1, 2, dtype=dtype),
+        agent_yaw=torch.zeros(1, 1, 1, dtype=dtype),
+        agent_speed=torch.zeros(1, 1, 1, dtype=dtype),
+        agent_valid=torch.ones(1, 1, 1, dtype=torch.bool),
+        agent_size=torch.tensor([[[5.0, 2.0]]], dtype=dtype),
+        agent_type=torch.zeros(1, 1, dtype=torch.long),
+        lane_xy=one(m.xy, dtype),
+        lane_valid=one(m.valid),
+        lane_width=one(m.width, dtype),
+        lane_speed_limit=one(m.speed_limit, dtype),
+        lane_left=one(m.left),
+        lane_right=one(m.right),
+        lane_succ=one(m.succ),
+        region_box=torch.zeros(1, 1, 5, dtype=dtype),
+        region_valid=torch.zeros(1, 1, dtype=torch.bool),
+        t_now=0,
+    )
+    return sc.validate(), m

@@ -21,7 +21,7 @@ from highway_env.envs.merge_env import MergeEnv
 from marl_edit.scenario import Scenario
 from marl_edit.sim import lanes as L
 from marl_edit.sim.observation import KinematicsConfig, kinematics_observation
-from marl_edit.sources.highway import road_to_map
+from marl_edit.sources.highway import map_scenario
 
 ATOL = 1e-5  # highway-env returns float32; our inputs are float64
 IDLE = 1
@@ -29,28 +29,7 @@ MID = 15
 """Observer index inside the traffic of a 30-vehicle highway scene (vehicles ahead and behind)."""
 
 
-def _map_scenario(network, dtype=torch.float64) -> tuple[Scenario, object]:
-    """A one-agent placeholder scenario holding the lane map of ``network`` (as test_parity)."""
-    m = road_to_map(network)
-    one = lambda a, dt=None: torch.as_tensor(a, dtype=dt)[None]  # noqa: E731
-    return Scenario(
-        agent_xy=torch.zeros(1, 1, 1, 2, dtype=dtype),
-        agent_yaw=torch.zeros(1, 1, 1, dtype=dtype),
-        agent_speed=torch.zeros(1, 1, 1, dtype=dtype),
-        agent_valid=torch.ones(1, 1, 1, dtype=torch.bool),
-        agent_size=torch.tensor([[[5.0, 2.0]]], dtype=dtype),
-        agent_type=torch.zeros(1, 1, dtype=torch.long),
-        lane_xy=one(m.xy, dtype),
-        lane_valid=one(m.valid),
-        lane_width=one(m.width, dtype),
-        lane_speed_limit=one(m.speed_limit, dtype),
-        lane_left=one(m.left),
-        lane_right=one(m.right),
-        lane_succ=one(m.succ),
-        region_box=torch.zeros(1, 1, 5, dtype=dtype),
-        region_valid=torch.zeros(1, 1, dtype=torch.bool),
-        t_now=0,
-    ), m
+_map_scenario = map_scenario  # (network, dtype) -> (Scenario, LaneMap)
 
 
 @dataclasses.dataclass

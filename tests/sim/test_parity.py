@@ -7,37 +7,16 @@ from highway_env.road.road import Road, RoadNetwork
 from highway_env.vehicle.controller import MDPVehicle
 from highway_env.vehicle.kinematics import Vehicle
 
-from marl_edit.scenario import Scenario
 from marl_edit.sim import controllers as C
 from marl_edit.sim import lanes as L
 from marl_edit.sim.kinematics import bicycle_step
-from marl_edit.sources.highway import road_to_map
+from marl_edit.sources.highway import map_scenario
 
 STEPS = 50
 DT = 0.1
 
 
-def _map_scenario(network, dtype=torch.float64) -> Scenario:
-    m = road_to_map(network)
-    one = lambda a, dt=None: torch.as_tensor(a, dtype=dt)[None]  # noqa: E731
-    return Scenario(
-        agent_xy=torch.zeros(1, 1, 1, 2, dtype=dtype),
-        agent_yaw=torch.zeros(1, 1, 1, dtype=dtype),
-        agent_speed=torch.zeros(1, 1, 1, dtype=dtype),
-        agent_valid=torch.ones(1, 1, 1, dtype=torch.bool),
-        agent_size=torch.tensor([[[5.0, 2.0]]], dtype=dtype),
-        agent_type=torch.zeros(1, 1, dtype=torch.long),
-        lane_xy=one(m.xy, dtype),
-        lane_valid=one(m.valid),
-        lane_width=one(m.width, dtype),
-        lane_speed_limit=one(m.speed_limit, dtype),
-        lane_left=one(m.left),
-        lane_right=one(m.right),
-        lane_succ=one(m.succ),
-        region_box=torch.zeros(1, 1, 5, dtype=dtype),
-        region_valid=torch.zeros(1, 1, dtype=torch.bool),
-        t_now=0,
-    ), m
+_map_scenario = map_scenario  # (network, dtype) -> (Scenario, LaneMap)
 
 
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
