@@ -40,9 +40,10 @@ cvae:
     lane_back: 10.0
     lane_ahead: 60.0
 ar:
-  dim: 48
+  dim: 32
   heads: 4
-  hidden: 64
+  hidden: 32
   min_std: 0.02
+  max_back_std: 0.3       # [m] cap of the longitudinal std below the mean (backward steps)
   temperature: 1.0
   features: *features

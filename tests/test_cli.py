@@ -110,8 +110,15 @@ def test_pretrain_commands_write_loadable_files(tmp_path, capsys, monkeypatch):
     monkeypatch.setenv("MARL_EDIT_CACHE", str(tmp_path / "cache"))
     assert main(["pretrain", "anchors", "--k", "4", "--out", str(tmp_path / "a.pt")]) == 0
     assert load_prototypes(tmp_path / "a.pt").shape == (4, 50, 3)
-    args = ["pretrain", "plausibility", "kind=cvae", "epochs=1", "max_samples=64",
-            "progress=false", f"output={tmp_path / 'pp'}"]
+    args = [
+        "pretrain",
+        "plausibility",
+        "kind=cvae",
+        "epochs=1",
+        "max_samples=64",
+        "progress=false",
+        f"output={tmp_path / 'pp'}",
+    ]
     assert main(args) == 0
     out = capsys.readouterr().out
     assert "cvae:" in out and "installed" not in out

@@ -65,7 +65,6 @@ def network(world: str):
     return env.unwrapped.road.network
 
 
-map_scenario = map_scenario  # (network) -> (Scenario, LaneMap)
 
 
 def highway_env_run(net, lane_index, s0, lat0, speed, speeds, destination):

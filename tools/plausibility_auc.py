@@ -15,6 +15,7 @@
 Held-out data is only evaluated here; nothing is fitted on it.
 
     python tools/plausibility_auc.py [--cvae PATH] [--ar PATH] [--min-change 0.5] [--seed 0]
+    python tools/plausibility_auc.py --validation    # tuning check on train/ validation files
 """
 
 from __future__ import annotations
@@ -42,6 +43,24 @@ def sample_in_batches(model, sc, generator, batch: int = 256) -> torch.Tensor:
     return torch.cat(out)
 
 
+def validation_table(args) -> None:
+    """Corruption AUCs on the train/ validation files that the pretraining holds out."""
+    from marl_edit.plausibility.evaluation import corruption_aucs
+    from marl_edit.plausibility.train import resolve_config, validation_windows
+
+    win = validation_windows(resolve_config(None, {"dataset": str(args.train_dataset)}))
+    models = {"CVAE": load_model(args.cvae), "AR": load_model(args.ar)}
+    res = {k: corruption_aucs(m, win, args.seed, args.min_change) for k, m in models.items()}
+    print(
+        f"ROC AUC, real vs corrupted futures of agent 0, train/ validation files ({win.batch_size} windows)"
+    )
+    print(f"{'corruption':<20} {'changed':>8} {'CVAE':>7} {'AR':>7}")
+    for name in CORRUPTIONS:
+        n = res["CVAE"][name][1]
+        print(f"{name:<20} {n:>8d} {res['CVAE'][name][0]:>7.3f} {res['AR'][name][0]:>7.3f}")
+    print(f"('changed': windows moved by >= {args.min_change} m by the corruption)")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cvae", type=Path, default=default_model_path("cvae"))
@@ -53,8 +72,16 @@ def main() -> None:
     ap.add_argument("--min-change", type=float, default=0.5)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument(
+        "--validation",
+        action="store_true",
+        help="tuning check: the same AUCs on the validation files of train/ (no heldout/ read)",
+    )
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    if args.validation:
+        validation_table(args)
+        return
     root = args.data or commonroad.default_data_dir()
     if root is None:
         raise SystemExit("NGSIM data not found; pass --data or set MARL_EDIT_DATA")

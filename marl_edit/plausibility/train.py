@@ -183,6 +183,35 @@ def _extract_all(
     return AgentFeatures.cat(parts)
 
 
+def _split(cfg: PlausibilityConfig, rows: torch.Tensor, agents: torch.Tensor, group: torch.Tensor):
+    """Subsample to ``max_samples`` and split by source group; the only draws are from a
+    generator seeded with ``cfg.seed``. Returns (rows, agents, is_val, val_ids)."""
+    gen = torch.Generator().manual_seed(cfg.seed)
+    if cfg.max_samples and rows.numel() > cfg.max_samples:
+        keep = torch.randperm(rows.numel(), generator=gen)[: cfg.max_samples].sort().values
+        rows, agents, group = rows[keep], agents[keep], group[keep]
+    ids = torch.unique(group)
+    n_val = int(math.floor(cfg.val_fraction * ids.numel()))
+    val_ids = ids[torch.randperm(ids.numel(), generator=gen)[:n_val]]
+    return rows, agents, torch.isin(group, val_ids), val_ids
+
+
+def validation_windows(cfg: PlausibilityConfig) -> Scenario:
+    """The NGSIM train/ windows of the validation source files :func:`load_training_data` holds
+    out under ``cfg`` (for tuning on train/ only, e.g. the corruption AUCs)."""
+    from marl_edit.sources import dataset
+
+    path = Path(cfg.dataset).expanduser() if cfg.dataset else default_dataset_path()
+    if not (path / "manifest.json").is_file():
+        raise PlausibilityError(f"{path}: no NGSIM train dataset (run the pretraining first)")
+    ds = dataset.load(path, split=dataset.Split.TRAIN)
+    rows = torch.arange(ds.windows.batch_size)
+    rows, _, is_val, _ = _split(cfg, rows, torch.zeros_like(rows), ds.source.long())
+    if not is_val.any():
+        raise PlausibilityError(f"{path}: val_fraction = {cfg.val_fraction} keeps no file out")
+    return ds.windows.index(rows[is_val])
+
+
 def load_training_data(cfg: PlausibilityConfig, fcfg: FeatureConfig, log=print) -> TrainingData:
     """Scenarios + targets from the configured source, split by source, features extracted."""
     source = cfg.data
@@ -229,14 +258,7 @@ def load_training_data(cfg: PlausibilityConfig, fcfg: FeatureConfig, log=print) 
         rows, agents = _targets(sc)
         group = rows
         desc = f"scenario file {cfg.data_file}"
-    gen = torch.Generator().manual_seed(cfg.seed)
-    if cfg.max_samples and rows.numel() > cfg.max_samples:
-        keep = torch.randperm(rows.numel(), generator=gen)[: cfg.max_samples].sort().values
-        rows, agents, group = rows[keep], agents[keep], group[keep]
-    ids = torch.unique(group)
-    n_val = int(math.floor(cfg.val_fraction * ids.numel()))
-    val_ids = ids[torch.randperm(ids.numel(), generator=gen)[:n_val]]
-    is_val = torch.isin(group, val_ids)
+    rows, agents, is_val, val_ids = _split(cfg, rows, agents, group)
     tr = ~is_val
     plain = _extract_all(sc, rows[tr], agents[tr], fcfg, mirror=False)
     train = plain
