@@ -42,7 +42,7 @@ cvae:
 ar:
   dim: 32
   heads: 4
-  hidden: 32
+  hidden: 64
   min_std: 0.02
   max_back_std: 0.3       # [m] cap of the longitudinal std below the mean (backward steps)
   temperature: 1.0

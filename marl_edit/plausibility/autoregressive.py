@@ -99,7 +99,7 @@ class ARConfig:
     dim: int = 32
     """Width of the context encoder."""
     heads: int = 4
-    hidden: int = 32
+    hidden: int = 64
     """GRU state size."""
     min_std: float = 0.02
     """Floor of the per-step displacement std [m]."""
