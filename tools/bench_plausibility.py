@@ -5,7 +5,10 @@ the shipped CVAE and AR models, and prints the median time per call after warm-u
 baseline run in the same process: the same 256 agents scored one by one in a Python loop.
 Also times ``sample`` (the AR model samples step by step).
 
-    python tools/bench_plausibility.py [--n 256] [--repeats 20] [--threads 1]
+    python tools/bench_plausibility.py [--n 256] [--repeats 20] [--threads N]
+
+``--threads`` defaults to torch's own choice (all cores). On a busy 2-core machine a second
+thread can stall badly; pass ``--threads 1`` there.
 """
 
 from __future__ import annotations
@@ -47,9 +50,10 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=256)
     ap.add_argument("--repeats", type=int, default=20)
-    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     args = ap.parse_args()
-    torch.set_num_threads(args.threads)
+    if args.threads:
+        torch.set_num_threads(args.threads)
     sc, what = windows(args.n)
     singles = [sc.index([i]) for i in range(sc.batch_size)]
     print(f"{sc.batch_size} agents ({what}), torch threads = {torch.get_num_threads()}")
