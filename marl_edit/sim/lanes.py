@@ -118,6 +118,8 @@ def project(geom: LaneGeometry, lane: torch.Tensor, xy: torch.Tensor):
     """
     g = _gather_lane(geom.packed, lane)
     tc, lat, dist2 = _project_segments(g, xy)
+    if g.shape[-2] == 1:  # single-segment lanes (straight maps): nothing to choose
+        return g[..., 0, 6] + tc[..., 0], lat[..., 0], torch.zeros_like(lane)
     seg = dist2.argmin(-1, keepdim=True)
     s = (g[..., 6].gather(-1, seg) + tc.gather(-1, seg)).squeeze(-1)
     return s, lat.gather(-1, seg).squeeze(-1), seg.squeeze(-1)
@@ -127,6 +129,8 @@ def project_many(geom: LaneGeometry, lane: torch.Tensor, xy: torch.Tensor):
     """Coordinates of M points on each of K lanes: lane [B, K], xy [B, M, 2] -> s, lat [B, K, M]."""
     g = _gather_lane(geom.packed, lane)[:, :, None]  # [B, K, 1, Q, 9]
     tc, lat, dist2 = _project_segments(g, xy[:, None])
+    if g.shape[-2] == 1:  # single-segment lanes (straight maps): nothing to choose
+        return g[..., 0, 6] + tc[..., 0], lat[..., 0]
     seg = dist2.argmin(-1, keepdim=True)
     s = (g[..., 6].expand_as(tc).gather(-1, seg) + tc.gather(-1, seg)).squeeze(-1)
     return s, lat.gather(-1, seg).squeeze(-1)
@@ -135,6 +139,8 @@ def project_many(geom: LaneGeometry, lane: torch.Tensor, xy: torch.Tensor):
 def _segment_at(geom: LaneGeometry, lane: torch.Tensor, s: torch.Tensor):
     """Packed row of the segment containing arc length s (clamped to the lane). [B, K, 9]."""
     g = _gather_lane(geom.packed, lane)  # [B, K, Q, 9]
+    if g.shape[-2] == 1:  # single-segment lanes
+        return g[..., 0, :]
     inside = (g[..., 6] <= s[..., None]) & (g[..., 7] > 0.5)
     seg = inside.long().cumsum(-1).argmax(-1)  # last segment starting before s
     return g.gather(-2, seg[..., None, None].expand(*seg.shape, 1, g.shape[-1]))[..., 0, :]
