@@ -194,7 +194,7 @@ def cut_windows(recording: Scenario, cfg: WindowConfig = WindowConfig()) -> tupl
     def topo(t: torch.Tensor) -> torch.Tensor:  # t [L, ...] old indices -> [C, Lk, ...]
         old = t[lane_order]
         new = remap.gather(1, old.clamp(min=0).reshape(C, -1)).view_as(old)
-        return torch.where(old >= 0, new, old) * 1
+        return torch.where(old >= 0, new, old)
 
     l_left = torch.where(lane_ok, topo(rec.lane_left[0]), -1)
     l_right = torch.where(lane_ok, topo(rec.lane_right[0]), -1)

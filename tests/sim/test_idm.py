@@ -30,7 +30,7 @@ from marl_edit.sim import idm
 from marl_edit.sim import lanes as L
 from marl_edit.sim.kinematics import bicycle_step
 from marl_edit.sim.rollout import rollout
-from marl_edit.sources.highway import map_scenario, preserve_idm_class_params, road_to_map
+from marl_edit.sources.highway import map_scenario, preserve_idm_class_params
 
 F64 = torch.float64
 DT = 0.1
@@ -346,31 +346,20 @@ def test_mobil_single_lane_checks_match_mobil():
 # ------------------------------------------------------------------------------ closed loop
 def _logged_scenario(agents: list[tuple[float, float, float]], steps: int) -> Scenario:
     """Agents (x, y, speed) driving straight at constant speed on a 2-lane road (y = 0, 4)."""
-    m = road_to_map(RoadNetwork.straight_road_network(2, length=1000))
+    base, _ = map_scenario(RoadNetwork.straight_road_network(2, length=1000))
     n = len(agents)
     t = torch.arange(steps, dtype=F64) * DT
     xy = torch.zeros(1, n, steps, 2, dtype=F64)
     speed = torch.zeros(1, n, steps, dtype=F64)
     for i, (x, y, v) in enumerate(agents):
         xy[0, i, :, 0], xy[0, i, :, 1], speed[0, i] = x + v * t, y, v
-    one = lambda a, dt=None: torch.as_tensor(a, dtype=dt)[None]  # noqa: E731
-    return Scenario(
+    return base.replace(
         agent_xy=xy,
         agent_yaw=torch.zeros(1, n, steps, dtype=F64),
         agent_speed=speed,
         agent_valid=torch.ones(1, n, steps, dtype=torch.bool),
         agent_size=torch.tensor([[5.0, 2.0]] * n, dtype=F64)[None],
         agent_type=torch.zeros(1, n, dtype=torch.long),
-        lane_xy=one(m.xy, F64),
-        lane_valid=one(m.valid),
-        lane_width=one(m.width, F64),
-        lane_speed_limit=one(m.speed_limit, F64),
-        lane_left=one(m.left),
-        lane_right=one(m.right),
-        lane_succ=one(m.succ),
-        region_box=torch.zeros(1, 1, 5, dtype=F64),
-        region_valid=torch.zeros(1, 1, dtype=torch.bool),
-        t_now=0,
     ).validate()
 
 
