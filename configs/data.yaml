@@ -7,6 +7,8 @@ world: highway          # highway source only
 n: 64
 seed: 0
 workers: 2
+force: false            # true: rebuild even if nothing changed
+quiet: false
 window:
   history_steps: 10     # 1 s at 10 Hz
   future_steps: 50      # 5 s

@@ -1,8 +1,8 @@
-# marl-edit pretrain-plausibility: train the CVAE and the autoregressive plausibility models.
+# marl-edit pretrain plausibility: train the CVAE and the autoregressive plausibility models.
 # Data: NGSIM train/ windows (never heldout/); highway-env traffic when no real data exists.
 kind: both                # cvae | ar | both
-data: ngsim               # ngsim | highway | file
-dataset: null             # NGSIM train dataset folder; null = ~/.cache/marl-edit/datasets/ngsim-train
+data: commonroad          # commonroad (alias ngsim: NGSIM train/) | highway | file
+dataset: null             # NGSIM train dataset folder; null = $MARL_EDIT_CACHE/datasets/ngsim-train
 fallback_to_highway: true # no NGSIM data on this machine -> highway-env IDM traffic
 data_file: null           # scenario file for data: file
 highway_n: 256
@@ -15,11 +15,12 @@ batch_size: 128
 lr: 0.001                 # constant (resume-exact)
 grad_clip: 5.0
 seed: 0
-output: ~/.cache/marl-edit/plausibility
+output: null              # null: $MARL_EDIT_CACHE/plausibility
 device: cpu
 threads: 1                # torch intra-op threads; 1 is fastest on small shared CPUs
 normalizer_bins: 10       # K of the piecewise reward normaliser
-progress: true
+progress: true            # tqdm bar and per-epoch lines on stderr
+install: false            # true: copy the model files over marl_edit/assets
 cvae:
   dim: 64
   heads: 4

@@ -7,7 +7,8 @@ planner: idm
 reactive: false         # true: other agents drive IDM/MOBIL instead of replaying their logs
 device: cpu
 workers: 2
-cache: true
+cache: true             # reuse recorded scenarios from $MARL_EDIT_CACHE/scenarios
+quiet: false            # true: no progress bar
 traffic:
   n_agents: 30
   history_steps: 10

@@ -1,350 +1,321 @@
-"""The ``marl-edit`` command."""
+"""The ``marl-edit`` command: a table of jobs and one generic parser.
+
+    marl-edit JOB [--config FILE.yaml] [key.sub=value ...] [--FLAG VALUE ...] [--json]
+    marl-edit check-config JOB FILE.yaml [key.sub=value ...]
+
+Each job (``marl_edit.jobs``) is a typed frozen ``Config`` dataclass and ``run(cfg) -> dict``.
+The flags of a job are generated from its ``Config`` by tyro (nested dataclasses become
+``--traffic.n-agents``, enums take their values, help text comes from the attribute docstrings).
+A config is resolved in this order, later winning: the dataclass defaults, the ``--config``
+YAML file (read by ``marl_edit.config``: unknown keys and duplicate keys are refused by name),
+the dotted ``key.sub=value`` tokens (values parsed as YAML), then the flags.
+
+Every expected failure (a :class:`~marl_edit.errors.MarlEditError`: a bad value, file, path or
+device) prints ONE line on stderr naming the option, file or value, and exits with code 2;
+anything else is a bug and keeps its traceback.
+"""
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
+import re
 import sys
-import time
+import typing
+from collections.abc import Callable, Sequence
+from pathlib import Path
 
-from marl_edit.config import (
-    ConfigError,
-    DataBuildConfig,
-    DataSource,
-    PlannerKind,
-    SimulateConfig,
-    World,
-    load_config,
-    to_dict,
+from marl_edit.config import ConfigError, load_config, parse_override, to_dict
+from marl_edit.errors import MarlEditError
+from marl_edit.jobs import data_build, pretrain_anchors, pretrain_plausibility, simulate
+
+PROG = "marl-edit"
+OVERRIDE = re.compile(r"[A-Za-z_]\w*(\.[A-Za-z_]\w*)*=")
+"""A positional ``key.sub=value`` token."""
+COMMON_HELP = (
+    "Also: --config FILE.yaml (a YAML config; flags override it), key.sub=value "
+    "(dotted overrides, e.g. traffic.n_agents=8; values are YAML), --json (print the summary "
+    "as one JSON line)."
 )
 
 
-def _simulate_config(args) -> SimulateConfig:
-    cfg = load_config(args.config, SimulateConfig) if args.config else SimulateConfig()
-    overrides = {}
-    for key in ("n", "seed", "horizon", "device", "workers"):
-        if getattr(args, key) is not None:
-            overrides[key] = getattr(args, key)
-    if args.world is not None:
-        overrides["world"] = World(args.world)
-    if args.reactive:
-        overrides["reactive"] = True
-    if args.no_cache:
-        overrides["cache"] = False
-    try:
-        return dataclasses.replace(cfg, **overrides)
-    except ValueError as e:
-        raise ConfigError(f"command line: {e}") from None
+class UsageError(MarlEditError):
+    """The command line is wrong (unknown command or flag, missing value)."""
 
 
-def _planner(kind: PlannerKind):
-    from marl_edit.planners import IDMPlanner
+@dataclasses.dataclass(frozen=True)
+class Job:
+    """One ``marl-edit`` command."""
 
-    if kind is PlannerKind.IDM:
-        return IDMPlanner()
-    raise ConfigError(f"planner: unknown planner {kind!r}")
+    config: type
+    """The job's frozen config dataclass; its fields become the flags."""
+    run: Callable[[typing.Any], dict]
+    """Runs the job; returns its summary (``--json`` prints it as one line)."""
+    report: Callable[[dict], str]
+    """The summary as text (printed without ``--json``)."""
+    default_config: Path | None = None
+    """The YAML file used when ``--config`` is not given (if it exists)."""
 
-
-def cmd_simulate(args) -> int:
-    import torch
-    from tqdm import tqdm
-
-    from marl_edit.metrics.collision_rate import collision_rate
-    from marl_edit.sim.rollout import rollout
-    from marl_edit.sources.highway import default_cache_dir, generate
-
-    cfg = _simulate_config(args)
-    torch.manual_seed(cfg.seed)
-    t0 = time.perf_counter()
-    with tqdm(
-        total=cfg.n,
-        desc=f"recording {cfg.world.value} traffic",
-        unit="scn",
-        file=sys.stderr,
-        disable=args.quiet,
-    ) as bar:
-
-        def progress(done, total):
-            bar.update(done - bar.n)
-
-        scenarios = generate(
-            cfg.world.value,
-            cfg.n,
-            cfg.seed,
-            config=cfg.traffic,
-            device=cfg.device,
-            workers=cfg.workers,
-            cache_dir=default_cache_dir() / "scenarios" if cfg.cache else None,
-            progress=progress,
-        )
-    t1 = time.perf_counter()
-    result = rollout(scenarios, _planner(cfg.planner), cfg.horizon, reactive=cfg.reactive)
-    t2 = time.perf_counter()
-    valid = torch.ones_like(result.collided)
-    coll_rate, coll_count = collision_rate(result.collided, valid)
-    off_rate, off_count = collision_rate(result.went_offroad, valid)
-    summary = {
-        "world": cfg.world.value,
-        "scenarios": cfg.n,
-        "seed": cfg.seed,
-        "planner": cfg.planner.value,
-        "reactive": cfg.reactive,
-        "horizon_steps": int(result.ego_action.shape[1]),
-        "collision_rate": round(float(coll_rate), 4),
-        "collisions": int(coll_count),
-        "offroad_rate": round(float(off_rate), 4),
-        "offroad": int(off_count),
-        "record_s": round(t1 - t0, 2),
-        "rollout_s": round(t2 - t1, 3),
-    }
-    if args.json:
-        print(json.dumps(summary))
-    else:
-        print(
-            f"{summary['world']}: {cfg.n} scenarios, seed {cfg.seed}, planner {cfg.planner.value}"
-            f"{' (reactive traffic)' if cfg.reactive else ''}, {summary['horizon_steps']} steps"
-        )
-        print(f"  collision rate {coll_rate:.3f} ({coll_count}/{cfg.n})")
-        print(f"  off-road rate  {off_rate:.3f} ({off_count}/{cfg.n})")
-        print(f"  recorded in {summary['record_s']} s, rolled out in {summary['rollout_s']} s")
-    return 0
+    @property
+    def summary(self) -> str:
+        return (self.config.__doc__ or "").strip().splitlines()[0]
 
 
-def cmd_data_build(args) -> int:
-    from pathlib import Path
+JOBS: dict[str, Job] = {
+    "simulate": Job(simulate.Config, simulate.run, simulate.report),
+    "data build": Job(data_build.Config, data_build.run, data_build.report),
+    "pretrain anchors": Job(pretrain_anchors.Config, pretrain_anchors.run, pretrain_anchors.report),
+    "pretrain plausibility": Job(
+        pretrain_plausibility.Config,
+        pretrain_plausibility.run,
+        pretrain_plausibility.report,
+        default_config=pretrain_plausibility.DEFAULT_CONFIG,
+    ),
+}
 
-    from tqdm import tqdm
 
-    from marl_edit.sources import dataset
-    from marl_edit.sources.commonroad import default_data_dir
-    from marl_edit.sources.highway import default_cache_dir
+# ----------------------------------------------------------------------------- command line
+@dataclasses.dataclass
+class _Args:
+    config: str | None = None
+    overrides: list = dataclasses.field(default_factory=list)
+    flags: list = dataclasses.field(default_factory=list)
+    json: bool = False
 
-    cfg = load_config(args.config, DataBuildConfig) if args.config else DataBuildConfig()
-    overrides = {}
-    if args.source is not None:
-        overrides["source"] = DataSource(args.source)
-    if args.path:
-        overrides["paths"] = tuple(args.path)
-    for key in ("split", "out", "n", "seed", "workers"):
-        if getattr(args, key) is not None:
-            overrides[key] = getattr(args, key)
-    if args.world is not None:
-        overrides["world"] = World(args.world)
-    try:
-        cfg = dataclasses.replace(cfg, **overrides)
-    except ValueError as e:
-        raise ConfigError(f"command line: {e}") from None
-    t0 = time.perf_counter()
-    bar = tqdm(desc="building dataset", unit="file", file=sys.stderr, disable=args.quiet)
 
-    def progress(done, total, name):
-        bar.total = total
-        bar.set_postfix_str(name)
-        bar.update(done - bar.n)
+def _bool_flags(cls, prefix: str = "") -> set[str]:
+    """The value-less flags tyro makes for ``cls``: ``--x`` / ``--no-x`` per bool field."""
+    out = {"-h", "--help"}
+    for name, tp in typing.get_type_hints(cls).items():
+        flag = prefix + name.replace("_", "-")
+        if tp is bool:
+            head, _, tail = flag.rpartition(".")
+            out |= {f"--{flag}", f"--{head + '.' if head else ''}no-{tail}"}
+        elif dataclasses.is_dataclass(tp):
+            out |= _bool_flags(tp, f"{flag}.")
+    return out
 
-    with bar:
-        if cfg.source is DataSource.HIGHWAY:
-            name = f"highway-{cfg.world.value}-n{cfg.n}-s{cfg.seed}"
-            out = Path(cfg.out) if cfg.out else default_cache_dir() / "datasets" / name
-            ds, hit = dataset.build_highway(
-                out,
-                world=cfg.world.value,
-                n=cfg.n,
-                seed=cfg.seed,
-                window=cfg.window,
-                force=args.force,
-                workers=cfg.workers,
-                progress=progress,
-            )
+
+def _split(argv: Sequence[str], cls=None) -> _Args:
+    """Take ``--config FILE``, ``--json`` and ``key=value`` tokens out; the rest are flags.
+
+    A token right after a flag of ``cls`` that takes a value is that value, never an override
+    (``--out run=3`` sets ``out``)."""
+    out = _Args()
+    bools = _bool_flags(cls) if cls is not None else set()
+    it = iter(argv)
+    prev = ""
+    for tok in it:
+        takes_value = prev.startswith("--") and "=" not in prev and prev not in bools
+        if tok == "--config":
+            out.config = next(it, None)
+            if out.config is None or out.config.startswith("-"):
+                raise UsageError("--config needs a YAML file")
+            tok = ""
+        elif tok.startswith("--config="):
+            out.config = tok.partition("=")[2]
+        elif tok == "--json":
+            out.json = True
+        elif not tok.startswith("-") and OVERRIDE.match(tok) and not takes_value:
+            out.overrides.append(parse_override(tok))
         else:
-            paths = [Path(p) for p in cfg.paths]
-            if not paths:
-                root = default_data_dir()
-                if root is None:
-                    raise ConfigError(
-                        "paths: no data given and none found; set MARL_EDIT_DATA to the "
-                        "commonroad-ngsim folder or pass --path (or use --source highway)"
-                    )
-                paths = [root / "train"]
-            split = (
-                dataset.Split(cfg.split)
-                if cfg.split
-                else dataset.Split.HELDOUT
-                if any(dataset.split_of(p) is dataset.Split.HELDOUT for p in paths)
-                else dataset.Split.TRAIN
-            )
-            name = "-".join(p.stem for p in paths)[:60] + f"-{split.value}"
-            out = Path(cfg.out) if cfg.out else default_cache_dir() / "datasets" / name
-            ds, hit = dataset.build(
-                paths,
-                out,
-                split=split,
-                window=cfg.window,
-                loader=cfg.source.value,
-                force=args.force,
-                progress=progress,
-            )
-    summary = {
-        "path": str(ds.path),
-        "split": ds.split.value,
-        "windows": len(ds),
-        "sources": len(ds.manifest["sources"]),
-        "cache_hit": hit,
-        "seconds": round(time.perf_counter() - t0, 2),
-    }
-    if args.json:
-        print(json.dumps(summary))
-    else:
-        state = "cache hit (nothing changed)" if hit else "built"
-        print(
-            f"{state}: {summary['windows']} windows from {summary['sources']} sources "
-            f"({summary['split']}) -> {summary['path']} in {summary['seconds']} s"
+            out.flags.append(tok)
+        prev = tok if tok.startswith("-") else ""
+    return out
+
+
+def _match(tokens: Sequence[str]) -> tuple[str | None, list[str]]:
+    """The job named by the first one or two tokens (``data build`` or ``data-build``)."""
+    for n in (2, 1):
+        name = " ".join(tokens[:n]).replace("-", " ") if len(tokens) >= n else None
+        if name in JOBS:
+            return name, list(tokens[n:])
+    return None, list(tokens)
+
+
+def _appended_flags(cls) -> dict[str, str]:
+    """Flag -> field of the top-level fields collected with ``tyro.conf.UseAppendAction``."""
+    import tyro
+
+    out = {}
+    for name, tp in typing.get_type_hints(cls, include_extras=True).items():
+        meta = typing.get_args(tp)[1:] if typing.get_origin(tp) is typing.Annotated else ()
+        if tyro.conf.UseAppendAction in meta:
+            flag = next((m.name for m in meta if getattr(m, "name", None)), None) or name
+            out["--" + flag.replace("_", "-")] = name
+    return out
+
+
+def _event_message(event) -> str | None:
+    """One line for a tyro parse-error event; None lets tyro print its own box."""
+    from tyro import _errors as E
+
+    def flag(arg) -> str:
+        return "/".join(arg.lowered.name_or_flags) or arg.display_name()
+
+    if isinstance(event, E.InstantiationFailure):
+        where = flag(event.argument) if event.argument is not None else None
+        return f"{where}: {event.message}" if where else event.message
+    if isinstance(event, E.UnrecognizedArgs):
+        return f"unrecognized arguments: {' '.join(event.tokens)}"
+    if isinstance(event, E.InvalidChoice):
+        return (
+            f"{flag(event.argument)}: invalid choice {event.value!r}; expected one of "
+            f"{', '.join(event.choices)}"
         )
-    return 0
+    if isinstance(event, E.BadValue):
+        if event.reason == "too_few_values":
+            return f"{flag(event.argument)}: missing value"
+        return f"{flag(event.argument)}: cannot take the value {event.offending_value!r}"
+    if isinstance(event, E.MissingArgs):
+        names = ", ".join(a.arg.display_name() for a in event.missing_arguments)
+        return f"missing required arguments: {names}"
+    return None
 
 
-def _train_windows(args):
-    """The train dataset (built or cached) from NGSIM train/, else the highway-env fallback."""
-    from marl_edit.sources import dataset
-    from marl_edit.sources.commonroad import default_data_dir
-    from marl_edit.sources.highway import default_cache_dir
+def parse_flags(name: str, cls, default, flags: Sequence[str]):
+    """``cls`` built by tyro from ``flags`` over ``default``; errors raise :class:`UsageError`
+    naming the flag (``name``: the command, e.g. ``data build``)."""
+    import tyro
 
-    if args.dataset:
-        return dataset.load(args.dataset, split=dataset.Split.TRAIN)
-    root = default_data_dir()
-    if root is not None:
-        out = default_cache_dir() / "datasets" / "ngsim-train"
-        return dataset.build([root / "train"], out, split=dataset.Split.TRAIN)[0]
-    out = default_cache_dir() / "datasets" / "highway-highway-n64-s0"
-    return dataset.build_highway(out, n=64, seed=0, workers=2)[0]
+    prog = f"{PROG} {name}"
+    appended = _appended_flags(cls)
+    for tok in flags:  # a repeatable flag replaces the file's list instead of extending it
+        field = appended.get(tok.partition("=")[0])
+        if field is not None and getattr(default, field):
+            default = dataclasses.replace(default, **{field: ()})
 
+    def hook(event):
+        msg = _event_message(event)
+        if msg is not None:
+            raise UsageError(f"{name}: {msg} (see {prog} --help)")
 
-def cmd_pretrain_anchors(args) -> int:
-    from marl_edit.risk import default_prototypes_path, fit_prototypes, save_prototypes
-
-    ds = _train_windows(args)
-    t0 = time.perf_counter()
-    result = fit_prototypes(ds.windows, args.k, seed=args.seed)
-    out = args.out or default_prototypes_path()
-    save_prototypes(out, result, fitted_on=f"{ds.path.name} ({len(ds)} windows)", seed=args.seed)
-    print(
-        f"{args.k} anchor prototypes from {int(result.counts.sum())} real futures of "
-        f"{ds.path.name} -> {out} in {time.perf_counter() - t0:.1f} s"
+    doc = (cls.__doc__ or "").strip()
+    kwargs = dict(
+        args=list(flags),
+        default=default,
+        prog=prog,
+        description=f"{doc}\n\n{COMMON_HELP}",
+        config=(tyro.conf.EnumChoicesFromValues,),
     )
+    try:
+        from tyro._errors import on_parse_error  # private, but the documented hook
+    except ImportError:  # pragma: no cover - another tyro: its own (multi-line) messages
+        return tyro.cli(cls, **kwargs)
+    with on_parse_error(hook):
+        return tyro.cli(cls, **kwargs)
+
+
+def resolve(job: Job, args: _Args):
+    """The job's config from ``--config`` (or its default file) and the dotted overrides."""
+    path = args.config
+    if path is None and job.default_config is not None and job.default_config.is_file():
+        path = job.default_config
+    return load_config(path, job.config, args.overrides)
+
+
+# ----------------------------------------------------------------------------- commands
+def _usage() -> str:
+    width = max(len(n) for n in JOBS) + 2
+    lines = [
+        f"usage: {PROG} COMMAND [--config FILE.yaml] [key.sub=value ...] [--FLAG VALUE ...] "
+        "[--json]",
+        "",
+        "Finds the driving scenarios in which an autonomous-vehicle planner fails.",
+        "",
+        "commands:",
+    ]
+    lines += [f"  {name:<{width}}{job.summary}" for name, job in JOBS.items()]
+    lines += [
+        f"  {'check-config':<{width}}Validate a config of a job and print it resolved: "
+        "check-config JOB FILE.yaml",
+        "",
+        f"'{PROG} COMMAND --help' lists a command's flags. {COMMON_HELP}",
+    ]
+    return "\n".join(lines)
+
+
+def cmd_job(name: str, argv: Sequence[str]) -> int:
+    job = JOBS[name]
+    args = _split(argv, job.config)
+    cfg = resolve(job, args)
+    cfg = parse_flags(name, job.config, cfg, args.flags)
+    summary = job.run(cfg)
+    print(json.dumps(summary) if args.json else job.report(summary))
     return 0
 
 
-def cmd_pretrain_plausibility(args) -> int:
-    import os
-    import shutil
-
-    import yaml
-
-    from marl_edit.plausibility import base
-    from marl_edit.plausibility.base import ModelKind
-    from marl_edit.plausibility.train import pretrain, resolve_config
-
-    overrides = {}
-    for item in args.overrides:
-        if "=" not in item:
-            raise ConfigError(f"override {item!r} is not key=value (e.g. epochs=5)")
-        key, value = item.split("=", 1)
-        overrides[key] = yaml.safe_load(value)
-    cfg = resolve_config(args.config, overrides)
-    t0 = time.perf_counter()
-    paths = pretrain(cfg)
-    for kind, path in paths.items():
-        line = f"{kind.value}: {path}"
-        if args.install:
-            dest = base.default_model_path(ModelKind(kind))
-            tmp = dest.with_name(dest.name + ".tmp")
-            shutil.copyfile(path, tmp)
-            os.replace(tmp, dest)
-            line += f" -> installed as {dest}"
-        print(line)
-    print(f"trained in {time.perf_counter() - t0:.1f} s")
-    return 0
-
-
-def cmd_config(args) -> int:
-    cfg = load_config(args.path, SimulateConfig)
+def cmd_check_config(argv: Sequence[str]) -> int:
+    """``check-config JOB FILE [key=value ...]`` (``check-config FILE``: a simulate config)."""
+    if not argv or argv[0] in ("-h", "--help"):
+        print(
+            f"usage: {PROG} check-config JOB FILE.yaml [key.sub=value ...]\njobs: {', '.join(JOBS)}",
+            file=sys.stdout if argv else sys.stderr,
+        )
+        return 0 if argv else 2
+    name, rest = _match(argv)
+    if name is None:
+        if len(argv) >= 1 and Path(argv[0]).suffix in (".yaml", ".yml"):
+            name, rest = "simulate", list(argv)
+        else:
+            raise UsageError(
+                f"check-config: unknown job {argv[0]!r}; expected one of {', '.join(JOBS)}"
+            )
+    args = _split(rest)
+    if args.flags and args.config is None:
+        args.config, args.flags = args.flags[0], args.flags[1:]
+    if args.config is None:
+        raise UsageError(f"check-config {name}: give the config file to check")
+    if args.flags:
+        raise UsageError(f"check-config {name}: unexpected arguments: {' '.join(args.flags)}")
+    cfg = resolve(JOBS[name], args)
     print(json.dumps(to_dict(cfg), indent=2))
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="marl-edit", description=__doc__)
-    sub = p.add_subparsers(dest="command", required=True)
-
-    s = sub.add_parser(
-        "simulate", help="roll the IDM planner out on generated highway-env scenarios"
-    )
-    s.add_argument("--config", help="YAML config (configs/simulate.yaml); flags override it")
-    s.add_argument("--world", choices=[w.value for w in World])
-    s.add_argument("--n", type=int)
-    s.add_argument("--seed", type=int)
-    s.add_argument("--horizon", type=int)
-    s.add_argument("--device")
-    s.add_argument("--workers", type=int)
-    s.add_argument("--reactive", action="store_true", help="other agents drive IDM/MOBIL")
-    s.add_argument("--no-cache", action="store_true", help="always record fresh traffic")
-    s.add_argument("--json", action="store_true", help="print one JSON line")
-    s.add_argument("--quiet", action="store_true", help="no progress bar")
-    s.set_defaults(func=cmd_simulate)
-
-    d = sub.add_parser("data", help="datasets")
-    dsub = d.add_subparsers(dest="data_command", required=True)
-    b = dsub.add_parser("build", help="cut recordings into cached window datasets")
-    b.add_argument("--config", help="YAML config (configs/data.yaml); flags override it")
-    b.add_argument("--source", choices=[x.value for x in DataSource])
-    b.add_argument("--path", action="append", help="file or folder (repeatable)")
-    b.add_argument("--split", choices=["train", "heldout"])
-    b.add_argument("--out", help="dataset folder")
-    b.add_argument("--world", choices=[w.value for w in World], help="--source highway only")
-    b.add_argument("--n", type=int, help="--source highway: scenarios to record")
-    b.add_argument("--seed", type=int)
-    b.add_argument("--workers", type=int)
-    b.add_argument("--force", action="store_true", help="rebuild even if nothing changed")
-    b.add_argument("--json", action="store_true")
-    b.add_argument("--quiet", action="store_true")
-    b.set_defaults(func=cmd_data_build)
-
-    pt = sub.add_parser("pretrain", help="fit the models the editor's reward needs")
-    ptsub = pt.add_subparsers(dest="pretrain_command", required=True)
-    a = ptsub.add_parser("anchors", help="k-means anchor prototypes of real train futures")
-    a.add_argument("--k", type=int, default=9)
-    a.add_argument("--seed", type=int, default=0)
-    a.add_argument("--dataset", help="a built train dataset folder (default: NGSIM train/)")
-    a.add_argument("--out", help="output file (default: the package's shipped prototypes)")
-    a.set_defaults(func=cmd_pretrain_anchors)
-
-    pp = ptsub.add_parser("plausibility", help="train the CVAE and autoregressive models")
-    pp.add_argument("--config", help="YAML config (default: configs/plausibility.yaml values)")
-    pp.add_argument(
-        "--install",
-        action="store_true",
-        help="copy the trained model files over the package's shipped defaults",
-    )
-    pp.add_argument("overrides", nargs="*", help="dotted key=value overrides, e.g. epochs=5")
-    pp.set_defaults(func=cmd_pretrain_plausibility)
-
-    c = sub.add_parser("check-config", help="validate a simulate config and print it resolved")
-    c.add_argument("path")
-    c.set_defaults(func=cmd_config)
-    return p
+def _dispatch(argv: list[str]) -> int:
+    if not argv or argv[0] in ("-h", "--help"):
+        print(_usage(), file=sys.stdout if argv else sys.stderr)
+        return 0 if argv else 2
+    if argv[0] == "check-config":
+        return cmd_check_config(argv[1:])
+    name, rest = _match(argv)
+    if name is not None:
+        return cmd_job(name, rest)
+    group = [n for n in JOBS if n.split()[0] == argv[0] and " " in n]
+    if group:
+        if len(argv) > 1 and argv[1] not in ("-h", "--help"):
+            raise UsageError(
+                f"{argv[0]}: unknown command {argv[1]!r}; expected one of {', '.join(group)}"
+            )
+        lines = [f"usage: {PROG} {argv[0]} COMMAND ...", "", "commands:"]
+        lines += [f"  {n:<24}{JOBS[n].summary}" for n in group]
+        print("\n".join(lines), file=sys.stdout if len(argv) > 1 else sys.stderr)
+        return 0 if len(argv) > 1 else 2
+    raise UsageError(f"unknown command {argv[0]!r}; see '{PROG} --help'")
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run ``marl-edit``; returns the exit code (0 ok, 2 an expected failure)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
     try:
-        return args.func(args)
+        return _dispatch(argv)
+    except SystemExit as e:  # tyro's --help (0) and its own error boxes (2)
+        return e.code if isinstance(e.code, int) else (0 if e.code is None else 2)
     except ConfigError as e:
-        print(f"marl-edit: config error: {e}", file=sys.stderr)
-        return 2
-    except ValueError as e:  # ScenarioError and friends carry a message naming the bad input
-        print(f"marl-edit: error: {e}", file=sys.stderr)
-        return 2
+        _error(f"config error: {e}")
+    except MarlEditError as e:
+        _error(f"error: {e}")
+    except OSError as e:
+        if e.filename is None:
+            raise
+        _error(f"error: {e.filename}: {e.strerror or e}")
+    return 2
+
+
+def _error(message: str) -> None:
+    """Print ``message`` as one line on stderr (YAML and tyro messages may span lines)."""
+    print(f"{PROG}: {' '.join(message.split())}", file=sys.stderr)
 
 
 if __name__ == "__main__":

@@ -1,13 +1,16 @@
-"""End-to-end: the real `marl-edit` CLI with tiny budgets, and its config errors."""
+"""End-to-end: the real `marl-edit` CLI with tiny budgets, and its one-line errors."""
 
 import json
+import os
 import subprocess
 import sys
 
 import pytest
 
-from marl_edit.cli import main
-from marl_edit.config import ConfigError, SimulateConfig, World, load_config
+from marl_edit.cli import JOBS, main
+from marl_edit.config import ConfigError, load_config
+from marl_edit.jobs.choices import World
+from marl_edit.jobs.simulate import Config as SimulateConfig
 
 
 def _run(*args, env_cache):
@@ -15,9 +18,15 @@ def _run(*args, env_cache):
         [sys.executable, "-m", "marl_edit.cli", *args],
         capture_output=True,
         text=True,
-        env={**__import__("os").environ, "MARL_EDIT_CACHE": env_cache},
+        env={**os.environ, "MARL_EDIT_CACHE": env_cache},
         timeout=300,
     )
+
+
+def _one_line(err: str) -> str:
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    return lines[0]
 
 
 def test_simulate_json_is_deterministic_and_uses_the_cache(tmp_path):
@@ -41,30 +50,57 @@ def test_simulate_json_is_deterministic_and_uses_the_cache(tmp_path):
     assert 0.0 <= a["collision_rate"] <= 1.0 and a["collisions"] == round(a["collision_rate"] * 3)
     assert list(tmp_path.glob("scenarios/merge-*.scn.safetensors"))
     second = _run(*args, env_cache=str(tmp_path))
+    assert second.returncode == 0, second.stderr
     b = json.loads(second.stdout)
     for k in ("collision_rate", "collisions", "offroad_rate", "offroad"):
         assert a[k] == b[k]
 
 
-def test_simulate_text_output_with_config_file(tmp_path, capsys, monkeypatch):
+def test_simulate_text_output_with_config_file_and_overrides(tmp_path, capsys, monkeypatch):
     monkeypatch.setenv("MARL_EDIT_CACHE", str(tmp_path))
     cfg = tmp_path / "sim.yaml"
     cfg.write_text(
-        "world: highway\nn: 2\nseed: 1\nhorizon: 20\nworkers: 1\ncache: false\n"
+        "world: highway\nn: 2\nseed: 1\nhorizon: 30\nworkers: 1\ncache: false\n"
         "traffic:\n  n_agents: 10\n  vehicles_count: [10, 12]\n"
     )
-    assert main(["simulate", "--config", str(cfg), "--quiet"]) == 0
+    # the flag beats the dotted override, which beats the file
+    argv = ["simulate", "--config", str(cfg), "horizon=25", "--horizon", "20", "--quiet"]
+    assert main([*argv, "traffic.n_agents=8"]) == 0
     out = capsys.readouterr().out
     assert "highway: 2 scenarios, seed 1" in out and "20 steps" in out
     assert "collision rate" in out and "off-road rate" in out
 
 
-def test_unknown_key_is_named(tmp_path, capsys):
+def test_unknown_key_in_file_is_named(tmp_path, capsys):
     cfg = tmp_path / "bad.yaml"
     cfg.write_text("traffic:\n  n_agnts: 3\n")
     assert main(["simulate", "--config", str(cfg)]) == 2
-    err = capsys.readouterr().err
+    err = _one_line(capsys.readouterr().err)
     assert "bad.yaml" in err and "traffic.n_agnts" in err
+
+
+def test_bad_value_in_config_file_is_one_line(tmp_path, capsys):
+    cfg = tmp_path / "sim.yaml"
+    cfg.write_text("n: 4\nworkers: 0\n")
+    assert main(["simulate", "--config", str(cfg)]) == 2
+    err = _one_line(capsys.readouterr().err)
+    assert "sim.yaml" in err and "workers must be >= 1, got 0" in err
+
+
+def test_duplicate_key_in_config_file_is_refused(tmp_path, capsys):
+    cfg = tmp_path / "dup.yaml"
+    cfg.write_text("n: 4\nseed: 1\nn: 5\n")
+    assert main(["check-config", "simulate", str(cfg)]) == 2
+    err = _one_line(capsys.readouterr().err)
+    assert "dup.yaml" in err and "duplicate key 'n' at line 3" in err
+
+
+def test_invalid_yaml_is_one_line(tmp_path, capsys):
+    cfg = tmp_path / "broken.yaml"
+    cfg.write_text("world: [\n")
+    assert main(["simulate", "--config", str(cfg)]) == 2
+    err = _one_line(capsys.readouterr().err)
+    assert "broken.yaml: not valid YAML" in err and "line 2" in err
 
 
 @pytest.mark.parametrize(
@@ -73,6 +109,8 @@ def test_unknown_key_is_named(tmp_path, capsys):
         ("world: moon\n", "world: unknown value 'moon'"),
         ("n: -3\n", "n must be >= 1"),
         ("n: many\n", "n: expected an integer"),
+        ("seed: -1\n", "seed must be >= 0, got -1"),
+        ("device: gpu\n", "device must be 'cpu', 'cuda', 'cuda:N' or 'mps', got 'gpu'"),
         ("traffic:\n  density: [2.0, 1.0]\n", "density range is empty"),
         ("horizon: 500\n", "horizon must be in [1, traffic.future_steps=50]"),
         ("- a\n- b\n", "top level must be a mapping"),
@@ -92,16 +130,123 @@ def test_shipped_config_loads():
     assert cfg.world is World.HIGHWAY and cfg.traffic.n_agents == 30
 
 
-def test_bad_flag_value_exits_cleanly(capsys):
-    assert main(["simulate", "--n", "0"]) == 2
-    assert "n must be >= 1" in capsys.readouterr().err
+@pytest.mark.parametrize(
+    "argv, needle",
+    [
+        (["simulate", "--n", "0"], "n must be >= 1, got 0"),
+        (["simulate", "--n", "x"], "--n: invalid literal for int()"),
+        (["simulate", "--world", "moon"], "--world: invalid choice 'moon'"),
+        (["simulate", "--bogus", "1"], "unrecognized arguments: --bogus"),
+        (["simulate", "--traffic.density", "2", "1"], "density range is empty"),
+        (["simulate", "--device", "tpu"], "device must be 'cpu', 'cuda', 'cuda:N' or 'mps'"),
+        (["simulate", "n=zero"], "n: expected an integer, got 'zero'"),
+        (["simulate", "--config"], "--config needs a YAML file"),
+        (["simulate", "--config", "no/such.yaml"], "no/such.yaml: cannot read config"),
+        (["data", "build", "--split", "test"], "--split: invalid choice 'test'"),
+        (["pretrain", "anchors", "--k", "0"], "k must be >= 1, got 0"),
+        (["pretrain", "plausibility", "epochs=many"], "epochs: expected an integer"),
+        (["frobnicate"], "unknown command 'frobnicate'"),
+    ],
+)
+def test_bad_command_line_is_one_line_exit_2(argv, needle, capsys):
+    assert main(argv) == 2
+    err = _one_line(capsys.readouterr().err)
+    assert err.startswith("marl-edit: ") and needle in err
+
+
+def test_dotted_override_unknown_key_is_named(capsys):
+    assert main(["simulate", "traffic.vehicles_density=2", "--quiet"]) == 2
+    err = _one_line(capsys.readouterr().err)
+    assert "unknown key 'traffic.vehicles_density'" in err and "density" in err
+
+
+def test_dotted_overrides_reach_the_config(capsys):
+    argv = ["check-config", "simulate", "configs/simulate.yaml", "traffic.density=[1, 2]", "n=3"]
+    assert main(argv) == 0
+    cfg = json.loads(capsys.readouterr().out)
+    assert cfg["traffic"]["density"] == [1.0, 2.0] and cfg["n"] == 3 and cfg["seed"] == 0
+
+
+def test_device_cuda_is_refused_without_cuda(tmp_path, capsys, monkeypatch):
+    import torch
+
+    if torch.cuda.is_available():
+        pytest.skip("CUDA is available here: --device cuda is accepted")
+    monkeypatch.setenv("MARL_EDIT_CACHE", str(tmp_path))
+    assert main(["simulate", "--device", "cuda", "--n", "1", "--quiet"]) == 2
+    err = _one_line(capsys.readouterr().err)
+    assert "device: 'cuda' requested but CUDA is not available" in err
+    assert not (tmp_path / "scenarios").exists(), "work started before the device check"
+
+
+def test_help_lists_the_commands(capsys):
+    assert main(["--help"]) == 0
+    out = capsys.readouterr().out
+    for name in (*JOBS, "check-config"):
+        assert name in out
+    assert main([]) == 2
+    assert "simulate" in capsys.readouterr().err
+
+
+def test_simulate_help_shows_flags_defaults_and_units(capsys):
+    assert main(["simulate", "--help"]) == 0
+    out = capsys.readouterr().out
+    for flag in ("--world", "--n", "--seed", "--horizon", "--device", "--workers", "--reactive"):
+        assert flag in out
+    assert "--no-cache" in out and "--quiet" in out and "--traffic.n-agents" in out
+    assert "(default: 64)" in out and "(0.1 s each)" in out and "[m/s]" in out
+    assert "--config FILE.yaml" in out and "--json" in out
+
+
+def test_data_build_help_keeps_its_flags(capsys):
+    assert main(["data", "build", "--help"]) == 0
+    out = capsys.readouterr().out
+    for flag in ("--source", "--path", "--split", "--out", "--world", "--n", "--force"):
+        assert flag in out
+    assert "--window.stride" in out
+
+
+def test_check_config_each_shipped_config(capsys):
+    for argv in (
+        ["check-config", "simulate", "configs/simulate.yaml"],
+        ["check-config", "configs/simulate.yaml"],
+        ["check-config", "data", "build", "configs/data.yaml"],
+        ["check-config", "pretrain anchors", "configs/anchors.yaml"],
+        ["check-config", "pretrain", "plausibility", "configs/plausibility.yaml"],
+    ):
+        assert main(argv) == 0, argv
+        assert isinstance(json.loads(capsys.readouterr().out), dict)
+
+
+def test_check_config_of_another_job_refuses_its_keys(capsys):
+    assert main(["check-config", "data", "build", "configs/simulate.yaml"]) == 2
+    err = _one_line(capsys.readouterr().err)
+    assert "configs/simulate.yaml" in err and "unknown key" in err
+
+
+def test_unwritable_out_is_one_line(tmp_path, capsys):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    out = blocker / "sub" / "anchors.pt"
+    assert main(["pretrain", "anchors", "--out", str(out)]) == 2
+    err = _one_line(capsys.readouterr().err)
+    assert "out" in err and str(out) in err and "is not a folder" in err
+    assert main(["data", "build", "--source", "highway", "--n", "1", "--out", str(out)]) == 2
+    err = _one_line(capsys.readouterr().err)
+    assert str(out) in err
+
+
+def test_module_entry_point_and_exit_code(tmp_path):
+    r = _run("simulate", "--n", "0", env_cache=str(tmp_path))
+    assert r.returncode == 2 and _one_line(r.stderr).endswith("(see marl-edit simulate --help)")
+    assert "Traceback" not in r.stderr
 
 
 @pytest.mark.data
 def test_pretrain_commands_write_loadable_files(tmp_path, capsys, monkeypatch):
     import torch
 
-    from marl_edit.plausibility.base import load_model
+    from marl_edit.plausibility import load_model
     from marl_edit.risk import load_prototypes
     from marl_edit.sources.commonroad import default_data_dir
 
@@ -125,3 +270,12 @@ def test_pretrain_commands_write_loadable_files(tmp_path, capsys, monkeypatch):
     model = load_model(tmp_path / "pp" / "plausibility_cvae.pt")
     assert isinstance(model, torch.nn.Module)
     assert main(["pretrain", "plausibility", "epochs=many"]) == 2
+
+
+def test_a_flag_value_with_an_equals_sign_is_not_an_override():
+    from marl_edit.cli import _split
+    from marl_edit.jobs import data_build
+
+    args = _split(["--out", "run=3", "n=4", "--force", "seed=2", "--json"], data_build.Config)
+    assert args.flags == ["--out", "run=3", "--force"] and args.json
+    assert args.overrides == [("n", 4), ("seed", 2)]

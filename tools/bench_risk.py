@@ -31,10 +31,10 @@ import time
 import numpy as np
 import torch
 
+from marl_edit.geometry import lanes as L
 from marl_edit.risk import AnchorRisk, RiskConfig
 from marl_edit.risk.anchors import Anchors
 from marl_edit.scenario import Scenario
-from marl_edit.sim import lanes as L
 from marl_edit.sim.collision import box_corners
 
 TARGET_MS = 150.0

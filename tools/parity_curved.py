@@ -23,9 +23,9 @@ from highway_env.envs.merge_env import MergeEnv
 from highway_env.road.road import Road, RoadNetwork
 from highway_env.vehicle.controller import MDPVehicle
 
+from marl_edit.geometry import lanes as L
 from marl_edit.sim import controllers as C
-from marl_edit.sim import lanes as L
-from marl_edit.sim.kinematics import bicycle_step
+from marl_edit.sim.bicycle import bicycle_step
 from marl_edit.sources.highway import map_scenario
 
 STEPS = 50
@@ -63,8 +63,6 @@ def network(world: str):
     env = {"merge": MergeEnv, "intersection": IntersectionEnv}[world]()
     env.reset(seed=0)
     return env.unwrapped.road.network
-
-
 
 
 def highway_env_run(net, lane_index, s0, lat0, speed, speeds, destination):

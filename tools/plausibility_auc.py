@@ -26,7 +26,7 @@ from pathlib import Path
 
 import torch
 
-from marl_edit.metrics.histogram import kinematics_jsd
+from marl_edit.metrics.histogram import motion_jsd
 from marl_edit.plausibility import default_model_path, load_model
 from marl_edit.plausibility.evaluation import CORRUPTIONS, max_change, roc_auc, scores_in_batches
 from marl_edit.scenario import AgentType
@@ -45,8 +45,8 @@ def sample_in_batches(model, sc, generator, batch: int = 256) -> torch.Tensor:
 
 def validation_table(args) -> None:
     """Corruption AUCs on the train/ validation files that the pretraining holds out."""
+    from marl_edit.jobs.pretrain_plausibility import resolve_config, validation_windows
     from marl_edit.plausibility.evaluation import corruption_aucs
-    from marl_edit.plausibility.train import resolve_config, validation_windows
 
     win = validation_windows(resolve_config(None, {"dataset": str(args.train_dataset)}))
     models = {"CVAE": load_model(args.cvae), "AR": load_model(args.ar)}
@@ -118,13 +118,13 @@ def main() -> None:
         s = sample_in_batches(models[key], win, g)
         gen_xy = torch.cat([win.agent_xy[:, 0, tn : tn + 1], s[..., :2]], 1)
         gen_valid = torch.ones(gen_xy.shape[:2], dtype=torch.bool)
-        rows.append((label, kinematics_jsd(real_xy, real_valid, gen_xy, gen_valid, win.dt, edges)))
+        rows.append((label, motion_jsd(real_xy, real_valid, gen_xy, gen_valid, win.dt, edges)))
     hw = generate("highway", 64, 0, cache_dir=default_cache_dir() / "scenarios", workers=2)
     veh = (hw.agent_type <= int(AgentType.MOTORCYCLE))[..., None] & hw.agent_valid
     rows.append(
         (
             "highway-env IDM traffic",
-            kinematics_jsd(
+            motion_jsd(
                 real_xy,
                 real_valid,
                 hw.agent_xy[:, :, hw.t_now :].double(),

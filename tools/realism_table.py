@@ -3,7 +3,7 @@
 Rows: (a) US-101 train vs US-101 heldout, (b) US-101 train vs Lankershim train, (c) highway-env
 IDM/MOBIL traffic vs US-101 heldout, plus (d) Lankershim train vs Lankershim heldout. Kinematics
 come from positions with the project's one smoothing step (Savitzky-Golay, see
-``marl_edit.metrics.kinematics``), for every vehicle of every recording. Histogram edges are those
+``marl_edit.geometry.motion``), for every vehicle of every recording. Histogram edges are those
 stored with the train dataset build (fitted on train/ windows only).
 
     python tools/realism_table.py [--data PATH] [--highway-n 64] [--seed 0]
@@ -16,8 +16,8 @@ from pathlib import Path
 
 import torch
 
-from marl_edit.metrics.histogram import js_divergence, kinematics_histograms
-from marl_edit.metrics.kinematics import QUANTITIES
+from marl_edit.geometry.motion import QUANTITIES
+from marl_edit.metrics.histogram import js_divergence, motion_histograms
 from marl_edit.scenario import AgentType
 from marl_edit.sources import commonroad, dataset
 from marl_edit.sources.highway import default_cache_dir, generate
@@ -35,12 +35,12 @@ def tracks(files: list[Path]) -> list[tuple[torch.Tensor, torch.Tensor]]:
 
 def pooled_hist(groups, dt, edges) -> dict[str, torch.Tensor]:
     """Counts-weighted pooling: histogram of all samples of all recordings together."""
+    from marl_edit.geometry.motion import smoothed_motion
     from marl_edit.metrics.histogram import histogram_counts
-    from marl_edit.metrics.kinematics import smoothed_kinematics
 
     total = {q: torch.zeros(len(edges[q]) - 1, dtype=torch.float64) for q in QUANTITIES}
     for xy, valid in groups:
-        kin = smoothed_kinematics(xy, valid, dt)
+        kin = smoothed_motion(xy, valid, dt)
         for q in QUANTITIES:
             v, m = kin.get(q)
             if m.any():
@@ -78,7 +78,7 @@ def main() -> None:
         cache_dir=default_cache_dir() / "scenarios",
         workers=2,
     )
-    hists["highway-env IDM"] = kinematics_histograms(sc.agent_xy, sc.agent_valid, dt, edges)
+    hists["highway-env IDM"] = motion_histograms(sc.agent_xy, sc.agent_valid, dt, edges)
     rows = [
         ("(a)", "US-101 train", "US-101 heldout"),
         ("(b)", "US-101 train", "Lankershim train"),

@@ -1,16 +1,30 @@
-"""Typed job configs and their YAML loader."""
+"""The YAML loader for typed, frozen config dataclasses (the job configs live in ``jobs``).
 
-from marl_edit.config.jobs import DataBuildConfig, DataSource, PlannerKind, SimulateConfig, World
-from marl_edit.config.loader import ConfigError, build, load_config, to_dict
+Base layer: imports nothing from ``marl_edit`` but ``errors``.
+"""
+
+from marl_edit.config.loader import (
+    ConfigError,
+    UniqueKeyLoader,
+    apply_overrides,
+    build,
+    check_key,
+    load_config,
+    load_yaml,
+    parse_override,
+    parse_yaml,
+    to_dict,
+)
 
 __all__ = [
-    "DataBuildConfig",
-    "DataSource",
     "ConfigError",
-    "PlannerKind",
-    "SimulateConfig",
-    "World",
+    "UniqueKeyLoader",
+    "apply_overrides",
     "build",
+    "check_key",
     "load_config",
+    "load_yaml",
+    "parse_override",
+    "parse_yaml",
     "to_dict",
 ]

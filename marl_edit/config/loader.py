@@ -3,6 +3,14 @@
 ``load_config(path, cls)`` builds ``cls`` (a dataclass, possibly nested) from a YAML mapping:
 unknown keys are rejected with their dotted path named, enums are built from their values,
 lists become tuples, and each dataclass's own ``__post_init__`` runs its cross-field checks.
+A key given twice in one mapping is refused naming the file, the key and both lines (PyYAML
+would silently keep the last one); anchors, aliases and ``<<`` merge keys work as usual.
+
+Dotted overrides (``traffic.density=[1, 2]``, as typed on a command line) are applied to the
+raw mapping before it is built: :func:`parse_override` splits one token, :func:`apply_overrides`
+checks each key against the dataclass's fields and sets it.
+
+This module is the base layer: it imports nothing from ``marl_edit`` but ``errors``.
 """
 
 from __future__ import annotations
@@ -12,20 +20,103 @@ import enum
 import os
 import types
 import typing
+from collections.abc import Iterable, Mapping
 from pathlib import Path
 
 import yaml
 
+from marl_edit.errors import MarlEditError
 
-class ConfigError(ValueError):
+MERGE_TAG = "tag:yaml.org,2002:merge"
+
+
+class ConfigError(MarlEditError):
     """A config file or value is wrong; the message names the file and the key."""
 
 
+# ----------------------------------------------------------------------------- YAML
+class UniqueKeyLoader(yaml.SafeLoader):
+    """``yaml.SafeLoader`` that refuses a key repeated in one mapping.
+
+    Each mapping node's own keys are checked once, before PyYAML's ``flatten_mapping`` copies
+    merged (``<<``) keys into it, so a key that overrides a merged one is not a duplicate.
+    """
+
+    def __init__(self, stream):
+        super().__init__(stream)
+        self._checked: set[int] = set()
+
+    def _check_unique(self, node: yaml.MappingNode) -> None:
+        if id(node) in self._checked:
+            return
+        self._checked.add(id(node))
+        first_line: dict = {}
+        for key_node, _ in node.value:
+            if key_node.tag == MERGE_TAG:
+                continue
+            key = self.construct_object(key_node, deep=True)
+            try:
+                hash(key)
+            except TypeError:
+                continue  # SafeConstructor reports unhashable keys itself
+            line = key_node.start_mark.line + 1
+            if key in first_line:
+                raise ConfigError(
+                    f"duplicate key '{key}' at line {line} (first given at line {first_line[key]})"
+                )
+            first_line[key] = line
+
+    def flatten_mapping(self, node):
+        self._check_unique(node)
+        for key_node, value_node in node.value:  # merge sources are flattened (mutated) next
+            if key_node.tag == MERGE_TAG:
+                subs = (
+                    value_node.value if isinstance(value_node, yaml.SequenceNode) else [value_node]
+                )
+                for sub in subs:
+                    if isinstance(sub, yaml.MappingNode):
+                        self._check_unique(sub)
+        super().flatten_mapping(node)
+
+    def construct_mapping(self, node, deep=False):
+        if isinstance(node, yaml.MappingNode):
+            self._check_unique(node)
+        return super().construct_mapping(node, deep=deep)
+
+
+def parse_yaml(text: str):
+    """``yaml.safe_load`` with duplicate keys refused (:class:`ConfigError` naming the line)."""
+    return yaml.load(text, Loader=UniqueKeyLoader)  # noqa: S506 - a SafeLoader subclass
+
+
+def load_yaml(path: str | os.PathLike) -> dict:
+    """The top-level mapping of YAML file ``path``; errors name the file (and key, line)."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as e:
+        raise ConfigError(f"{path}: cannot read config ({e.strerror or e})") from None
+    try:
+        data = parse_yaml(text)
+    except ConfigError as e:
+        raise ConfigError(f"{path}: {e}") from None
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{path}: not valid YAML ({e})") from None
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: top level must be a mapping, got {type(data).__name__}")
+    return data
+
+
+# ----------------------------------------------------------------------------- building
 def _convert(value, tp, where: str):
     origin = typing.get_origin(tp)
     args = typing.get_args(tp)
     if tp is typing.Any:
         return value
+    if origin is typing.Annotated:
+        return _convert(value, args[0], where)
     if origin in (typing.Union, types.UnionType):
         if value is None and type(None) in args:
             return None
@@ -84,8 +175,8 @@ def _convert(value, tp, where: str):
     return value
 
 
-def build(cls, data: dict, where: str = ""):
-    """Build dataclass ``cls`` from a mapping, rejecting unknown keys."""
+def build(cls, data: Mapping, where: str = ""):
+    """Build dataclass ``cls`` from a mapping, rejecting unknown keys (named by dotted path)."""
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
     unknown = [k for k in data if k not in fields]
@@ -101,21 +192,94 @@ def build(cls, data: dict, where: str = ""):
         raise ConfigError(f"{where or cls.__name__}: {e}") from None
 
 
-def load_config(path: str | os.PathLike, cls):
-    """Read YAML ``path`` into dataclass ``cls``; errors name the file and the key."""
-    path = Path(path)
+# ----------------------------------------------------------------------------- overrides
+def parse_override(token: str) -> tuple[str, object]:
+    """``"traffic.density=[1, 2]"`` -> ``("traffic.density", [1, 2])``; the value is YAML."""
+    key, sep, text = token.partition("=")
+    key = key.strip()
+    if not sep or not key or any(not part.isidentifier() for part in key.split(".")):
+        raise ConfigError(
+            f"override {token!r} is not key=value (e.g. seed=3 or traffic.n_agents=8)"
+        )
     try:
-        data = yaml.safe_load(path.read_text()) or {}
-    except OSError as e:
-        raise ConfigError(f"{path}: cannot read config ({e.strerror})") from None
-    except yaml.YAMLError as e:
-        raise ConfigError(f"{path}: not valid YAML ({e})") from None
-    if not isinstance(data, dict):
-        raise ConfigError(f"{path}: top level must be a mapping, got {type(data).__name__}")
+        return key, parse_yaml(text)
+    except (ConfigError, yaml.YAMLError) as e:
+        raise ConfigError(f"override {token!r}: value is not valid YAML ({e})") from None
+
+
+def _dataclass_of(tp):
+    """The dataclass inside ``tp`` (itself, ``X | None`` or ``Annotated[X, ...]``), else None."""
+    if dataclasses.is_dataclass(tp):
+        return tp
+    if typing.get_origin(tp) in (typing.Union, types.UnionType, typing.Annotated):
+        for a in typing.get_args(tp):
+            if dataclasses.is_dataclass(a):
+                return a
+    return None
+
+
+def check_key(cls, key: str) -> None:
+    """Refuse a dotted ``key`` that is not a field path of dataclass ``cls``, naming it."""
+    parts = key.split(".")
+    cur = cls
+    for i, part in enumerate(parts):
+        names = [f.name for f in dataclasses.fields(cur) if f.init]
+        if part not in names:
+            raise ConfigError(
+                f"unknown key '{key}' (known at '{'.'.join(parts[:i]) or cls.__name__}': {', '.join(names)})"
+            )
+        if i < len(parts) - 1:
+            sub = _dataclass_of(typing.get_type_hints(cur)[part])
+            if sub is None:
+                raise ConfigError(
+                    f"unknown key '{key}' ('{'.'.join(parts[: i + 1])}' is not a section)"
+                )
+            cur = sub
+
+
+def apply_overrides(cls, data: Mapping, overrides: Iterable[tuple[str, object]]) -> dict:
+    """A copy of ``data`` with each dotted ``(key, value)`` set; keys checked against ``cls``."""
+    out = _deep_copy(data)
+    for key, value in overrides:
+        check_key(cls, key)
+        parts = key.split(".")
+        cur = out
+        for part in parts[:-1]:
+            nxt = cur.get(part)
+            if not isinstance(nxt, dict):
+                nxt = {}
+                cur[part] = nxt
+            cur = nxt
+        cur[parts[-1]] = value
+    return out
+
+
+def _deep_copy(d: Mapping) -> dict:
+    return {k: _deep_copy(v) if isinstance(v, Mapping) else v for k, v in d.items()}
+
+
+# ----------------------------------------------------------------------------- entry points
+def load_config(
+    path: str | os.PathLike | None,
+    cls,
+    overrides: Iterable[tuple[str, object]] = (),
+):
+    """Read YAML ``path`` (None: only the defaults) into dataclass ``cls``, then apply dotted
+    ``overrides``. Errors name the file and key, or ``command line`` for an override."""
+    data: dict = {}
+    if path is not None:
+        data = load_yaml(path)
+        try:
+            base = build(cls, data)
+        except ConfigError as e:
+            raise ConfigError(f"{path}: {e}") from None
+    overrides = list(overrides)
+    if not overrides:
+        return base if path is not None else build(cls, {})
     try:
-        return build(cls, data)
+        return build(cls, apply_overrides(cls, data, overrides))
     except ConfigError as e:
-        raise ConfigError(f"{path}: {e}") from None
+        raise ConfigError(f"command line: {e}") from None
 
 
 def to_dict(cfg) -> dict:

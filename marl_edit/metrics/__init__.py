@@ -1,10 +1,10 @@
 """Realism and safety metrics: small pure torch functions returning a value and a validity mask,
 registered by name in :mod:`marl_edit.metrics.registry`.
 
-- :mod:`~marl_edit.metrics.kinematics`: speed / accel / jerk from positions, one SG smoothing step.
 - :mod:`~marl_edit.metrics.histogram`: fixed-edge histograms, JSD, speed/accel/jerk realism.
 - :mod:`~marl_edit.metrics.displacement`: ADE / FDE (L2 distance to a reference trajectory).
 - :mod:`~marl_edit.metrics.collision_rate`: collision rate of a scenario set.
+- :mod:`~marl_edit.metrics.rule_violations`: off-road, initial overlap, infeasibility, wrong way.
 """
 
 from marl_edit.metrics import registry
@@ -14,47 +14,36 @@ from marl_edit.metrics.histogram import (
     HistogramEdges,
     HistogramEdgesError,
     fit_edges,
-    fit_kinematics_edges,
+    fit_motion_edges,
     histogram,
     histogram_counts,
     js_divergence,
-    kinematics_histograms,
-    kinematics_jsd,
-)
-from marl_edit.metrics.kinematics import (
-    QUANTITIES,
-    SG_POLYORDER,
-    SG_WINDOW,
-    Kinematics,
-    savgol_kernel,
-    smoothed_kinematics,
+    motion_histograms,
+    motion_jsd,
 )
 from marl_edit.metrics.registry import UnknownMetricError, get, names, register
+from marl_edit.metrics.rule_violations import rule_violation_rate, rule_violations
 
 __all__ = [
-    "QUANTITIES",
-    "SG_POLYORDER",
-    "SG_WINDOW",
     "HistogramEdges",
     "HistogramEdgesError",
-    "Kinematics",
     "UnknownMetricError",
     "ade",
     "collision_rate",
     "fde",
     "fit_edges",
-    "fit_kinematics_edges",
+    "fit_motion_edges",
     "get",
     "histogram",
     "histogram_counts",
     "js_divergence",
-    "kinematics_histograms",
-    "kinematics_jsd",
+    "motion_histograms",
+    "motion_jsd",
     "names",
     "pointwise_l2",
     "register",
     "registry",
-    "savgol_kernel",
+    "rule_violation_rate",
+    "rule_violations",
     "scenario_collided",
-    "smoothed_kinematics",
 ]

@@ -23,7 +23,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from marl_edit.metrics.kinematics import QUANTITIES, smoothed_kinematics
+from marl_edit.errors import MarlEditError
+from marl_edit.files import atomic_text, check_header
+from marl_edit.geometry.motion import QUANTITIES, smoothed_motion
 from marl_edit.metrics.registry import register
 
 N_BINS = 50
@@ -34,7 +36,7 @@ FORMAT = "marl_edit.histogram_edges"
 VERSION = 1
 
 
-class HistogramEdgesError(ValueError):
+class HistogramEdgesError(MarlEditError):
     """Malformed histogram-edges JSON; the message names the file (if any) and the field."""
 
 
@@ -120,16 +122,7 @@ class HistogramEdges:
             d = json.loads(text)
         except json.JSONDecodeError as e:
             raise HistogramEdgesError(f"{where}not valid JSON ({e})") from e
-        if not isinstance(d, dict):
-            raise HistogramEdgesError(f"{where}top level must be an object, got {type(d).__name__}")
-        if d.get("format") != FORMAT:
-            raise HistogramEdgesError(
-                f"{where}field 'format' must be {FORMAT!r}, got {d.get('format')!r}"
-            )
-        if d.get("version") != VERSION:
-            raise HistogramEdgesError(
-                f"{where}field 'version' must be {VERSION}, got {d.get('version')!r}"
-            )
+        check_header(d, FORMAT, VERSION, source or "histogram edges", HistogramEdgesError)
         unknown = set(d) - {"format", "version", "fitted_on", "quantile_range", "edges"}
         if unknown:
             raise HistogramEdgesError(f"{where}unknown field(s) {sorted(unknown)}")
@@ -163,7 +156,7 @@ class HistogramEdges:
         return cls(edges=edges, fitted_on=fitted_on, quantile_range=(float(qr[0]), float(qr[1])))
 
     def save(self, path: str | Path) -> None:
-        Path(path).write_text(self.to_json() + "\n")
+        atomic_text(path, self.to_json() + "\n")
 
     @classmethod
     def load(cls, path: str | Path) -> HistogramEdges:
@@ -249,7 +242,7 @@ def js_divergence(p: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
 
 
 # ----------------------------------------------------------------------------- kinematic realism
-def fit_kinematics_edges(
+def fit_motion_edges(
     xy: torch.Tensor,
     valid: torch.Tensor,
     dt: float,
@@ -259,20 +252,20 @@ def fit_kinematics_edges(
     fitted_on: str = "",
 ) -> HistogramEdges:
     """Edges for speed/accel/jerk from (training) tracks xy [..., T, 2], valid [..., T]."""
-    kin = smoothed_kinematics(xy, valid, dt)
+    kin = smoothed_motion(xy, valid, dt)
     edges = {}
     for name in QUANTITIES:
         v, m = kin.get(name)
         if not m.any():
             raise ValueError(
-                f"fit_kinematics_edges: no valid {name} samples (tracks shorter "
+                f"fit_motion_edges: no valid {name} samples (tracks shorter "
                 "than the smoothing window?)"
             )
         edges[name] = fit_edges(v, m, n_bins=n_bins, quantile_range=quantile_range)
     return HistogramEdges(edges=edges, fitted_on=fitted_on, quantile_range=tuple(quantile_range))
 
 
-def kinematics_histograms(
+def motion_histograms(
     xy: torch.Tensor, valid: torch.Tensor, dt: float, edges: HistogramEdges
 ) -> dict[str, torch.Tensor]:
     """Histograms of smoothed speed/accel/jerk pooled over all tracks and steps.
@@ -280,21 +273,21 @@ def kinematics_histograms(
     xy [..., T, 2], valid [..., T]; select the agents to include (e.g. drop static ones) before the
     call. Returns name -> probs [K_name]. Raises ValueError naming a quantity with no valid sample.
     """
-    kin = smoothed_kinematics(xy, valid, dt)
+    kin = smoothed_motion(xy, valid, dt)
     out = {}
     for name in QUANTITIES:
         v, m = kin.get(name)
         if not m.any():
             raise ValueError(
-                f"kinematics_histograms: no valid {name} samples (tracks shorter "
+                f"motion_histograms: no valid {name} samples (tracks shorter "
                 "than the smoothing window?)"
             )
         out[name] = histogram(v, m, edges[name])
     return out
 
 
-@register("kinematics_jsd")
-def kinematics_jsd(
+@register("motion_jsd")
+def motion_jsd(
     real_xy: torch.Tensor,
     real_valid: torch.Tensor,
     gen_xy: torch.Tensor,
@@ -306,6 +299,6 @@ def kinematics_jsd(
 
     Returns {"speed": ..., "accel": ..., "jerk": ...}, each in [0, 1].
     """
-    p = kinematics_histograms(real_xy, real_valid, dt, edges)
-    q = kinematics_histograms(gen_xy, gen_valid, dt, edges)
+    p = motion_histograms(real_xy, real_valid, dt, edges)
+    q = motion_histograms(gen_xy, gen_valid, dt, edges)
     return {name: float(js_divergence(p[name], q[name])) for name in QUANTITIES}

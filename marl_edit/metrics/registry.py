@@ -14,12 +14,14 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import TypeVar
 
+from marl_edit.errors import MarlEditError
+
 F = TypeVar("F", bound=Callable)
 
 _REGISTRY: dict[str, Callable] = {}
 
 
-class UnknownMetricError(KeyError):
+class UnknownMetricError(MarlEditError, KeyError):
     """No metric registered under that name; the message lists the known names."""
 
     def __str__(self) -> str:  # KeyError would repr() the message

@@ -12,9 +12,9 @@ from __future__ import annotations
 
 import dataclasses
 
+from marl_edit.geometry import lanes as L
 from marl_edit.metrics.registry import register
 from marl_edit.scenario import Scenario
-from marl_edit.sim import lanes as L
 from marl_edit.sim import rules
 
 RULES = ("offroad", "initial_overlap", "infeasible", "wrong_way")

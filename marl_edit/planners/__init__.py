@@ -1,6 +1,6 @@
-"""AV planners: the protocol and the built-in planners."""
+"""AV planners implementing the simulator's planner protocol (:mod:`marl_edit.sim.planner`)."""
 
-from marl_edit.planners.base import ActionKind, Observation, Planner
 from marl_edit.planners.idm import IDMPlanner
+from marl_edit.sim.planner import ActionKind, Observation, Planner
 
 __all__ = ["ActionKind", "IDMPlanner", "Observation", "Planner"]

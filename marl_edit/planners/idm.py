@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import torch
 
-from marl_edit.planners.base import ActionKind, Observation
+from marl_edit.geometry import lanes as L
 from marl_edit.scenario import Scenario
 from marl_edit.sim import controllers as C
 from marl_edit.sim import idm
-from marl_edit.sim import lanes as L
+from marl_edit.sim.planner import ActionKind, Observation
 
 
 class IDMPlanner:
@@ -16,6 +16,10 @@ class IDMPlanner:
 
     ``target_speed`` None uses the AV's speed at the start of the rollout, capped by the lane's
     speed limit where one is known.
+
+    State per scenario (reset by :meth:`reset`, for all rows or the rows of a mask): the target
+    lane (-1 = none yet: the lane the AV is on at its first step), the desired speed and the
+    route preference (distance of every lane to where the logged AV ends up).
     """
 
     action_kind = ActionKind.CONTINUOUS
@@ -29,14 +33,18 @@ class IDMPlanner:
         self.params = params
         self.target_speed = target_speed
         self.enable_lane_change = enable_lane_change
-        self._target_lane: torch.Tensor | None = None
-        self._route: torch.Tensor | None = None
-        self._v0: torch.Tensor | None = None
+        self.target_lane: torch.Tensor | None = None
+        """MOBIL target lane of the AV, -1 before the first step. Shape: [B, 1]."""
+        self.route: torch.Tensor | None = None
+        """Distance of every lane to the logged AV's last position [m]. Shape: [B, 1, L]."""
+        self.desired_speed: torch.Tensor | None = None
+        """IDM desired speed before the lane's limit [m/s]. Shape: [B]."""
 
-    def reset(self, scenario: Scenario, geometry: L.LaneGeometry) -> None:
+    def reset(
+        self, scenario: Scenario, geometry: L.LaneGeometry, mask: torch.Tensor | None = None
+    ) -> None:
         ego = scenario.state_at(scenario.t_now)[:, 0]
-        self._target_lane = None
-        self._v0 = (
+        v0 = (
             ego[:, 3].clamp(min=0)
             if self.target_speed is None
             else torch.full_like(ego[:, 3], self.target_speed)
@@ -49,19 +57,26 @@ class IDMPlanner:
         lanes = torch.arange(n_lanes, device=dest.device).expand(B, n_lanes)
         s, lat = L.project_many(geometry, lanes, dest)
         over = (s - geometry.lane_length[..., None]).clamp(min=0) + (-s).clamp(min=0)
-        self._route = (lat.abs() + over)[..., 0][:, None, :]  # [B, 1, L]
+        route = (lat.abs() + over)[..., 0][:, None, :]  # [B, 1, L]
+        target = torch.full((B, 1), -1, dtype=torch.long, device=dest.device)
+        if mask is None or self.target_lane is None:
+            self.target_lane, self.route, self.desired_speed = target, route, v0
+            return
+        m = mask.to(dest.device).bool()
+        self.target_lane = torch.where(m[:, None], target, self.target_lane)
+        self.route = torch.where(m[:, None, None], route, self.route)
+        self.desired_speed = torch.where(m, v0, self.desired_speed)
 
     def act(self, obs: Observation) -> torch.Tensor:
         sc, geom = obs.scenario, obs.geometry
         lane = obs.ego_lane[:, None]
-        if self._target_lane is None:
-            self._target_lane = lane.clone()
+        current = torch.where(self.target_lane < 0, lane, self.target_lane)
         state = obs.ego[:, None]
         xy = state[..., :2]
-        s_t, lat_t, _ = L.project(geom, self._target_lane, xy)  # reused while the target holds
-        target = C.follow_road(geom, sc.lane_succ, self._target_lane, xy, self._route, s=s_t)
-        limit = L._gather_lane(sc.lane_speed_limit, lane)[:, 0]
-        v0 = torch.where(limit > 0, torch.minimum(self._v0, limit), self._v0)
+        s_t, lat_t, _ = L.project(geom, current, xy)  # reused while the target holds
+        target = C.follow_road(geom, sc.lane_succ, current, xy, self.route, s=s_t)
+        limit = L.gather_lane(sc.lane_speed_limit, lane)[:, 0]
+        v0 = torch.where(limit > 0, torch.minimum(self.desired_speed, limit), self.desired_speed)
         target_speed = obs.agent_state[..., 3].clone()
         target_speed[:, 0] = v0
         view = idm.TrafficView(
@@ -72,14 +87,23 @@ class IDMPlanner:
             target_speed,
         )
         index = torch.zeros_like(lane)
-        if self.enable_lane_change and obs.step % round(idm.LANE_CHANGE_DELAY / sc.dt) == 0:
-            decide = torch.ones_like(lane, dtype=torch.bool)
-            target = idm.mobil_decision(
-                geom, sc.lane_left, sc.lane_right, lane, target, index, view, self.params, decide
-            )
-        if bool((target != self._target_lane).any()):  # a new target lane: project again
+        if self.enable_lane_change:
+            decide = (obs.step % idm.decision_period(sc.dt) == 0)[:, None]  # [B, 1]
+            if bool(decide.any()):
+                target = idm.mobil_decision(
+                    geom,
+                    sc.lane_left,
+                    sc.lane_right,
+                    lane,
+                    target,
+                    index,
+                    view,
+                    self.params,
+                    decide,
+                )
+        if bool((target != current).any()):  # a new target lane: project again
             s_t, lat_t, _ = L.project(geom, target, xy)
         accel = idm.idm_step(geom, lane, target, index, view, self.params)
         steer = C.steering_control(geom, target, state, coords=(s_t, lat_t))
-        self._target_lane = target
+        self.target_lane = target
         return torch.stack([accel[:, 0], steer[:, 0]], -1)

@@ -6,19 +6,16 @@ common-sense rules for added agents.
     score = cvae.score(scenario, agent_index)     # [B], higher = less plausible
     reward = cvae.reward(scenario, agent_index)   # [B] in [0, 1]
     future = cvae.sample(scenario, agent_index, generator=g)  # [B, H, 4] (x, y, yaw, speed)
+
+Model files are read by :mod:`~marl_edit.plausibility.loading`; test helpers (tiny untrained
+models, synthetic traffic) live in :mod:`marl_edit.testing.plausibility`.
 """
 
 from marl_edit.plausibility.autoregressive import ARConfig, ARModel
-from marl_edit.plausibility.base import (
-    ModelKind,
-    PlausibilityError,
-    PlausibilityModel,
-    default_model_path,
-    load_default,
-    load_model,
-)
+from marl_edit.plausibility.base import ModelKind, PlausibilityError, PlausibilityModel
 from marl_edit.plausibility.cvae import CVAE, CVAEConfig
 from marl_edit.plausibility.features import AgentFeatures, FeatureConfig, extract
+from marl_edit.plausibility.loading import default_model_path, load_default, load_model
 from marl_edit.plausibility.normalizer import NormalizerError, PiecewiseNormalizer
 from marl_edit.plausibility.rules import CommonSenseConfig, RuleCheck, check_added_agent
 

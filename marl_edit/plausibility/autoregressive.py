@@ -44,6 +44,7 @@ import math
 import torch
 from torch import nn
 
+from marl_edit.errors import InputError
 from marl_edit.plausibility.base import LOG_2PI, ModelKind, PlausibilityModel
 from marl_edit.plausibility.context import ContextEncoder, mlp
 from marl_edit.plausibility.features import POS_SCALE, AgentFeatures, FeatureConfig
@@ -172,6 +173,10 @@ class ARModel(PlausibilityModel):
         out, _ = self.gru(self._inputs(prev, prev_ok, pos, t), h0)
         return self._head(out, c, prev * prev_ok[..., None])
 
+    def z_shape(self, batch: int) -> tuple[int, ...]:
+        """Standard normal noise per step: [B, H, 2]."""
+        return (batch, self.horizon, 2)
+
     def score_features(self, f: AgentFeatures) -> torch.Tensor:
         mean, std = self._teacher_forced(f)
         return (step_nll(f.disp, mean, std) * f.disp_valid).sum(-1)
@@ -182,7 +187,7 @@ class ARModel(PlausibilityModel):
         if z is None:
             z = torch.randn((B, H, 2), generator=generator, dtype=c.dtype, device=c.device)
         elif z.shape != (B, H, 2):
-            raise ValueError(
+            raise InputError(
                 f"z must have shape [{B}, {H}, 2] (noise per step), got {tuple(z.shape)}"
             )
         h = torch.tanh(self.init(c))[None]

@@ -7,9 +7,9 @@ Every model implements :class:`PlausibilityModel`:
   Scenario batch in any frame (the model moves everything to the agent's frame at t_now itself).
   Invalid future steps are masked out; a scenario with fewer future steps scores what exists.
   Rows with no valid future displacement score 0.
-- ``sample(scenario, agent_index, z=None, generator=None) -> Tensor[B, H, 4]``: a new future
-  (x, y, yaw, speed) for the agent in the scenario's frame; yaw follows the path direction,
-  speed = |displacement| / dt.
+- ``sample(scenario, agent_index, z=None, generator=None, *, seed=None) -> Tensor[B, H, 4]``:
+  a new future (x, y, yaw, speed) for the agent in the scenario's frame; yaw follows the path
+  direction, speed = |displacement| / dt.
 - ``reward(scenario, agent_index) -> Tensor[B]``: the score through the model's fitted
   :class:`~marl_edit.plausibility.normalizer.PiecewiseNormalizer`, in [0, 1] (1 = plausible).
 
@@ -24,6 +24,15 @@ Model file (``torch.save`` of plain data, loadable with ``torch.load(weights_onl
     {"format": "marl_edit.plausibility_model", "version": 1, "kind": "cvae" | "ar",
      "config": {...model config as plain data...}, "state_dict": {name: tensor},
      "normalizer": {...} or None, "meta": {...plain data...}}
+
+written by :meth:`PlausibilityModel.save` and read by
+:func:`marl_edit.plausibility.loading.load_model` (a module above this one and both models).
+
+``score``, ``sample`` and ``reward`` check their input on entry
+(:func:`marl_edit.scenario.checks.check_scenario`, one host sync): a non-finite value in a valid
+entry, a bad ``dt``/``t_now``, an empty batch, an ``agent_index`` outside [0, N), a bad ``z``,
+``generator`` or ``seed`` raise :class:`~marl_edit.errors.InputError` naming it; non-finite
+values under False masks are ignored (zeroed before the network sees them).
 """
 
 from __future__ import annotations
@@ -31,17 +40,21 @@ from __future__ import annotations
 import abc
 import enum
 import math
+import operator
 import os
-import tempfile
 from pathlib import Path
 from typing import ClassVar
 
 import torch
 from torch import nn
 
-from marl_edit.plausibility.features import AgentFeatures, FeatureConfig, extract, unrotate
-from marl_edit.plausibility.normalizer import NormalizerError, PiecewiseNormalizer
+from marl_edit.errors import InputError, MarlEditError
+from marl_edit.files import atomic_torch_save
+from marl_edit.geometry import headings_from_steps, unrotate
+from marl_edit.plausibility.features import AgentFeatures, FeatureConfig, extract
+from marl_edit.plausibility.normalizer import PiecewiseNormalizer
 from marl_edit.scenario import Scenario
+from marl_edit.scenario.checks import Condition, check_scenario, first_index
 
 MODEL_FORMAT = "marl_edit.plausibility_model"
 MODEL_VERSION = 1
@@ -55,8 +68,17 @@ class ModelKind(enum.Enum):
     AR = "ar"
 
 
-class PlausibilityError(ValueError):
-    """A model file or checkpoint is malformed; the message names the file and the field."""
+class PlausibilityError(MarlEditError):
+    """A model file or checkpoint is malformed, or a model lacks what a call needs (a fitted
+    normaliser); the message names the file and the field."""
+
+
+atomic_save = atomic_torch_save
+"""``torch.save`` to ``path`` atomically (:func:`marl_edit.files.atomic_torch_save`); the old
+name, kept for the training code."""
+
+MAX_SEED = 2**64 - 1
+"""Largest ``seed`` of :meth:`PlausibilityModel.sample` (``torch.Generator.manual_seed``'s range)."""
 
 
 # ----------------------------------------------------------------------------- maths
@@ -99,15 +121,8 @@ def displacements_to_states(
     c, s = torch.cos(origin[:, 2]), torch.sin(origin[:, 2])
     d_w = unrotate(disp, c[:, None], s[:, None])
     xy = origin[:, None, :2] + torch.cumsum(d_w, 1)
-    step = disp.norm(dim=-1)
-    yaw_raw = torch.atan2(d_w[..., 1], d_w[..., 0])
-    H = disp.shape[1]
-    t = torch.arange(H, device=disp.device).expand_as(step)
-    last = torch.where(step >= min_move, t, torch.full_like(t, -1)).cummax(1).values
-    yaw = torch.where(
-        last >= 0, yaw_raw.gather(1, last.clamp(min=0)), origin[:, 2:3].expand_as(step)
-    )
-    return torch.cat([xy, yaw[..., None], (step / dt)[..., None]], -1)
+    yaw, speed = headings_from_steps(d_w, origin[:, 2], dt, min_move, step=disp.norm(dim=-1))
+    return torch.cat([xy, yaw[..., None], speed[..., None]], -1)
 
 
 # ----------------------------------------------------------------------------- contract
@@ -157,10 +172,29 @@ class PlausibilityModel(nn.Module, abc.ABC):
         ``progress``: epochs done so far (fractional), for schedules such as KL annealing.
         """
 
+    def z_shape(self, batch: int) -> tuple[int, ...] | None:
+        """Shape of the ``z`` that :meth:`sample` takes for ``batch`` scenarios (None: not
+        checked on entry, only by :meth:`sample_features`)."""
+        return None
+
     # -- public API
+    def _checked(
+        self,
+        scenario: Scenario,
+        agent_index: int | torch.Tensor,
+        who: str,
+        extra=(),
+    ) -> Scenario:
+        """The entry check (module docstring): one host sync; raises InputError naming the
+        argument or field; returns the scenario with masked non-finite values zeroed."""
+        return check_scenario(
+            scenario, f"{type(self).__name__}.{who}", agent_index=agent_index, extra=extra
+        )
+
     def score(self, scenario: Scenario, agent_index: int | torch.Tensor) -> torch.Tensor:
         """Implausibility of each agent's future (higher = less plausible) [nats]. Shape: [B]."""
-        return self.score_features(self.features(scenario, agent_index))
+        sc = self._checked(scenario, agent_index, "score")
+        return self.score_features(self.features(sc, agent_index))
 
     def sample(
         self,
@@ -168,17 +202,76 @@ class PlausibilityModel(nn.Module, abc.ABC):
         agent_index: int | torch.Tensor,
         z: torch.Tensor | None = None,
         generator: torch.Generator | None = None,
+        *,
+        seed: int | None = None,
     ) -> torch.Tensor:
-        """A new future (x, y, yaw, speed) per scenario, scenario frame. Shape: [B, H, 4]."""
-        f = self.features(scenario, agent_index)
+        """A new future (x, y, yaw, speed) per scenario, scenario frame. Shape: [B, H, 4].
+
+        The noise comes from ``z`` (shape :meth:`z_shape`; the CVAE's latent, the AR model's
+        per-step normals), else from ``generator``, or a generator seeded with ``seed``
+        (an int in [0, 2^64)) on the model's device, or torch's global generator.
+        """
+        who = f"{type(self).__name__}.sample"
+        device = next(self.parameters()).device
+        if seed is not None:
+            if generator is not None:
+                raise InputError(f"{who}: pass argument 'generator' or 'seed', not both")
+            try:  # ints and integer scalars (numpy, 0-d tensors), not bools or floats
+                value = None if isinstance(seed, bool) else operator.index(seed)
+            except TypeError:
+                value = None
+            if value is None or not 0 <= value <= MAX_SEED:
+                raise InputError(
+                    f"{who}: argument 'seed' must be an int in [0, 2^64), got {seed!r}"
+                )
+            generator = torch.Generator(device=device).manual_seed(value)
+        elif generator is not None:
+            if not isinstance(generator, torch.Generator):
+                raise InputError(
+                    f"{who}: argument 'generator' must be a torch.Generator or None, "
+                    f"got {generator!r}"
+                )
+            if generator.device.type != device.type:
+                raise InputError(
+                    f"{who}: argument 'generator' is on {generator.device}, the model on {device}"
+                )
+        extra = (
+            () if z is None else lambda: (self._z_condition(z, scenario.batch_size, who, device),)
+        )
+        sc = self._checked(scenario, agent_index, "sample", extra)
+        f = self.features(sc, agent_index)
         disp = self.sample_features(f, z=z, generator=generator)
         return displacements_to_states(disp, f.origin, f.dt)
+
+    def _z_condition(self, z, batch: int, who: str, device: torch.device) -> Condition:
+        """Type, device and shape of ``z`` (raised at once) and its finiteness (a lazy
+        condition)."""
+        if not isinstance(z, torch.Tensor) or not z.is_floating_point():
+            got = z.dtype if isinstance(z, torch.Tensor) else type(z).__name__
+            raise InputError(f"{who}: argument 'z' must be a float tensor or None, got {got}")
+        if z.device.type != device.type:
+            raise InputError(f"{who}: argument 'z' is on {z.device}, the model on {device}")
+        want = self.z_shape(batch)
+        if want is not None and tuple(z.shape) != want:
+            raise InputError(
+                f"{who}: argument 'z' must have shape {list(want)}, got {list(z.shape)}"
+            )
+        bad = ~torch.isfinite(z)
+
+        def detail() -> str | None:
+            if not bool(bad.any()):
+                return None
+            loc = first_index(bad)
+            return f"argument 'z' has non-finite value {z[loc].item()!r} at index {loc}"
+
+        return bad, detail
 
     def reward(self, scenario: Scenario, agent_index: int | torch.Tensor) -> torch.Tensor:
         """Normalised plausibility reward in [0, 1] (1 = as plausible as the best real data)."""
         if self.normalizer is None:
             raise PlausibilityError(f"{type(self).__name__}: no normaliser fitted")
-        return self.normalizer(self.score(scenario, agent_index))
+        sc = self._checked(scenario, agent_index, "reward")
+        return self.normalizer(self.score_features(self.features(sc, agent_index)))
 
     # -- files
     def to_payload(self, meta: dict | None = None) -> dict:
@@ -195,127 +288,5 @@ class PlausibilityModel(nn.Module, abc.ABC):
         }
 
     def save(self, path: str | os.PathLike, meta: dict | None = None) -> Path:
-        """Write the model file atomically (temp file + os.replace)."""
-        return atomic_save(self.to_payload(meta), path)
-
-
-def atomic_save(obj, path: str | os.PathLike) -> Path:
-    """``torch.save`` to a temp file in the same folder, then ``os.replace`` onto ``path``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(obj, f)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp creates 0600; give the usual file mode
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
-    return path
-
-
-def model_classes() -> dict[ModelKind, tuple[type, type]]:
-    """kind -> (model class, config class)."""
-    from marl_edit.plausibility.autoregressive import ARConfig, ARModel
-    from marl_edit.plausibility.cvae import CVAE, CVAEConfig
-
-    return {ModelKind.CVAE: (CVAE, CVAEConfig), ModelKind.AR: (ARModel, ARConfig)}
-
-
-def read_payload(path: str | os.PathLike) -> dict:
-    """``torch.load(weights_only=True)`` with errors naming the file."""
-    path = Path(path)
-    if not path.is_file():
-        raise PlausibilityError(f"{path}: no such model file")
-    try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # unpickling errors come in many types
-        raise PlausibilityError(
-            f"{path}: not a readable torch file ({type(e).__name__}: {e})"
-        ) from None
-    if not isinstance(payload, dict):
-        raise PlausibilityError(f"{path}: top level must be a dict, got {type(payload).__name__}")
-    return payload
-
-
-def model_from_payload(payload: dict, source: str) -> PlausibilityModel:
-    """Rebuild a model from :meth:`PlausibilityModel.to_payload` data; errors name the field."""
-    from marl_edit.config import ConfigError, build
-
-    where = f"{source}: "
-    if payload.get("format") != MODEL_FORMAT:
-        raise PlausibilityError(
-            f"{where}field 'format' must be {MODEL_FORMAT!r}, got {payload.get('format')!r}"
-        )
-    if payload.get("version") != MODEL_VERSION:
-        raise PlausibilityError(
-            f"{where}field 'version' must be {MODEL_VERSION}, got {payload.get('version')!r}"
-        )
-    try:
-        kind = ModelKind(payload.get("kind"))
-    except ValueError:
-        known = ", ".join(repr(k.value) for k in ModelKind)
-        raise PlausibilityError(
-            f"{where}field 'kind' is {payload.get('kind')!r}; expected one of {known}"
-        ) from None
-    cls, cfg_cls = model_classes()[kind]
-    cfg_data = payload.get("config")
-    if not isinstance(cfg_data, dict):
-        raise PlausibilityError(f"{where}field 'config' must be a mapping")
-    try:
-        cfg = build(cfg_cls, cfg_data, "config")
-    except ConfigError as e:
-        raise PlausibilityError(f"{where}{e}") from None
-    model = cls(cfg)
-    state = payload.get("state_dict")
-    if not isinstance(state, dict):
-        raise PlausibilityError(f"{where}field 'state_dict' must be a mapping of tensors")
-    expected = model.state_dict()
-    for name, ref in expected.items():
-        if name not in state:
-            raise PlausibilityError(f"{where}field 'state_dict.{name}' is missing")
-        v = state[name]
-        if not isinstance(v, torch.Tensor) or v.shape != ref.shape:
-            got = tuple(v.shape) if isinstance(v, torch.Tensor) else type(v).__name__
-            raise PlausibilityError(
-                f"{where}field 'state_dict.{name}' has shape {got}, expected {tuple(ref.shape)}"
-            )
-        if not torch.isfinite(v).all():
-            raise PlausibilityError(f"{where}field 'state_dict.{name}' holds non-finite values")
-    extra = sorted(set(state) - set(expected))
-    if extra:
-        raise PlausibilityError(
-            f"{where}field 'state_dict.{extra[0]}' is unknown to {cls.__name__}"
-        )
-    model.load_state_dict(state)
-    norm = payload.get("normalizer")
-    if norm is not None:
-        try:
-            model.normalizer = PiecewiseNormalizer.from_dict(norm, source=f"{source} [normalizer]")
-        except NormalizerError as e:
-            raise PlausibilityError(str(e)) from None
-    model.eval()
-    return model
-
-
-def load_model(path: str | os.PathLike) -> PlausibilityModel:
-    """Load a model file written by :meth:`PlausibilityModel.save` (``weights_only=True``)."""
-    return model_from_payload(read_payload(path), str(path))
-
-
-ASSETS = Path(__file__).resolve().parents[1] / "assets"
-DEFAULT_FILES = {ModelKind.CVAE: "plausibility_cvae.pt", ModelKind.AR: "plausibility_ar.pt"}
-
-
-def default_model_path(kind: ModelKind | str) -> Path:
-    """Path of a shipped default model in ``marl_edit/assets``."""
-    return ASSETS / DEFAULT_FILES[ModelKind(kind)]
-
-
-def load_default(kind: ModelKind | str = ModelKind.CVAE) -> PlausibilityModel:
-    """The shipped default model of ``kind`` ("cvae" or "ar"), trained on NGSIM train/."""
-    return load_model(default_model_path(kind))
+        """Write the model file atomically (:func:`marl_edit.files.atomic_torch_save`)."""
+        return atomic_torch_save(self.to_payload(meta), path)

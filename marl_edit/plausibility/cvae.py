@@ -45,6 +45,7 @@ import dataclasses
 
 import torch
 
+from marl_edit.errors import InputError
 from marl_edit.plausibility.base import ModelKind, PlausibilityModel, gaussian_kl, gaussian_nll
 from marl_edit.plausibility.context import ContextEncoder, mlp
 from marl_edit.plausibility.features import AgentFeatures, FeatureConfig
@@ -121,6 +122,10 @@ class CVAE(PlausibilityModel):
         return mean, std
 
     # ------------------------------------------------------------------------- contract
+    def z_shape(self, batch: int) -> tuple[int, ...]:
+        """The latent: [B, z_dim]."""
+        return (batch, self.config.z_dim)
+
     def score_features(self, f: AgentFeatures) -> torch.Tensor:
         c = self.encoder(f)
         mu_q, ls_q = self.posterior(f, c)
@@ -137,7 +142,7 @@ class CVAE(PlausibilityModel):
             eps = torch.randn(mu_p.shape, generator=generator, dtype=mu_p.dtype, device=mu_p.device)
             z = mu_p + torch.exp(ls_p) * eps
         elif z.shape != (f.batch_size, self.config.z_dim):
-            raise ValueError(
+            raise InputError(
                 f"z must have shape [{f.batch_size}, {self.config.z_dim}], got {tuple(z.shape)}"
             )
         mean, std = self.decode(z.to(c.dtype), c, f)

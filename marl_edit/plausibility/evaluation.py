@@ -23,8 +23,9 @@ import math
 
 import torch
 
+from marl_edit.geometry import rotate, unrotate
 from marl_edit.plausibility.base import displacements_to_states
-from marl_edit.plausibility.features import as_agent_index, rotate, unrotate
+from marl_edit.plausibility.features import as_agent_index
 from marl_edit.scenario import Scenario
 
 

@@ -36,6 +36,7 @@ import math
 
 import torch
 
+from marl_edit.geometry import rotate
 from marl_edit.scenario import Scenario
 
 POS_SCALE = 20.0
@@ -164,27 +165,6 @@ class AgentFeatures:
                     v = v.to(dtype)
             out[f.name] = v
         return AgentFeatures(**out)
-
-
-# ----------------------------------------------------------------------------- frame maths
-def rotate(xy: torch.Tensor, c: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
-    """Rotate by -psi: [x', y'] = [c x + s y, -s x + c y] with c = cos psi, s = sin psi.
-
-    c, s broadcast against xy[..., 0].
-    """
-    x, y = xy[..., 0], xy[..., 1]
-    return torch.stack([c * x + s * y, c * y - s * x], -1)
-
-
-def unrotate(xy: torch.Tensor, c: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
-    """Rotate by +psi: [x, y] = [c x' - s y', s x' + c y'] (inverse of :func:`rotate`)."""
-    x, y = xy[..., 0], xy[..., 1]
-    return torch.stack([c * x - s * y, s * x + c * y], -1)
-
-
-def wrap_angle(a: torch.Tensor) -> torch.Tensor:
-    """Wrap to [-pi, pi)."""
-    return torch.remainder(a + math.pi, 2 * math.pi) - math.pi
 
 
 def as_agent_index(agent_index: int | torch.Tensor, batch: int, device) -> torch.Tensor:

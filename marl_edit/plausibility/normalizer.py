@@ -26,6 +26,9 @@ from pathlib import Path
 
 import torch
 
+from marl_edit.errors import MarlEditError
+from marl_edit.files import atomic_text
+
 FORMAT = "marl_edit.piecewise_normalizer"
 VERSION = 1
 N_BINS = 10
@@ -34,7 +37,7 @@ QUANTILE_RANGE = (0.0, 0.99)
 """Default (q_lo, q_hi): the best training score gets reward 1, the 99th percentile reward 0."""
 
 
-class NormalizerError(ValueError):
+class NormalizerError(MarlEditError):
     """Malformed normaliser data; the message names the file (if any) and the field."""
 
 
@@ -134,7 +137,8 @@ class PiecewiseNormalizer:
         return cls(edges=out["edges"], levels=out["levels"], fitted_on=fitted_on)
 
     def save(self, path: str | Path) -> None:
-        Path(path).write_text(json.dumps(self.to_dict(), indent=1) + "\n")
+        """Write the JSON file atomically (:func:`marl_edit.files.atomic_text`)."""
+        atomic_text(path, json.dumps(self.to_dict(), indent=1) + "\n")
 
     @classmethod
     def load(cls, path: str | Path) -> PiecewiseNormalizer:

@@ -22,9 +22,10 @@ import math
 
 import torch
 
-from marl_edit.plausibility.features import as_agent_index, wrap_angle
+from marl_edit.geometry import lanes as L
+from marl_edit.geometry import wrap_angle
+from marl_edit.plausibility.features import as_agent_index
 from marl_edit.scenario import Scenario
-from marl_edit.sim import lanes as L
 from marl_edit.sim.collision import box_corners, obb_overlap
 
 RULES = ("on_lane", "heading", "gap")
@@ -108,8 +109,8 @@ def check_added_agent(
     has_lane = geom.lane_valid.any(-1)  # [B]
     lane = L.closest_lane(geom, xy, yaw)  # [B, 1]
     s, lat, _ = L.project(geom, lane, xy)
-    length = L._gather_lane(geom.lane_length, lane)
-    width = L._gather_lane(geom.width, lane)
+    length = L.gather_lane(geom.lane_length, lane)
+    width = L.gather_lane(geom.width, lane)
     m = cfg.lane_margin
     on_lane = (lat.abs() <= width / 2 + m) & (s >= -m) & (s <= length + m) & has_lane[:, None]
     h = L.heading_at(geom, lane, s.clamp(min=0.0))

@@ -6,17 +6,17 @@ is shared by all anchors and not checked, as in :func:`~marl_edit.sim.rollout.ro
 - the AV box (size ``scenario.agent_size[:, 0]``) overlaps no other agent's box at its logged
   state at t_now + k (steps where the agent is not valid, or past the logged window, are skipped),
 - it overlaps no undrivable region (``region_box``),
-- all four of its corners are on the drivable area (:func:`~marl_edit.sim.lanes.on_road`).
+- all four of its corners are on the drivable area (:func:`~marl_edit.geometry.lanes.on_road`).
 
 Scores (``n_anchors`` = existing anchors, ``n_safe`` = safe anchors):
 
-    risk      = 1 - n_safe / n_anchors                         in [0, 1]
-    solvable  = n_safe > 0
-    reward    = risk if solvable else unsolvable_penalty       (RiskConfig.unsolvable_penalty)
-    ttc_risk  = (1 / n_anchors) sum_{m unsafe} (1 - (k_m - 1) / H)      in [0, 1]
+    risk               = 1 - n_safe / n_anchors                          in [0, 1]
+    solvable           = n_safe > 0
+    reward             = risk if solvable else unsolvable_penalty  (RiskConfig.unsolvable_penalty)
+    time_weighted_risk = (1 / n_anchors) sum_{m unsafe} (1 - (k_m - 1) / H)     in [0, 1]
 
 with k_m in 1..H the first unsafe step of anchor m: an anchor that fails at once weighs 1 (as in
-``risk``), one that fails only at the last step weighs 1 / H; ``ttc_risk <= risk``.
+``risk``), one that fails only at the last step weighs 1 / H; ``time_weighted_risk <= risk``.
 
 Collision checks use the exact SAT (:func:`~marl_edit.sim.collision.overlap_with`). By default
 (``RiskConfig.prefilter``) they run only on the (anchor, agent, time-window) triples whose swept
@@ -29,27 +29,35 @@ a bit-identical fast path where every lane is one straight segment (highway worl
 
 Anchors depend only on the AV's state at t_now and the lanes; a caller that edits the other
 agents can compute them once (:meth:`AnchorRisk.anchors`) and pass them to every call.
+
+Entry checks (:func:`~marl_edit.scenario.checks.check_scenario`, one host sync per call):
+:class:`AnchorRisk` and :func:`reward` raise :class:`~marl_edit.errors.InputError` naming the
+field, index and value for a non-finite value in a valid entry (a NaN obstacle would otherwise
+drop out of the collision test), a non-positive size, a lane index out of range, a bad ``dt`` or
+``t_now``, an empty batch, an AV not valid at t_now, a scenario without a lane where the grid
+anchors or the drivable-area test need one, and anchors of the wrong shape, batch, ``dt`` or
+with non-finite states. Non-finite values under False masks are ignored (zeroed first).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import enum
+import math
 
 import torch
 
-from marl_edit.risk.anchors import (
-    Anchors,
-    GridAnchorConfig,
-    default_prototypes_path,
-    grid_anchors,
-    load_prototypes,
-    place_prototypes,
-    virtual_lane_scenario,
-)
+from marl_edit.config import ConfigError
+from marl_edit.errors import InputError
+from marl_edit.geometry import lanes as L
+from marl_edit.geometry.boxes import box_corners, corner_xy
+from marl_edit.geometry.broadphase import candidate_windows, swept_bounds
+from marl_edit.risk.anchors import Anchors
+from marl_edit.risk.grid import GridAnchorConfig, grid_anchors, virtual_lane_scenario
+from marl_edit.risk.prototypes import default_prototypes_path, load_prototypes, place_prototypes
 from marl_edit.scenario import Scenario
-from marl_edit.sim import lanes as L
-from marl_edit.sim.collision import _CORNER_SIGNS, box_corners, overlap_with
+from marl_edit.scenario.checks import Condition, check_scenario, first_index
+from marl_edit.sim.collision import overlap_with
 
 __all__ = ["AnchorKind", "AnchorRisk", "RiskConfig", "RiskResult", "reward"]
 
@@ -89,11 +97,15 @@ class RiskConfig:
 
     def __post_init__(self):
         if self.window < 1:
-            raise ValueError(f"RiskConfig.window must be >= 1, got {self.window}")
+            raise ConfigError(f"RiskConfig.window must be >= 1, got {self.window}")
         if self.max_pairs < 1:
-            raise ValueError(f"RiskConfig.max_pairs must be >= 1, got {self.max_pairs}")
-        if self.road_margin < 0:
-            raise ValueError(f"RiskConfig.road_margin must be >= 0, got {self.road_margin}")
+            raise ConfigError(f"RiskConfig.max_pairs must be >= 1, got {self.max_pairs}")
+        if not (math.isfinite(self.road_margin) and self.road_margin >= 0):
+            raise ConfigError(f"RiskConfig.road_margin must be >= 0, got {self.road_margin}")
+        if not math.isfinite(self.unsolvable_penalty):
+            raise ConfigError(
+                f"RiskConfig.unsolvable_penalty must be finite, got {self.unsolvable_penalty}"
+            )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -114,7 +126,7 @@ class RiskResult:
     """n_safe > 0. Shape: [B]."""
     first_unsafe_step: torch.Tensor
     """First step k in 1..H at which the anchor is unsafe, -1 if never (long). Shape: [B, M]."""
-    ttc_risk: torch.Tensor
+    time_weighted_risk: torch.Tensor
     """Time-weighted risk (module docstring), in [0, risk]. Shape: [B]."""
     hit_agent: torch.Tensor
     """Anchor overlaps some agent at some step. Shape: [B, M]."""
@@ -133,10 +145,100 @@ class RiskResult:
 
 
 def reward(result: RiskResult, config: RiskConfig = RiskConfig()) -> torch.Tensor:
-    """Final risk reward: risk where solvable, ``config.unsolvable_penalty`` where not. [B]."""
-    return torch.where(
-        result.solvable, result.risk, torch.full_like(result.risk, config.unsolvable_penalty)
-    )
+    """Final risk reward: risk where solvable, ``config.unsolvable_penalty`` where not. [B].
+
+    Checks on entry (one host sync) that ``result.risk`` is finite and in [0, 1] and that
+    ``result.solvable`` is a bool tensor of the same shape; raises InputError naming the field.
+    """
+    if not isinstance(result, RiskResult):
+        raise InputError(
+            f"reward: argument 'result' must be a RiskResult, got {type(result).__name__}"
+        )
+    if not isinstance(config, RiskConfig):
+        raise InputError(
+            f"reward: argument 'config' must be a RiskConfig, got {type(config).__name__}"
+        )
+    risk, solvable = result.risk, result.solvable
+    if not (isinstance(risk, torch.Tensor) and risk.is_floating_point() and risk.dim() == 1):
+        raise InputError(
+            f"reward: field 'result.risk' must be a float tensor of shape [B], got {_describe(risk)}"
+        )
+    if not (
+        isinstance(solvable, torch.Tensor)
+        and solvable.dtype == torch.bool
+        and solvable.shape == risk.shape
+    ):
+        raise InputError(
+            f"reward: field 'result.solvable' must be a bool tensor of shape {list(risk.shape)}, got {_describe(solvable)}"
+        )
+    bad = ~((risk >= 0) & (risk <= 1))  # NaN compares False: caught too
+    if bool(bad.any()):
+        loc = first_index(bad)
+        raise InputError(
+            f"reward: field 'result.risk' is {risk[loc].item()!r} at index {loc}, outside [0, 1]"
+        )
+    return torch.where(solvable, risk, torch.full_like(risk, config.unsolvable_penalty))
+
+
+def _describe(v) -> str:
+    if isinstance(v, torch.Tensor):
+        return f"{v.dtype} of shape {list(v.shape)}"
+    return type(v).__name__
+
+
+def _anchor_condition(anchors: Anchors, sc: Scenario, who: str) -> Condition:
+    """Types, shapes, batch and dt of passed anchors (raised at once) and the finiteness of their
+    states (a lazy condition of :func:`~marl_edit.scenario.checks.check_scenario`)."""
+    if not isinstance(anchors, Anchors):
+        raise InputError(
+            f"{who}: argument 'anchors' must be an Anchors or None, got {type(anchors).__name__}"
+        )
+    state, exists = anchors.state, anchors.exists
+    if not (
+        isinstance(state, torch.Tensor)
+        and state.is_floating_point()
+        and state.dim() == 4
+        and state.shape[-1] == 4
+        and state.shape[2] >= 2
+    ):
+        raise InputError(
+            f"{who}: field 'anchors.state' must be a float tensor of shape [B, M, H + 1, 4] with H >= 1, got {_describe(state)}"
+        )
+    b, m = state.shape[:2]
+    if b != sc.batch_size:
+        raise InputError(
+            f"{who}: {b} anchor sets for {sc.batch_size} scenarios (field 'anchors.state' axis 0)"
+        )
+    if not (
+        isinstance(exists, torch.Tensor)
+        and exists.dtype == torch.bool
+        and tuple(exists.shape) == (b, m)
+    ):
+        raise InputError(
+            f"{who}: field 'anchors.exists' must be a bool tensor of shape [{b}, {m}], got {_describe(exists)}"
+        )
+    if len(anchors.names) != m:
+        raise InputError(
+            f"{who}: field 'anchors.names' has {len(anchors.names)} names for {m} anchors"
+        )
+    if not (isinstance(anchors.dt, float | int) and math.isclose(anchors.dt, sc.dt, rel_tol=1e-9)):
+        raise InputError(
+            f"{who}: field 'anchors.dt' is {anchors.dt!r}, the scenario's dt is {sc.dt!r}"
+        )
+    for name, v in (("anchors.state", state), ("anchors.exists", exists)):
+        if v.device != sc.device:
+            raise InputError(f"{who}: field '{name}' is on {v.device}, the scenario on {sc.device}")
+    total = state.sum()  # finite iff every state is (or a huge sum overflowed: detail clears it)
+
+    def detail() -> str | None:
+        bad = ~torch.isfinite(state)
+        if not bool(bad.any()):
+            return None
+        loc = first_index(bad)
+        kind = "an existing" if bool(exists[loc[:2]]) else "a missing (exists = False)"
+        return f"field 'anchors.state' has non-finite value {state[loc].item()!r} at index {loc}, {kind} anchor"
+
+    return ~torch.isfinite(total), detail
 
 
 # --------------------------------------------------------------------------- collision core
@@ -182,57 +284,6 @@ def dense_hits(
     return out.permute(0, 2, 3, 1)
 
 
-_FAR = 1e30
-"""Offset [m] that moves invalid steps out of the swept bounds (finite in float32)."""
-
-
-def _window_reduce(x: torch.Tensor, window: int, op) -> torch.Tensor:
-    """Reduce x [..., W * window] over consecutive windows with an elementwise ``op``
-    (torch.minimum / torch.maximum): a chain of window - 1 vectorised ops, much faster on CPU
-    than ``amin`` over a short last axis. Returns [..., W]."""
-    x = x.unflatten(-1, (-1, window))
-    out = x[..., 0]
-    for i in range(1, window):
-        out = op(out, x[..., i])
-    return out
-
-
-def _swept_bounds(
-    box: torch.Tensor, valid: torch.Tensor | None, window: int, radius: torch.Tensor | None = None
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Axis-aligned bounds of box trajectories over windows of ``window`` steps.
-
-    Each box is enclosed by its bounding circle, of radius ``radius`` [...] if given, else
-    r = sqrt(l_max^2 + w_max^2) / 2 with the largest length and width over time; the bounds are
-    those of the centres +- r over the window. box [..., H, 5], valid [..., H] or None
-    -> (xmin, ymin, xmax, ymax), each [..., W] with W = ceil(H / window); empty (about
-    (+1e30, -1e30)) where a window has no valid step.
-    """
-    h = box.shape[-2]
-    w = -(-h // window)
-    pad = w * window - h
-    if radius is None:
-        radius = 0.5 * torch.sqrt(box[..., 3].amax(-1) ** 2 + box[..., 4].amax(-1) ** 2)
-    r = radius[..., None]
-    x, y = box[..., 0], box[..., 1]  # [..., H]
-    if pad:  # repeat the last step into the padding
-        x = torch.cat([x, x[..., -1:].expand(*x.shape[:-1], pad)], -1)
-        y = torch.cat([y, y[..., -1:].expand(*y.shape[:-1], pad)], -1)
-        if valid is not None:
-            valid = torch.cat([valid, valid[..., -1:].expand(*valid.shape[:-1], pad)], -1)
-    if valid is None:
-        lo_x, hi_x, lo_y, hi_y = x, x, y, y
-    else:  # push invalid steps out of the min / max (a finite penalty: no inf - inf = NaN)
-        pen = (~valid).to(box.dtype) * _FAR
-        lo_x, hi_x, lo_y, hi_y = x + pen, x - pen, y + pen, y - pen
-    return (
-        _window_reduce(lo_x, window, torch.minimum) - r,
-        _window_reduce(lo_y, window, torch.minimum) - r,
-        _window_reduce(hi_x, window, torch.maximum) + r,
-        _window_reduce(hi_y, window, torch.maximum) + r,
-    )
-
-
 def sparse_hits(
     ego: torch.Tensor,
     targets: torch.Tensor,
@@ -244,7 +295,7 @@ def sparse_hits(
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """All overlapping (anchor box, target box) pairs at equal steps, by prefilter + exact SAT.
 
-    1. Swept bounds (:func:`_swept_bounds`) per window of ``window`` steps for every anchor and
+    1. Swept bounds (:func:`~marl_edit.geometry.broadphase.swept_bounds`) per window of ``window`` steps for every anchor and
        target; a target window is kept if it meets the union of the scenario's anchor windows,
        then each kept one is matched against every anchor's window.
     2. Each surviving (b, m, k, window) is expanded to its steps and tested exactly with
@@ -258,19 +309,9 @@ def sparse_hits(
     b, m, h, _ = ego.shape
     k = targets.shape[1]
     dev = ego.device
-    ax0, ay0, ax1, ay1 = _swept_bounds(ego, None, window, radius_ego)  # [B, M, W]
-    tx0, ty0, tx1, ty1 = _swept_bounds(targets, valid, window, radius_targets)  # [B, K, W]
-    # Stage 1: target windows against the union of the anchors' windows. [B, K, W]
-    ux0, uy0 = ax0.amin(1, keepdim=True), ay0.amin(1, keepdim=True)
-    ux1, uy1 = ax1.amax(1, keepdim=True), ay1.amax(1, keepdim=True)
-    near = (ux0 <= tx1) & (tx0 <= ux1) & (uy0 <= ty1) & (ty0 <= uy1)
-    pb, pk, pw = near.nonzero().unbind(-1)  # [P1]
-    # Stage 2: each kept target window against each anchor's window. [P1, M]
-    bx0, by0, bx1, by1 = (c[pb, :, pw] for c in (ax0, ay0, ax1, ay1))
-    cx0, cy0, cx1, cy1 = (c[pb, pk, pw][:, None] for c in (tx0, ty0, tx1, ty1))
-    meet = (bx0 <= cx1) & (cx0 <= bx1) & (by0 <= cy1) & (cy0 <= by1)
-    p1, cm = meet.nonzero().unbind(-1)  # [P2]
-    cb, ck, cw = pb[p1], pk[p1], pw[p1]
+    ego_bounds = swept_bounds(ego, None, window, radius_ego)  # [B, M, W]
+    target_bounds = swept_bounds(targets, valid, window, radius_targets)  # [B, K, W]
+    cb, cm, ck, cw = candidate_windows(ego_bounds, target_bounds)
     # Expand each candidate window to its steps.
     t = (cw[:, None] * window + torch.arange(window, device=dev)).reshape(-1)
     cb, cm, ck = (c[:, None].expand(-1, window).reshape(-1) for c in (cb, cm, ck))
@@ -308,23 +349,12 @@ def prefiltered_hits(
     return out
 
 
-def _corner_xy(box: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """:func:`~marl_edit.sim.collision.box_corners` as two tensors (x, y) [..., 4], computed
-    with the same operations (bit-identical), without interleaving them into [..., 4, 2]."""
-    x, y, yaw, length, width = box.unbind(-1)
-    signs = torch.tensor(_CORNER_SIGNS, dtype=box.dtype, device=box.device)  # [4, 2]
-    dx = 0.5 * length[..., None] * signs[:, 0]
-    dy = 0.5 * width[..., None] * signs[:, 1]
-    c, s = torch.cos(yaw)[..., None], torch.sin(yaw)[..., None]
-    return x[..., None] + c * dx - s * dy, y[..., None] + s * dx + c * dy
-
-
 def _off_road_straight(
     geom: L.LaneGeometry, ego: torch.Tensor, margin: float, chunk: int
 ) -> torch.Tensor:
     """:func:`off_road_steps` where every lane is one straight segment (P = 2, highway worlds).
 
-    Same test as :func:`~marl_edit.sim.lanes.on_road` (on one segment, s = t and no nearest-segment
+    Same test as :func:`~marl_edit.geometry.lanes.on_road` (on one segment, s = t and no nearest-segment
     search is needed), point by point: t = (p - p0) . d, lat = (p - p0) x d, inside lane l iff
     |lat| <= w_l / 2 + margin and -margin <= t <= length_l + margin. Evaluated lane by lane on
     chunks of ``chunk`` scenarios, which keeps the working set in cache.
@@ -338,7 +368,7 @@ def _off_road_straight(
     off = torch.empty(ego.shape[:3], dtype=torch.bool, device=ego.device)
     for lo in range(0, b, chunk):
         sl = slice(lo, lo + chunk)
-        px, py = _corner_xy(ego[sl])  # [b, M, H, 4] each
+        px, py = corner_xy(ego[sl])  # [b, M, H, 4] each
         inside = None
         for j in range(sx.shape[1]):
             view = (slice(None), None, None, None)
@@ -357,7 +387,7 @@ def off_road_steps(
     geom: L.LaneGeometry, ego: torch.Tensor, margin: float = 0.0, max_pairs: int = 1 << 18
 ) -> torch.Tensor:
     """True where a corner of an anchor box is off the drivable area (the union of the lane
-    strips, :func:`~marl_edit.sim.lanes.on_road`), chunked over the batch so that about
+    strips, :func:`~marl_edit.geometry.lanes.on_road`), chunked over the batch so that about
     ``max_pairs`` point-segment pairs are live at once. ego [B, M, H, 5] -> bool [B, M, H]."""
     b, m, h, _ = ego.shape
     n_lanes, n_seg = geom.valid.shape[1:]
@@ -380,33 +410,47 @@ class AnchorRisk:
     """``AnchorRisk(config)(scenario, anchors=None) -> RiskResult``.
 
     With ``anchors=None`` the grid anchors of ``config.anchors`` are generated for the scenario
-    (:func:`~marl_edit.risk.anchors.grid_anchors`); clustered anchors can be passed instead
-    (:func:`~marl_edit.risk.anchors.place_prototypes`). No Python loop runs over scenarios.
+    (:func:`~marl_edit.risk.grid.grid_anchors`); clustered anchors can be passed instead
+    (:func:`~marl_edit.risk.prototypes.place_prototypes`). No Python loop runs over scenarios.
     """
 
     def __init__(self, config: RiskConfig = RiskConfig()):
+        if not isinstance(config, RiskConfig):
+            raise InputError(
+                f"AnchorRisk: argument 'config' must be a RiskConfig, got {type(config).__name__}"
+            )
         self.config = config
         self._prototypes = None
 
+    def _check(
+        self, scenario: Scenario, who: str, anchors: Anchors | None, need_road: bool
+    ) -> Scenario:
+        """The entry check (module docstring). Lanes are needed by the grid anchors (when they are
+        generated) and by the drivable-area test (``need_road``)."""
+        grid = anchors is None and self.config.anchor_kind is AnchorKind.GRID
+        extra = () if anchors is None else lambda: (_anchor_condition(anchors, scenario, who),)
+        return check_scenario(
+            scenario, who, av_at_now=True, need_lanes=grid or need_road, extra=extra
+        )
+
     def anchors(self, scenario: Scenario) -> Anchors:
         """The configured anchors (grid, or placed prototypes) for every scenario."""
+        return self._anchors(self._check(scenario, "AnchorRisk.anchors", None, False))
+
+    def _anchors(self, sc: Scenario) -> Anchors:
         if self.config.anchor_kind is AnchorKind.CLUSTERED:
             if self._prototypes is None:
                 path = self.config.prototypes or default_prototypes_path()
                 self._prototypes = load_prototypes(path)
-            return place_prototypes(self._prototypes, scenario)
-        geometry = L.LaneGeometry.from_scenario(virtual_lane_scenario(scenario))
-        return grid_anchors(scenario, self.config.anchors, geometry=geometry)
+            return place_prototypes(self._prototypes, sc)
+        geometry = L.LaneGeometry.from_scenario(virtual_lane_scenario(sc))
+        return grid_anchors(sc, self.config.anchors, geometry=geometry)
 
     def __call__(self, scenario: Scenario, anchors: Anchors | None = None) -> RiskResult:
         cfg = self.config
-        sc = scenario
+        sc = self._check(scenario, "AnchorRisk", anchors, cfg.check_road)
         if anchors is None:
-            anchors = self.anchors(sc)
-        if anchors.batch_size != sc.batch_size:
-            raise ValueError(
-                f"AnchorRisk: {anchors.batch_size} anchor sets for {sc.batch_size} scenarios"
-            )
+            anchors = self._anchors(sc)
         h = anchors.horizon
         n_other = sc.num_agents - 1
         ego = anchors.boxes(sc.agent_size[:, 0])[:, :, 1:]  # [B, M, H, 5], steps 1..H
@@ -457,7 +501,9 @@ class AnchorRisk:
         weight = torch.where(
             unsafe & exists, 1 - (first - 1).to(ego.dtype) / h, torch.zeros_like(ego[..., 0, 0])
         )
-        ttc_risk = torch.where(n_anchors > 0, weight.sum(-1) / denom, torch.ones_like(denom))
+        time_weighted_risk = torch.where(
+            n_anchors > 0, weight.sum(-1) / denom, torch.ones_like(denom)
+        )
         return RiskResult(
             safe=safe,
             exists=exists,
@@ -466,7 +512,7 @@ class AnchorRisk:
             risk=risk,
             solvable=n_safe > 0,
             first_unsafe_step=first,
-            ttc_risk=ttc_risk,
+            time_weighted_risk=time_weighted_risk,
             hit_agent=agent_step.any(-1),
             hit_region=region_step.any(-1),
             off_road=road_step.any(-1),

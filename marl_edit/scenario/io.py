@@ -21,6 +21,7 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
+from marl_edit.files import atomic_with, check_header
 from marl_edit.scenario.scenario import FIELDS, Scenario, ScenarioError
 
 FORMAT = "marl-edit-scenario"
@@ -39,11 +40,7 @@ def save(scenario: Scenario, path: str | os.PathLike) -> Path:
         "t_now": str(int(scenario.t_now)),
         "scenario_id": json.dumps(list(scenario.scenario_id)),
     }
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    save_file(tensors, str(tmp), metadata=meta)
-    os.replace(tmp, path)
-    return path
+    return atomic_with(path, lambda tmp: save_file(tensors, tmp, metadata=meta))
 
 
 def load(path: str | os.PathLike, device: torch.device | str = "cpu") -> Scenario:
@@ -59,14 +56,7 @@ def load(path: str | os.PathLike, device: torch.device | str = "cpu") -> Scenari
         tensors = load_file(str(path), device=str(device))
     except (SafetensorError, OSError, ValueError) as e:
         raise ScenarioError(f"{path}: not a readable safetensors scenario file ({e})") from None
-    if meta.get("format") != FORMAT:
-        raise ScenarioError(
-            f"{path}: metadata field 'format' is {meta.get('format')!r}, expected {FORMAT!r}"
-        )
-    if meta.get("version") != VERSION:
-        raise ScenarioError(
-            f"{path}: metadata field 'version' is {meta.get('version')!r}, expected {VERSION!r}"
-        )
+    check_header(meta, FORMAT, VERSION, f"{path} (metadata)", ScenarioError)
     try:
         dt = float(meta["dt"])
     except (KeyError, ValueError):

@@ -23,6 +23,9 @@ from collections.abc import Sequence
 
 import torch
 
+from marl_edit.errors import MarlEditError
+from marl_edit.geometry.boxes import box_corners
+
 DT = 0.1
 """Default time step [s] (10 Hz)."""
 
@@ -39,8 +42,19 @@ class AgentType(enum.IntEnum):
     STATIC = 6
     OTHER = 7
 
+    @property
+    def is_vehicle(self) -> bool:
+        """Cars, trucks, buses and motorcycles: what the lane rules and the vehicle metrics treat as
+        a vehicle (not bicycles, pedestrians, static objects)."""
+        return self <= AgentType.MOTORCYCLE
 
-class ScenarioError(ValueError):
+    @staticmethod
+    def vehicle_mask(agent_type: torch.Tensor) -> torch.Tensor:
+        """:attr:`is_vehicle` of a tensor of codes. Shape: [...] -> bool [...]."""
+        return agent_type <= int(AgentType.MOTORCYCLE)
+
+
+class ScenarioError(MarlEditError):
     """A scenario field holds a bad value; the message names the field (and file, if any)."""
 
 
@@ -147,8 +161,6 @@ class Scenario:
     @property
     def corners(self) -> torch.Tensor:
         """Box corners, counter-clockwise in the maths sense from rear-left. Shape: [B, N, T, 4, 2]."""
-        from marl_edit.sim.collision import box_corners
-
         return box_corners(self.agent_box)
 
     @property
@@ -165,30 +177,32 @@ class Scenario:
         return self.agent_speed * self.agent_valid
 
     @property
-    def accel(self) -> torch.Tensor:
-        """Finite-difference longitudinal acceleration a_t = (v_t - v_{t-1}) / dt [m/s^2].
+    def logged_accel(self) -> torch.Tensor:
+        """Raw finite difference of the logged speed channel, a_t = (v_t - v_{t-1}) / dt [m/s^2].
 
-        Valid only where both steps are valid (see :attr:`accel_valid`); 0 elsewhere.
-        Shape: [B, N, T-1].
+        Valid only where both steps are valid (see :attr:`logged_accel_valid`); 0 elsewhere.
+        Shape: [B, N, T-1]. Not the realism metrics' acceleration: that one is smoothed from the
+        positions (:func:`marl_edit.geometry.motion.smoothed_motion`).
         """
         a = (self.agent_speed[..., 1:] - self.agent_speed[..., :-1]) / self.dt
-        return a * self.accel_valid
+        return a * self.logged_accel_valid
 
     @property
-    def accel_valid(self) -> torch.Tensor:
+    def logged_accel_valid(self) -> torch.Tensor:
         """Shape: [B, N, T-1]."""
         return self.agent_valid[..., 1:] & self.agent_valid[..., :-1]
 
     @property
-    def jerk(self) -> torch.Tensor:
-        """Finite-difference jerk j_t = (a_t - a_{t-1}) / dt [m/s^3]; 0 where invalid. Shape: [B, N, T-2]."""
-        a = self.accel
-        return (a[..., 1:] - a[..., :-1]) / self.dt * self.jerk_valid
+    def logged_jerk(self) -> torch.Tensor:
+        """Raw finite difference of :attr:`logged_accel`, j_t = (a_t - a_{t-1}) / dt [m/s^3]; 0
+        where invalid. Shape: [B, N, T-2]."""
+        a = self.logged_accel
+        return (a[..., 1:] - a[..., :-1]) / self.dt * self.logged_jerk_valid
 
     @property
-    def jerk_valid(self) -> torch.Tensor:
+    def logged_jerk_valid(self) -> torch.Tensor:
         """Shape: [B, N, T-2]."""
-        v = self.accel_valid
+        v = self.logged_accel_valid
         return v[..., 1:] & v[..., :-1]
 
     @property

@@ -25,6 +25,8 @@ from __future__ import annotations
 
 import torch
 
+from marl_edit.geometry.boxes import as_float, box_corners
+
 __all__ = [
     "agent_collisions",
     "agent_region_collisions",
@@ -39,38 +41,6 @@ MAX_PAIRS_PER_CHUNK = 1 << 18
 Bounds their temporary memory (about 100 bytes per pair, so about 25 MiB) and keeps the working
 set cache-sized, which is faster on CPU than one big pass (26 vs 47 ns per pair measured)."""
 
-# Local corner coordinates in units of (length / 2, width / 2), counter-clockwise in the maths
-# sense (from +x towards +y): rear-left, front-left, front-right, rear-right. "Left" is the
-# driver's left, which is -y in the project's y-right frame.
-_CORNER_SIGNS = ((-1.0, -1.0), (1.0, -1.0), (1.0, 1.0), (-1.0, 1.0))
-
-
-def _as_float(box: torch.Tensor) -> torch.Tensor:
-    """The box in a dtype the SAT is computed in (float32 or float64, the input's if it is one)."""
-    if box.dtype in (torch.float32, torch.float64):
-        return box
-    return box.to(torch.float32)
-
-
-def box_corners(box: torch.Tensor) -> torch.Tensor:
-    """Corners of oriented boxes [m].
-
-    Order: rear-left, front-left, front-right, rear-right, i.e. counter-clockwise in the maths sense
-    (from +x towards +y; positive shoelace area), where "left" is the driver's left (-y in the
-    project's y-right frame). Corner k = centre + R(yaw) @ (s_l * length / 2, s_w * width / 2)
-    with R(yaw) = [[cos, -sin], [sin, cos]] and (s_l, s_w) = (-,-), (+,-), (+,+), (-,+).
-
-    Shape: [..., 5] -> [..., 4, 2].
-    """
-    box = _as_float(box)
-    x, y, yaw, length, width = box.unbind(-1)
-    signs = torch.tensor(_CORNER_SIGNS, dtype=box.dtype, device=box.device)  # [4, 2]
-    dx = 0.5 * length[..., None] * signs[:, 0]  # [..., 4]
-    dy = 0.5 * width[..., None] * signs[:, 1]
-    c, s = torch.cos(yaw)[..., None], torch.sin(yaw)[..., None]
-    return torch.stack([x[..., None] + c * dx - s * dy, y[..., None] + s * dx + c * dy], -1)
-
-
 Frame = tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]
 """Per-box SAT inputs (x, y, cos yaw, sin yaw, length / 2, width / 2), six tensors of shape [...]."""
 
@@ -81,7 +51,7 @@ def _frame(box: torch.Tensor) -> Frame:
     Kept as six separate tensors (structure of arrays): elementwise ops on them are about twice
     as fast as on slices of one [..., 6] tensor. Shape: [..., 5] -> 6 x [...].
     """
-    x, y, yaw, length, width = _as_float(box).unbind(-1)
+    x, y, yaw, length, width = as_float(box).unbind(-1)
     return x, y, torch.cos(yaw), torch.sin(yaw), 0.5 * length, 0.5 * width
 
 
@@ -132,7 +102,7 @@ def obb_overlap(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
     Leading dimensions broadcast. Shape: [..., 5] x [..., 5] -> bool [...].
     """
-    dtype = torch.promote_types(_as_float(a).dtype, _as_float(b).dtype)
+    dtype = torch.promote_types(as_float(a).dtype, as_float(b).dtype)
     return _frames_overlap(_frame(a.to(dtype)), _frame(b.to(dtype)))
 
 
@@ -160,7 +130,7 @@ def overlap_with(
     Shape: boxes_a [..., M, 5], boxes_b [..., K, 5], valid_b bool [..., K],
     valid_a bool [..., M] or None -> bool [..., M, K].
     """
-    dtype = torch.promote_types(_as_float(boxes_a).dtype, _as_float(boxes_b).dtype)
+    dtype = torch.promote_types(as_float(boxes_a).dtype, as_float(boxes_b).dtype)
     fa, fb = _frame(boxes_a.to(dtype)), _frame(boxes_b.to(dtype))
     fa, fb = _index(fa, (..., slice(None), None)), _index(fb, (..., None, slice(None)))
     out = _frames_overlap(fa, fb) & valid_b[..., None, :]
@@ -210,7 +180,7 @@ def agent_region_collisions(
     """
     b, n, t, _ = agent_box.shape
     r = region_box.shape[1]
-    dtype = torch.promote_types(_as_float(agent_box).dtype, _as_float(region_box).dtype)
+    dtype = torch.promote_types(as_float(agent_box).dtype, as_float(region_box).dtype)
     fa = _index(_frame(agent_box.to(dtype)), (slice(None), slice(None), None))  # 6 x [B, N, 1, T]
     fr = _index(_frame(region_box.to(dtype)), (slice(None), None, slice(None), None))  # [B,1,R,1]
     mask = agent_valid[:, :, None, :] & region_valid[:, None, :, None]  # [B, N, R, T]

@@ -12,8 +12,9 @@ import enum
 
 import torch
 
-from marl_edit.sim import lanes as L
-from marl_edit.sim.kinematics import HALF_LENGTH, MAX_STEER
+from marl_edit.geometry import lanes as L
+from marl_edit.geometry.angles import wrap_angle
+from marl_edit.sim.bicycle import HALF_LENGTH, MAX_STEER
 
 TAU_ACC = 0.6
 """Speed-controller time constant [s]."""
@@ -49,11 +50,6 @@ def not_zero(x: torch.Tensor, eps: float = 1e-2) -> torch.Tensor:
     )
 
 
-def wrap_to_pi(x: torch.Tensor) -> torch.Tensor:
-    """Angle to [-pi, pi): ((x + pi) mod 2 pi) - pi."""
-    return torch.remainder(x + torch.pi, 2 * torch.pi) - torch.pi
-
-
 def speed_control(speed: torch.Tensor, target_speed: torch.Tensor) -> torch.Tensor:
     """a = KP_A (v* - v) [m/s^2]."""
     return KP_A * (target_speed - speed)
@@ -78,7 +74,7 @@ def steering_control(
     lat_speed_cmd = -KP_LATERAL * lat
     heading_cmd = torch.asin(torch.clamp(lat_speed_cmd / not_zero(v), -1, 1))
     heading_ref = future_heading + torch.clamp(heading_cmd, -torch.pi / 4, torch.pi / 4)
-    heading_rate_cmd = KP_HEADING * wrap_to_pi(heading_ref - yaw)
+    heading_rate_cmd = KP_HEADING * wrap_angle(heading_ref - yaw)
     slip = torch.asin(torch.clamp(HALF_LENGTH / not_zero(v) * heading_rate_cmd, -1, 1))
     steer = torch.atan(2 * torch.tan(slip))
     return torch.clamp(steer, -MAX_STEER, MAX_STEER)
@@ -100,8 +96,8 @@ def follow_road(
     """
     if s is None:
         s = L.project(geom, target_lane, xy)[0]
-    length = L._gather_lane(geom.lane_length, target_lane)
-    succ = L._gather_lane(lane_succ, target_lane)  # [B, K, S]
+    length = L.gather_lane(geom.lane_length, target_lane)
+    succ = L.gather_lane(lane_succ, target_lane)  # [B, K, S]
     has = succ >= 0
     if route_choice is not None:
         score = route_choice.gather(-1, succ.clamp(min=0))
@@ -162,16 +158,16 @@ def apply_meta_action(
     target_speed = torch.where(changed, target_speeds[idx], st.target_speed)
     side = torch.where(
         action == MetaAction.LANE_LEFT,
-        L._gather_lane(lane_left, st.target_lane),
+        L.gather_lane(lane_left, st.target_lane),
         torch.where(
             action == MetaAction.LANE_RIGHT,
-            L._gather_lane(lane_right, st.target_lane),
+            L.gather_lane(lane_right, st.target_lane),
             torch.full_like(st.target_lane, -1),
         ),
     )
     s, lat, _ = L.project(geom, side.clamp(min=0), state[..., :2])
-    width = L._gather_lane(geom.width, side)
-    length = L._gather_lane(geom.lane_length, side)
+    width = L.gather_lane(geom.width, side)
+    length = L.gather_lane(geom.lane_length, side)
     reachable = (side >= 0) & (lat.abs() <= 2 * width) & (s >= 0) & (s < length + VEHICLE_LENGTH)
     target_lane = torch.where(reachable, side, st.target_lane)
     return MetaActionState(target_lane, idx, target_speed)

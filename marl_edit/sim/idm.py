@@ -14,7 +14,7 @@ import dataclasses
 
 import torch
 
-from marl_edit.sim import lanes as L
+from marl_edit.geometry import lanes as L
 from marl_edit.sim.controllers import VEHICLE_LENGTH
 
 ACC_MAX = 6.0
@@ -27,6 +27,11 @@ LANE_CHANGE_MIN_ACC_GAIN = 0.2
 """MOBIL incentive threshold [m/s^2]."""
 LANE_CHANGE_DELAY = 1.0
 """Seconds between lane-change decisions [s]."""
+
+
+def decision_period(dt: float) -> int:
+    """Steps between MOBIL decisions: round(LANE_CHANGE_DELAY / dt), at least 1."""
+    return max(1, round(LANE_CHANGE_DELAY / dt))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -68,8 +73,8 @@ def neighbours_on_lane(
     """
     s, lat = L.project_many(geom, lane, agent_xy)  # [B, K, N]
     s_self = s.gather(-1, self_index[..., None]).squeeze(-1)  # [B, K]
-    width = L._gather_lane(geom.width, lane)[..., None]
-    length = L._gather_lane(geom.lane_length, lane)[..., None]
+    width = L.gather_lane(geom.width, lane)[..., None]
+    length = L.gather_lane(geom.lane_length, lane)[..., None]
     n = agent_xy.shape[1]
     not_self = torch.arange(n, device=lane.device) != self_index[..., None]
     on = (
@@ -223,11 +228,11 @@ def mobil_decision(
     new_target = target_lane.clone()
     can = decide & (lane == target_lane) & (speed.abs() >= 1.0)
     for side_of in (lane_left, lane_right):
-        side = L._gather_lane(side_of, lane)
+        side = L.gather_lane(side_of, lane)
         exists = side >= 0
         s, lat, _ = L.project(geom, side.clamp(min=0), xy)
-        width = L._gather_lane(geom.width, side)
-        length = L._gather_lane(geom.lane_length, side)
+        width = L.gather_lane(geom.width, side)
+        length = L.gather_lane(geom.lane_length, side)
         reachable = exists & (lat.abs() <= 2 * width) & (s >= 0) & (s < length + VEHICLE_LENGTH)
         nb = neighbours_on_lane(geom, side.clamp(min=0), xy, index, view.xy, view.valid)
         nf_a = _pair_accel(

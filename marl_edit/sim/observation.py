@@ -13,14 +13,14 @@ import dataclasses
 
 import torch
 
-from marl_edit.sim import lanes as L
-from marl_edit.sim.kinematics import MAX_SPEED
+from marl_edit.geometry import lanes as L
+from marl_edit.sim.bicycle import MAX_SPEED
 
 PERCEPTION_DISTANCE = 5.0 * MAX_SPEED
 """highway-env ``AbstractEnv.PERCEPTION_DISTANCE`` [m]."""
 DEFAULT_LANE_WIDTH = 4.0
 """highway-env ``AbstractLane.DEFAULT_WIDTH`` used in the y normalisation range [m]."""
-EGO_LENGTH = 5.0
+SEE_BEHIND_LENGTH = 5.0
 """highway-env ``Vehicle.LENGTH`` used by the see-behind filter [m]."""
 FEATURES = ("presence", "x", "y", "vx", "vy")
 KNOWN_FEATURES = ("presence", "x", "y", "vx", "vy", "heading", "cos_h", "sin_h")
@@ -73,7 +73,7 @@ def kinematics_observation(
     s_ego, _ = L.project_many(geom, ego_lane[:, None], ego_state[:, None, :2])
     lane_dist = (s - s_ego)[:, 0]  # [B, C]
     ok = other_valid & (dist < PERCEPTION_DISTANCE)
-    not_behind = lane_dist > -2 * EGO_LENGTH
+    not_behind = lane_dist > -2 * SEE_BEHIND_LENGTH
     if other_is_vehicle is None:
         other_is_vehicle = torch.ones_like(other_valid)
     if not cfg.include_obstacles:

@@ -10,11 +10,11 @@ import dataclasses
 
 import torch
 
+from marl_edit.geometry import lanes as L
+from marl_edit.geometry.angles import wrap_angle
 from marl_edit.scenario import AgentType, Scenario
-from marl_edit.sim import lanes as L
+from marl_edit.sim.bicycle import HALF_LENGTH
 from marl_edit.sim.collision import agent_region_collisions, box_corners, pairwise_overlap
-from marl_edit.sim.controllers import wrap_to_pi
-from marl_edit.sim.kinematics import HALF_LENGTH
 
 
 @dataclasses.dataclass(frozen=True)
@@ -67,7 +67,7 @@ def offroad(
     inside = L.on_road(geom, corners.reshape(B, N * T * 4, 2), margin).view(B, N, T, 4)
     checked = scenario.agent_valid
     if vehicles_only:
-        vehicle = scenario.agent_type <= int(AgentType.MOTORCYCLE)
+        vehicle = AgentType.vehicle_mask(scenario.agent_type)
         checked = checked & vehicle[..., None]
     return RuleResult(~inside.all(-1), checked)
 
@@ -78,14 +78,14 @@ def kinematic_infeasibility(
     """Smoothed |accel|, |yaw rate|, inferred |steer| or speed beyond ``limits``.
 
     Kinematics come from positions through the project's one smoothing step
-    (``metrics.kinematics.smoothed_kinematics``, the same for real and generated data), so the
+    (``metrics.kinematics.smoothed_motion``, the same for real and generated data), so the
     check judges the motion, not the 10 Hz noise of recorded headings and speeds. Steer from the
     bicycle's yaw rate: r = v sin(beta) / l_half, delta = atan(2 tan(beta)).
     Shape: [B, N, T] (checked where the smoothed accel is valid).
     """
-    from marl_edit.metrics.kinematics import smoothed_kinematics
+    from marl_edit.geometry.motion import smoothed_motion
 
-    kin = smoothed_kinematics(scenario.agent_xy, scenario.agent_valid, scenario.dt)
+    kin = smoothed_motion(scenario.agent_xy, scenario.agent_valid, scenario.dt)
     v, accel, yaw_rate = kin.speed, kin.accel, kin.yaw_rate
     moving = kin.yaw_rate_valid & (v >= limits.min_speed_for_steer)
     safe_v = torch.where(moving, v, torch.ones_like(v))
@@ -138,11 +138,11 @@ def wrong_way(
     s, lat, heading = L.project_all(geom, scenario.agent_xy.reshape(B, N * T, 2))  # [B, L, NT]
     on = (lat.abs() <= geom.width[..., None] / 2) & (s >= 0)
     on = on & (s <= geom.lane_length[..., None]) & geom.lane_valid[..., None]
-    err = wrap_to_pi(scenario.agent_yaw.reshape(B, 1, N * T) - heading).abs()
+    err = wrap_angle(scenario.agent_yaw.reshape(B, 1, N * T) - heading).abs()
     aligned = (on & (err <= max_angle)).any(1)
     on_any = on.any(1)
     checked = scenario.agent_valid & (scenario.agent_speed.abs() >= min_speed)
     checked = checked & on_any.view(B, N, T)
     if vehicles_only:
-        checked = checked & (scenario.agent_type <= int(AgentType.MOTORCYCLE))[..., None]
+        checked = checked & (AgentType.vehicle_mask(scenario.agent_type))[..., None]
     return RuleResult((on_any & ~aligned).view(B, N, T), checked)

@@ -52,6 +52,9 @@ import torch
 from marl_edit.scenario.scenario import AgentType, Scenario, ScenarioError
 
 # ----------------------------------------------------------------------------- schema: files
+MAX_ABS_VALUE = 1e8
+"""Largest magnitude of a position [m], heading [rad] or velocity [m/s] in a track table; larger
+values are corrupt and would overflow float32 downstream."""
 SCENARIO_FILE = "scenario_{scenario_id}.parquet"
 MAP_FILE = "log_map_archive_{scenario_id}.json"
 
@@ -206,6 +209,11 @@ def mirror_y(xy: np.ndarray) -> np.ndarray:
 def scenario_paths(scenario_dir: str | os.PathLike) -> tuple[str, Path, Path]:
     """(scenario id, parquet path, map JSON path) of one scenario folder; the id is its name."""
     folder = Path(scenario_dir)
+    if folder.is_file():
+        raise Argoverse2Error(
+            f"{folder}: is a file; expected a scenario folder holding "
+            f"{SCENARIO_FILE.format(scenario_id='<id>')} and {MAP_FILE.format(scenario_id='<id>')}"
+        )
     if not folder.is_dir():
         raise Argoverse2Error(f"{folder}: no such scenario folder")
     sid = folder.name
@@ -291,11 +299,12 @@ def read_tracks(path: Path, scenario_id: str) -> _Tracks:
         )
     for name in (COL_X, COL_Y, COL_HEADING, COL_VX, COL_VY):
         v = cols[name].astype(np.float64)
-        bad = ~np.isfinite(v)
+        bad = ~(np.abs(v) <= MAX_ABS_VALUE)  # also NaN and inf
         if bad.any():
             i = int(np.flatnonzero(bad)[0])
+            what = "non-finite" if not np.isfinite(v[i]) else "out-of-range"
             raise Argoverse2Error(
-                f"{path}: column '{name}' has non-finite value {v[i]} for track {str(tid[i])!r} "
+                f"{path}: column '{name}' has {what} value {v[i]} for track {str(tid[i])!r} "
                 f"at timestep {int(ts[i])}"
             )
         cols[name] = v

@@ -36,14 +36,18 @@ What is read
 - Shapes: one ``<rectangle>`` gives (length, width) plus its optional ``center``/``orientation``
   offset in the obstacle frame; a circle, a polygon or several shapes give the axis-aligned
   bounding box of all of them in the obstacle frame.
-- Time: ``timeStepSize`` is dt [s]. 2018a state times are seconds, 2018b/2020a times are integer
-  steps; either way each state must sit on a step k >= 0 (within :data:`TIME_TOLERANCE`).
-  T = 1 + the largest step of any dynamic obstacle or of the planning problem.
+- Time: ``timeStepSize`` is dt [s], finite and within [:data:`MIN_TIME_STEP`,
+  :data:`MAX_TIME_STEP`]. 2018a state times are seconds, 2018b/2020a times are integer steps;
+  either way each state must sit on a step 0 <= k < ``max_steps`` (within
+  :data:`TIME_TOLERANCE`; ``max_steps`` defaults to :data:`MAX_STEPS`, a keyword of
+  :func:`load`, :func:`load_dir` and :func:`parse_file`), so a stray time cannot allocate a
+  recording of millions of steps. T = 1 + the largest step of any dynamic obstacle or of the
+  planning problem.
 
 The AV (agent 0)
 ----------------
 ``ego="planning_problem"`` (default): the first ``<planningProblem>``'s ``initialState``
-(position, orientation, velocity) is the AV, a car of :data:`EGO_LENGTH` x :data:`EGO_WIDTH`,
+(position, orientation, velocity) is the AV, a car of :data:`PLANNING_PROBLEM_LENGTH` x :data:`PLANNING_PROBLEM_WIDTH`,
 valid only at its initial step (its future is what a planner must produce). In the NGSIM files
 the planning problem sits at the origin, where a recorded vehicle was removed.
 ``ego="vehicle:<id>"`` or ``ego=<int id>``: that dynamic obstacle is moved to index 0 and the
@@ -53,9 +57,12 @@ The other agents follow in file order: dynamic obstacles, then static obstacles.
 
 Errors
 ------
-A malformed file raises :class:`CommonRoadError` (a :class:`ScenarioError`) whose message names
-the file, the element (tag and id, and the state index) and the field, e.g.
+A malformed file raises :class:`CommonRoadError` (a :class:`ScenarioError` and a
+:class:`~marl_edit.errors.MarlEditError`) whose message names the file, the element (tag and id,
+and the state index) and the field, e.g.
 ``USA_US101-1.xml: obstacle 123, state 4: field 'position/point/x' is not a number: 'abc'``.
+Every number read must be finite and at most :data:`MAX_ABS_VALUE` in magnitude. A path that is
+missing, a folder, empty or not XML raises it too.
 
 Use :func:`load` for one file, :func:`load_dir` for a folder, :func:`parse_file` to build several
 scenarios from one parse (say one per ego vehicle) and :func:`read_file_meta` for a cheap summary.
@@ -80,12 +87,21 @@ SUPPORTED_VERSIONS = ("2018a", "2018b", "2020a")
 """Values of the root attribute ``commonRoadVersion`` this reader accepts."""
 SECONDS_TIME_VERSIONS = ("2018a",)
 """Versions whose state ``<time>`` is in seconds; the others count integer time steps."""
-EGO_LENGTH = 4.5
+PLANNING_PROBLEM_LENGTH = 4.5
 """Box length of the planning-problem AV [m] (the file gives no shape)."""
-EGO_WIDTH = 1.8
+PLANNING_PROBLEM_WIDTH = 1.8
 """Box width of the planning-problem AV [m]."""
 TIME_TOLERANCE = 1e-3
 """Largest distance of a state's time from an integer step [steps]."""
+MAX_STEPS = 10_000
+"""Default bound on the steps of one recording (1000 s at 10 Hz); see ``max_steps``."""
+MIN_TIME_STEP = 1e-3
+"""Smallest accepted ``timeStepSize`` [s] (1 kHz)."""
+MAX_TIME_STEP = 10.0
+"""Largest accepted ``timeStepSize`` [s]."""
+MAX_ABS_VALUE = 1e8
+"""Largest magnitude of any number read from a file (coordinates [m], speeds [m/s], times ...);
+larger values are corrupt and would overflow float32 arrays downstream."""
 DATA_ENV_VAR = "MARL_EDIT_DATA"
 """Environment variable naming the commonroad-ngsim data folder (see :func:`default_data_dir`)."""
 
@@ -281,13 +297,15 @@ def load(
     *,
     ego: str | int = "planning_problem",
     dtype: torch.dtype = torch.float32,
+    max_steps: int = MAX_STEPS,
 ) -> Scenario:
     """Read one CommonRoad XML file into a scenario (B = 1, T = all steps, t_now = 0).
 
     ``ego``: ``"planning_problem"`` (default), ``"longest"``, ``"vehicle:<obstacle id>"`` or an
     int obstacle id; see the module docstring. ``scenario_id`` is ``(str(path),)``.
+    ``max_steps``: a state at step ``max_steps`` or later is an error (see the module docstring).
     """
-    return parse_file(path).to_scenario(ego, dtype=dtype)
+    return parse_file(path, max_steps=max_steps).to_scenario(ego, dtype=dtype)
 
 
 def load_dir(
@@ -296,6 +314,7 @@ def load_dir(
     pattern: str = "*.xml",
     ego: str | int = "planning_problem",
     dtype: torch.dtype = torch.float32,
+    max_steps: int = MAX_STEPS,
 ) -> list[Scenario]:
     """Load every file matching ``pattern`` in a folder, sorted by file name, one scenario each.
 
@@ -308,7 +327,7 @@ def load_dir(
     files = sorted((p for p in folder.glob(pattern) if p.is_file()), key=lambda p: (p.name, str(p)))
     if not files:
         raise CommonRoadError(f"{folder}: no file matches {pattern!r}")
-    return [load(p, ego=ego, dtype=dtype) for p in files]
+    return [load(p, ego=ego, dtype=dtype, max_steps=max_steps) for p in files]
 
 
 def default_data_dir() -> Path | None:
@@ -341,6 +360,7 @@ def read_file_meta(path: str | os.PathLike) -> dict:
     """
     path = Path(path)
     name = path.name
+    _check_path(path)
     counts = {"lanelet": 0, "dynamic": 0, "static": 0, "planningProblem": 0}
     meta: dict = {}
     depth = 0
@@ -386,12 +406,33 @@ def read_file_meta(path: str | os.PathLike) -> dict:
     return meta
 
 
-def parse_file(path: str | os.PathLike) -> CommonRoadFile:
-    """Parse one file into a :class:`CommonRoadFile` (numpy, project frame)."""
+def _check_path(path: Path) -> None:
+    """A readable, non-empty regular file, or a CommonRoadError that says what it is instead."""
+    if path.is_dir():
+        raise CommonRoadError(f"{path}: is a folder, not a CommonRoad XML file")
+    if not path.exists():
+        raise CommonRoadError(f"{path}: no such file")
+    if not path.is_file():
+        raise CommonRoadError(f"{path}: not a regular file")
+    if path.stat().st_size == 0:
+        raise CommonRoadError(f"{path}: the file is empty (expected CommonRoad XML)")
+
+
+def _check_max_steps(max_steps) -> int:
+    if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
+        raise ValueError(f"max_steps must be an int >= 1, got {max_steps!r}")
+    return max_steps
+
+
+def parse_file(path: str | os.PathLike, *, max_steps: int = MAX_STEPS) -> CommonRoadFile:
+    """Parse one file into a :class:`CommonRoadFile` (numpy, project frame).
+
+    ``max_steps``: every state must lie on a step below it (default :data:`MAX_STEPS`).
+    """
     path = Path(path)
     name = path.name
-    if not path.is_file():
-        raise CommonRoadError(f"{path}: no such file")
+    _check_max_steps(max_steps)
+    _check_path(path)
     try:
         root = ET.parse(path).getroot()
     except ET.ParseError as e:
@@ -399,7 +440,7 @@ def parse_file(path: str | os.PathLike) -> CommonRoadFile:
     except OSError as e:
         raise CommonRoadError(f"{path}: cannot read file: {e}") from e
     version, dt = _check_root(root, name)
-    clock = _Clock(dt=dt, seconds=version in SECONDS_TIME_VERSIONS)
+    clock = _Clock(dt=dt, seconds=version in SECONDS_TIME_VERSIONS, max_steps=max_steps)
 
     lanes = _parse_lanelets(root.findall("lanelet"), name)
     dynamic: list[Track] = []
@@ -472,6 +513,10 @@ def _number(text: str | None, field: str, ctx: str) -> float:
         raise CommonRoadError(f"{ctx}: field '{field}' is not a number: {text.strip()!r}") from None
     if not math.isfinite(v):
         raise CommonRoadError(f"{ctx}: field '{field}' is not finite: {text.strip()!r}")
+    if abs(v) > MAX_ABS_VALUE:
+        raise CommonRoadError(
+            f"{ctx}: field '{field}' = {text.strip()!r} is out of range (|value| > {MAX_ABS_VALUE:g})"
+        )
     return v
 
 
@@ -514,6 +559,11 @@ def _check_root(root: ET.Element, name: str) -> tuple[str, float]:
         raise CommonRoadError(
             f"{name}: commonRoad: attribute 'timeStepSize' must be > 0, got {raw!r}"
         )
+    if not MIN_TIME_STEP <= dt <= MAX_TIME_STEP:
+        raise CommonRoadError(
+            f"{name}: commonRoad: attribute 'timeStepSize' = {raw!r} is outside "
+            f"[{MIN_TIME_STEP}, {MAX_TIME_STEP}] s"
+        )
     return version, dt
 
 
@@ -523,13 +573,19 @@ class _Clock:
 
     dt: float
     seconds: bool
+    max_steps: int = MAX_STEPS
 
     def step(self, state: ET.Element, ctx: str) -> int:
         t = _exact(state, "time", ctx)
         k = t / self.dt if self.seconds else t
-        step = round(k)
+        unit = f"seconds, timeStepSize {self.dt}" if self.seconds else "integer time steps"
+        if k > self.max_steps - 1 + TIME_TOLERANCE:  # also k = inf from a huge t
+            raise CommonRoadError(
+                f"{ctx}: field 'time/exact' = {t!r} is step {k:.6g}, not below max_steps = "
+                f"{self.max_steps} ({unit})"
+            )
+        step = round(k) if k > -1.0 else -1  # round() of a huge negative k would overflow
         if abs(k - step) > TIME_TOLERANCE or step < 0:
-            unit = f"seconds, timeStepSize {self.dt}" if self.seconds else "integer time steps"
             raise CommonRoadError(
                 f"{ctx}: field 'time/exact' = {t!r} is not a step k >= 0 ({unit})"
             )
@@ -802,7 +858,7 @@ def _parse_planning_problem(elem: ET.Element, ctx: str, clock: _Clock) -> Track:
     if init is None:
         raise CommonRoadError(f"{ctx}: missing field 'initialState'")
     state = _read_state(init, f"{ctx}, initialState", clock, speed=True)
-    box = _Box(EGO_LENGTH, EGO_WIDTH)
+    box = _Box(PLANNING_PROBLEM_LENGTH, PLANNING_PROBLEM_WIDTH)
     return _make_track(
         elem.get("id").strip(), TrackKind.PLANNING_PROBLEM, AgentType.CAR, box, [state], ctx
     )

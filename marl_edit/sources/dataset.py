@@ -18,13 +18,34 @@ On disk a dataset is a folder:
 
 The split is a property of the files: any source whose path has a ``heldout`` component is
 held-out, and a ``train`` build refuses it (``SplitError``), so held-out data can never enter a
-training set through this builder.
+training set through this builder. The content is checked too: a ``train`` build also refuses
+any file whose SHA-256 is one of the NGSIM ``heldout/`` files listed in
+``marl_edit/assets/heldout_sha256.json`` (written by ``python tools/heldout_hashes.py``), so a
+held-out file copied or renamed elsewhere is still refused.
+
+The output folder
+-----------------
+A build deletes nothing it did not create. It writes into a fresh, uniquely named temporary
+folder beside ``out`` (:func:`marl_edit.files.fresh_dir`) and then, by rename:
+
+- ``out`` does not exist, or is an empty folder: the new build takes its place;
+- ``out`` is a dataset folder of this module (a ``manifest.json`` with this format, and nothing
+  but the files listed in :data:`DATASET_FILES`): the old folder is renamed aside to a fresh name,
+  the new one renamed in, then the old one deleted;
+- anything else is refused with :class:`OutputFolderError` before any work is done: a file, a
+  non-empty folder that is not one of our datasets, or a folder that is (or contains) one of the
+  inputs, whatever ``..`` or symbolic links the path holds.
+
+An interrupted build (an exception, Ctrl-C) removes its temporary folder and leaves ``out`` as it
+was.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import enum
+import functools
 import hashlib
 import json
 import os
@@ -35,11 +56,22 @@ from pathlib import Path
 import torch
 from safetensors.torch import load_file, save_file
 
+from marl_edit import files as project_files
+from marl_edit.config.fields import check_int, check_number
+from marl_edit.geometry import rotate, wrap_angle
 from marl_edit.scenario import Scenario, ScenarioError
 from marl_edit.scenario import io as scenario_io
 
 FORMAT = "marl-edit-dataset"
 VERSION = 1
+DATASET_FILES = frozenset(
+    {"manifest.json", "windows.scn.safetensors", "index.safetensors", "edges.json"}
+)
+"""Every file a build writes into a dataset folder; a folder holding anything else is not ours."""
+HELDOUT_HASHES = Path(__file__).resolve().parents[1] / "assets" / "heldout_sha256.json"
+"""SHA-256 of every NGSIM ``heldout/`` file (written by ``python tools/heldout_hashes.py``)."""
+HELDOUT_HASHES_FORMAT = "marl-edit-heldout-sha256"
+HELDOUT_HASHES_VERSION = 1
 
 
 class Split(enum.Enum):
@@ -54,8 +86,16 @@ class Centric(enum.Enum):
     """Agent 0 of the recording stays agent 0 (samples where it is fully observed)."""
 
 
-class SplitError(ScenarioError):
+class DatasetError(ScenarioError):
+    """A dataset cannot be built or loaded; the message names the file or folder."""
+
+
+class SplitError(DatasetError):
     """A held-out file was offered to a training build (or the reverse)."""
+
+
+class OutputFolderError(DatasetError):
+    """A build's ``out`` is not a place it may write (a file, someone else's folder, an input)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -81,16 +121,14 @@ class WindowConfig:
     """Skip samples whose ego is slower than this at now [m/s] (0 keeps all)."""
 
     def __post_init__(self):
-        if self.history_steps < 0 or self.future_steps < 1 or self.stride < 1:
-            raise ValueError(
-                f"WindowConfig: history_steps >= 0, future_steps >= 1 and stride >= 1 required, "
-                f"got {self.history_steps}, {self.future_steps}, {self.stride}"
-            )
-        if self.max_agents < 1 or self.max_lanes < 1 or self.lane_radius <= 0:
-            raise ValueError(
-                f"WindowConfig: max_agents, max_lanes >= 1 and lane_radius > 0 required, got "
-                f"{self.max_agents}, {self.max_lanes}, {self.lane_radius}"
-            )
+        for name in ("history_steps", "future_steps", "stride", "max_agents", "max_lanes"):
+            check_int(f"WindowConfig.{name}", getattr(self, name), int(name != "history_steps"))
+        check_number("WindowConfig.lane_radius", self.lane_radius, low=0.0)
+        check_number("WindowConfig.min_speed", self.min_speed, low=0.0, strict=False)
+        if not isinstance(self.centric, Centric):
+            raise ValueError(f"WindowConfig.centric must be a Centric, got {self.centric!r}")
+        if not isinstance(self.normalize, bool):
+            raise ValueError(f"WindowConfig.normalize must be a bool, got {self.normalize!r}")
 
     @property
     def length(self) -> int:
@@ -103,11 +141,6 @@ def split_of(path: str | os.PathLike) -> Split:
 
 
 # ----------------------------------------------------------------------------- windowing
-def _rotate(xy: torch.Tensor, c: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
-    """Rotate by -yaw: [x', y'] = [c x + s y, -s x + c y]; c, s broadcast over xy[..., 0]."""
-    return torch.stack([c * xy[..., 0] + s * xy[..., 1], -s * xy[..., 0] + c * xy[..., 1]], -1)
-
-
 def cut_windows(recording: Scenario, cfg: WindowConfig = WindowConfig()) -> tuple[Scenario, dict]:
     """Cut one recording (B = 1) into samples; returns (windows, index tensors).
 
@@ -206,12 +239,12 @@ def cut_windows(recording: Scenario, cfg: WindowConfig = WindowConfig()) -> tupl
     r_valid = rec.region_valid[0].expand(C, -1).clone()
     if cfg.normalize:
         c, s = torch.cos(ego_yaw), torch.sin(ego_yaw)
-        a_xy = _rotate(a_xy - ego_now[:, None, None], c[:, None, None], s[:, None, None])
+        a_xy = rotate(a_xy - ego_now[:, None, None], c[:, None, None], s[:, None, None])
         a_yaw = a_yaw - ego_yaw[:, None, None]
-        l_xy = _rotate(l_xy - ego_now[:, None, None], c[:, None, None], s[:, None, None])
-        r_xy = _rotate(r_box[..., :2] - ego_now[:, None], c[:, None], s[:, None])
+        l_xy = rotate(l_xy - ego_now[:, None, None], c[:, None, None], s[:, None, None])
+        r_xy = rotate(r_box[..., :2] - ego_now[:, None], c[:, None], s[:, None])
         r_box = torch.cat([r_xy, r_box[..., 2:3] - ego_yaw[:, None, None], r_box[..., 3:]], -1)
-        a_yaw = torch.remainder(a_yaw + torch.pi, 2 * torch.pi) - torch.pi
+        a_yaw = wrap_angle(a_yaw)
     a_xy = a_xy * a_valid[..., None]
     a_yaw = a_yaw * a_valid
     a_speed = a_speed * a_valid
@@ -244,12 +277,153 @@ def cut_windows(recording: Scenario, cfg: WindowConfig = WindowConfig()) -> tupl
 
 
 # ----------------------------------------------------------------------------- building
-def _sha256(path: Path) -> str:
+LOADERS = ("commonroad", "argoverse2")
+"""Recording loaders :func:`build` knows."""
+
+
+def sha256_file(path: str | os.PathLike) -> str:
+    """SHA-256 of a file's bytes, as hex (the hash the manifest and the held-out list record)."""
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for chunk in iter(lambda: f.read(1 << 20), b""):
             h.update(chunk)
     return h.hexdigest()
+
+
+def _source_entry(path: Path) -> dict:
+    """Manifest entry of one source: path, size [bytes] and SHA-256.
+
+    A folder source (an AV2 scenario) gets the total size of its files and the SHA-256 of one
+    line per file in sorted order: its relative path, a NUL byte, its SHA-256, a newline.
+    """
+    try:
+        if path.is_dir():
+            parts = sorted(q for q in path.rglob("*") if q.is_file())
+            h = hashlib.sha256()
+            for q in parts:
+                h.update(f"{q.relative_to(path).as_posix()}\0{sha256_file(q)}\n".encode())
+            return {
+                "path": str(path),
+                "size": sum(q.stat().st_size for q in parts),
+                "sha256": h.hexdigest(),
+            }
+        return {"path": str(path), "size": path.stat().st_size, "sha256": sha256_file(path)}
+    except OSError as e:
+        raise DatasetError(f"{path}: cannot read source ({e.strerror or e})") from None
+
+
+@functools.cache
+def heldout_hashes() -> dict[str, str]:
+    """SHA-256 -> file name of every NGSIM ``heldout/`` file, from :data:`HELDOUT_HASHES`."""
+    try:
+        data = json.loads(HELDOUT_HASHES.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise project_files.FileFormatError(
+            f"{HELDOUT_HASHES}: cannot read the held-out hash list ({e}); regenerate it with "
+            "'python tools/heldout_hashes.py'"
+        ) from None
+    project_files.check_header(data, HELDOUT_HASHES_FORMAT, HELDOUT_HASHES_VERSION, HELDOUT_HASHES)
+    hashes = data.get("files")
+    if not isinstance(hashes, dict) or not all(
+        isinstance(v, str) and len(v) == 64 for v in hashes.values()
+    ):
+        raise project_files.FileFormatError(
+            f"{HELDOUT_HASHES}: field 'files' must map file names to SHA-256 hex strings"
+        )
+    return {sha: name for name, sha in hashes.items()}
+
+
+def _check_split(files: Sequence[Path], split: Split) -> None:
+    """Refuse files of the other split by path (a ``heldout`` component marks held-out)."""
+    for f in files:
+        if split_of(f) is not split:
+            raise SplitError(
+                f"{f}: is a {split_of(f).value} file and cannot enter a {split.value} dataset"
+            )
+
+
+def _check_heldout_content(entries: Sequence[dict]) -> None:
+    """Refuse, for a train build, any source whose SHA-256 is a held-out file's."""
+    known = heldout_hashes()
+    for e in entries:
+        if e["sha256"] in known:
+            raise SplitError(
+                f"{e['path']}: has the content of the held-out file {known[e['sha256']]} "
+                f"(SHA-256 {e['sha256'][:16]}...) and cannot enter a train dataset"
+            )
+
+
+@dataclasses.dataclass(frozen=True)
+class _Out:
+    """A checked output folder: the path as given, resolved, and what is there now."""
+
+    given: Path
+    target: Path
+    state: str
+    """``"absent"``, ``"empty"`` (an empty folder) or ``"dataset"`` (one of our builds)."""
+
+
+def _check_out(out: str | os.PathLike, inputs: Sequence[str | os.PathLike]) -> _Out:
+    """Check that a build may write ``out``; see "The output folder" in the module docstring."""
+    given = Path(out)
+    target = given.resolve()
+    why = f"{given}: refusing to build a dataset here"
+    for inp in inputs:
+        r = Path(inp).resolve()
+        if r == target or target in r.parents:
+            rel = "is" if r == target else "contains"
+            raise OutputFolderError(f"{why}: the folder {rel} the input {inp}")
+    if target.parent == target:
+        raise OutputFolderError(f"{why}: it is the file-system root")
+    if not os.path.lexists(target):
+        return _Out(given, target, "absent")
+    if not target.is_dir():
+        raise OutputFolderError(f"{why}: it is a file, not a folder")
+    try:
+        entries = sorted(os.listdir(target))
+    except OSError as e:
+        raise OutputFolderError(f"{why}: cannot list the folder ({e.strerror or e})") from None
+    if not entries:
+        return _Out(given, target, "empty")
+
+    def preview(names: list[str]) -> str:
+        return ", ".join(names[:5]) + (f" and {len(names) - 5} more" if len(names) > 5 else "")
+
+    if "manifest.json" not in entries:
+        raise OutputFolderError(
+            f"{why}: a non-empty folder that is not a dataset (no manifest.json; it holds "
+            f"{preview(entries)})"
+        )
+    mpath = target / "manifest.json"
+    try:
+        data = json.loads(mpath.read_text())
+        project_files.check_header(
+            data, FORMAT, range(1, VERSION + 1), given / "manifest.json", error=OutputFolderError
+        )
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, OutputFolderError) as e:
+        raise OutputFolderError(f"{why}: manifest.json is not a {FORMAT} manifest ({e})") from None
+    extra = [e for e in entries if e not in DATASET_FILES]
+    if extra:
+        raise OutputFolderError(
+            f"{why}: the dataset folder also holds entries a build did not write: {preview(extra)}"
+        )
+    return _Out(given, target, "dataset")
+
+
+def _install(tmp: Path, out: _Out, inputs: Sequence[str | os.PathLike]) -> None:
+    """Move the finished build ``tmp`` to ``out`` (re-checked: it may have changed meanwhile)."""
+    now = _check_out(out.given, inputs)
+    if now.state != "dataset":
+        os.replace(tmp, now.target)  # absent, or an empty folder that rename replaces
+        return
+    aside = project_files.fresh_dir(now.target)
+    os.replace(now.target, aside)  # onto the empty fresh folder
+    try:
+        os.replace(tmp, now.target)
+    except BaseException:
+        os.replace(aside, now.target)
+        raise
+    shutil.rmtree(aside, ignore_errors=True)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -277,7 +451,7 @@ class Dataset:
 
         path = self.path / "edges.json"
         if not path.is_file():
-            raise ScenarioError(
+            raise DatasetError(
                 f"{self.path}: no edges.json (edges are fitted on train builds only)"
             )
         return HistogramEdges.load(path)
@@ -295,30 +469,36 @@ def build(
 ) -> tuple[Dataset, bool]:
     """Build (or reuse) a window dataset from recording files; returns (dataset, cache_hit).
 
-    ``sources``: files or folders (folders contribute their ``*.xml`` files for CommonRoad).
-    ``split``: what the dataset is for. A TRAIN build refuses any held-out file; a HELDOUT build
-    refuses train files (so evaluation sets stay pure too).
+    ``sources``: files or folders (folders contribute their ``*.xml`` files for CommonRoad, their
+    scenario sub-folders for Argoverse 2). ``split``: what the dataset is for. A TRAIN build
+    refuses any held-out file, by path or by content; a HELDOUT build refuses train files by
+    path (so evaluation sets stay pure too). ``out``: see "The output folder" in the module
+    docstring; it is checked before any file is read. ``progress(done, total, name)`` is called
+    after each source; an exception raised there aborts the build and leaves ``out`` as it was.
     """
     from marl_edit.config import to_dict
 
+    if not isinstance(split, Split):
+        raise DatasetError(f"build: split must be a Split, got {split!r}")
+    if loader not in LOADERS:
+        raise DatasetError(f"unknown loader {loader!r}; known: {', '.join(LOADERS)}")
+    if isinstance(sources, str | os.PathLike):
+        sources = [sources]
     files = _expand(sources, loader)
-    for f in files:
-        if split_of(f) is not split:
-            raise SplitError(
-                f"{f}: is a {split_of(f).value} file and cannot enter a {split.value} dataset"
-            )
-    out = Path(out)
+    _check_split(files, split)
+    dest = _check_out(out, [*sources, *files])
+    entries = [_source_entry(f) for f in files]
+    if split is Split.TRAIN:
+        _check_heldout_content(entries)
     manifest = {
         "format": FORMAT,
         "version": VERSION,
         "split": split.value,
         "loader": loader,
         "window": to_dict(window),
-        "sources": [
-            {"path": str(f), "size": f.stat().st_size, "sha256": _sha256(f)} for f in files
-        ],
+        "sources": entries,
     }
-    cached = _cached(out, manifest, force, split)
+    cached = _cached(dest, manifest, force, split)
     if cached is not None:
         return cached, True
     cuts = []
@@ -326,7 +506,7 @@ def build(
         cuts.append(cut_windows(_load_recording(f, loader), window))
         if progress is not None:
             progress(i + 1, len(files), f.name)
-    return _write(out, manifest, cuts, split, n_sources=len(files)), False
+    return _write(dest, [*sources, *files], manifest, cuts, split, n_sources=len(files)), False
 
 
 def build_highway(
@@ -343,19 +523,24 @@ def build_highway(
     """The embedded default without real data: windows of highway-env IDM/MOBIL traffic.
 
     Records ``n`` scenarios of exactly one window each (see ``sources.highway``) and cuts them
-    like recordings. A TRAIN dataset (it is simulated traffic, not a held-out log).
+    like recordings. A TRAIN dataset (it is simulated traffic, not a held-out log). ``out`` is
+    handled as in :func:`build`.
     """
     from importlib.metadata import version
 
     from marl_edit.config import to_dict
-    from marl_edit.sources.highway import TrafficConfig, generate
+    from marl_edit.sources.highway import WORLDS, TrafficConfig, generate
 
+    if world not in WORLDS:
+        raise DatasetError(f"unknown world {world!r}; known worlds: {', '.join(WORLDS)}")
+    for name, v, low in (("n", n, 1), ("seed", seed, 0), ("workers", workers, 1)):
+        check_int(f"build_highway: {name}", v, low, DatasetError)
+    dest = _check_out(out, [])
     traffic = TrafficConfig(
         n_agents=window.max_agents,
         history_steps=window.history_steps,
         future_steps=window.future_steps,
     )
-    out = Path(out)
     manifest = {
         "format": FORMAT,
         "version": VERSION,
@@ -370,7 +555,7 @@ def build_highway(
             }
         ],
     }
-    cached = _cached(out, manifest, force, Split.TRAIN)
+    cached = _cached(dest, manifest, force, Split.TRAIN)
     if cached is not None:
         return cached, True
 
@@ -380,22 +565,30 @@ def build_highway(
 
     recs = generate(world, n, seed, config=traffic, workers=workers, progress=gen_progress)
     batches = [cut_windows(recs.index(i), window) for i in range(n)]
-    return _write(out, manifest, batches, Split.TRAIN, n_sources=1), False
+    return _write(dest, [], manifest, batches, Split.TRAIN, n_sources=1), False
 
 
-def _cached(out: Path, manifest: dict, force: bool, split: Split) -> Dataset | None:
-    old = out / "manifest.json"
-    if force or not old.is_file() or not (out / "windows.scn.safetensors").is_file():
+def _cached(out: _Out, manifest: dict, force: bool, split: Split) -> Dataset | None:
+    """The dataset at ``out`` if it was built from exactly ``manifest`` and loads; else None."""
+    if force or out.state != "dataset":
         return None
     try:
-        previous = json.loads(old.read_text())
-    except json.JSONDecodeError:
+        previous = json.loads((out.target / "manifest.json").read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
         return None
-    return load(out, split=split) if previous == manifest else None
+    if previous != manifest:
+        return None
+    try:
+        return load(out.given, split=split)
+    except ScenarioError:  # a damaged folder of ours (a missing or corrupt file): rebuild it
+        return None
 
 
-def _write(out: Path, manifest: dict, cuts: list, split: Split, n_sources: int) -> Dataset:
-    """Stack the (windows, index) cuts of each source and write the dataset folder atomically."""
+def _write(
+    out: _Out, inputs: Sequence, manifest: dict, cuts: list, split: Split, n_sources: int
+) -> Dataset:
+    """Stack the (windows, index) cuts of each source, write them into a fresh temporary folder
+    and move it to ``out``. On any exception the temporary folder is removed."""
     batches, index = [], {"source": [], "start": [], "ego": [], "origin": []}
     for i, (win, idx) in enumerate(cuts):
         if win is None:
@@ -405,33 +598,43 @@ def _write(out: Path, manifest: dict, cuts: list, split: Split, n_sources: int) 
         for k in ("start", "ego", "origin"):
             index[k].append(idx[k])
     if not batches:
-        raise ScenarioError(f"{out}: no window fits in any source")
+        raise DatasetError(f"{out.given}: no window fits in any source")
     windows = Scenario.stack(batches)
-    tmp = out.with_name(out.name + ".tmp")
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir(parents=True)
-    scenario_io.save(windows, tmp / "windows.scn.safetensors")
-    save_file(
-        {k: torch.cat(v).contiguous() for k, v in index.items()}, str(tmp / "index.safetensors")
-    )
-    if split is Split.TRAIN:
-        from marl_edit.metrics.histogram import fit_kinematics_edges
-
-        edges = fit_kinematics_edges(
-            windows.agent_xy,
-            windows.agent_valid,
-            windows.dt,
-            n_bins=50,
-            quantile_range=(0.005, 0.995),
-            fitted_on=f"{out.name} ({split.value}, {n_sources} sources)",
+    try:
+        tmp = project_files.fresh_dir(out.target)
+    except OSError as e:
+        raise OutputFolderError(
+            f"{out.given}: cannot create a build folder beside it ({e.strerror or e})"
+        ) from None
+    try:
+        scenario_io.save(windows, tmp / "windows.scn.safetensors")
+        save_file(
+            {k: torch.cat(v).contiguous() for k, v in index.items()},
+            str(tmp / "index.safetensors"),
         )
-        edges.save(tmp / "edges.json")
-    (tmp / "manifest.json").write_text(json.dumps(manifest, indent=1))
-    if out.exists():
-        shutil.rmtree(out)
-    os.replace(tmp, out)
-    return load(out, split=split)
+        if split is Split.TRAIN:
+            from marl_edit.metrics.histogram import fit_motion_edges
+
+            edges = fit_motion_edges(
+                windows.agent_xy,
+                windows.agent_valid,
+                windows.dt,
+                n_bins=50,
+                quantile_range=(0.005, 0.995),
+                fitted_on=f"{out.target.name} ({split.value}, {n_sources} sources)",
+            )
+            edges.save(tmp / "edges.json")
+        (tmp / "manifest.json").write_text(json.dumps(manifest, indent=1))
+        _install(tmp, out, inputs)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            shutil.rmtree(tmp)
+        raise
+    return load(out.given, split=split)
+
+
+def _is_av2_scenario(folder: Path) -> bool:
+    return (folder / f"scenario_{folder.name}.parquet").is_file()
 
 
 def _expand(sources, loader: str) -> list[Path]:
@@ -439,18 +642,26 @@ def _expand(sources, loader: str) -> list[Path]:
     for s in sources:
         p = Path(s)
         if p.is_dir():
-            found = (
-                sorted(p.glob("*.xml"))
-                if loader == "commonroad"
-                else sorted(x for x in p.iterdir() if x.is_dir())
-            )
+            if loader == "commonroad":
+                found = sorted(x for x in p.glob("*.xml") if x.is_file())
+            elif _is_av2_scenario(p):
+                found = [p]
+            else:
+                found = sorted(x for x in p.iterdir() if x.is_dir())
             if not found:
-                raise ScenarioError(f"{p}: no recordings found for loader {loader!r}")
+                raise DatasetError(f"{p}: no recordings found for loader {loader!r}")
             files.extend(found)
         elif p.is_file():
+            if loader == "argoverse2":
+                raise DatasetError(
+                    f"{p}: is a file; the argoverse2 loader takes scenario folders "
+                    "(<split>/<scenario_id>/) or a split folder"
+                )
             files.append(p)
+        elif os.path.lexists(p):
+            raise DatasetError(f"{p}: not a regular file or folder")
         else:
-            raise ScenarioError(f"{p}: no such file or folder")
+            raise DatasetError(f"{p}: no such file or folder")
     return sorted(set(files), key=lambda x: str(x))
 
 
@@ -463,40 +674,56 @@ def _load_recording(path: Path, loader: str) -> Scenario:
         from marl_edit.sources import argoverse2
 
         return argoverse2.load(path)
-    raise ScenarioError(f"unknown loader {loader!r}; known: commonroad, argoverse2")
+    raise DatasetError(f"unknown loader {loader!r}; known: {', '.join(LOADERS)}")
 
 
 def load(path: str | os.PathLike, *, split: Split | None = None) -> Dataset:
-    """Load a built dataset; ``split`` (if given) must match the manifest's."""
+    """Load a built dataset; ``split`` (if given) must match the manifest's.
+
+    A train dataset whose manifest lists a held-out source (by path, or by a SHA-256 of the
+    held-out list) is refused with :class:`SplitError`.
+    """
     path = Path(path)
     mpath = path / "manifest.json"
+    if not path.is_dir():
+        raise DatasetError(f"{path}: not a dataset folder (no such folder)")
     if not mpath.is_file():
-        raise ScenarioError(f"{path}: not a dataset folder (no manifest.json)")
+        raise DatasetError(f"{path}: not a dataset folder (no manifest.json)")
     try:
         manifest = json.loads(mpath.read_text())
-    except json.JSONDecodeError as e:
-        raise ScenarioError(f"{mpath}: not valid JSON ({e})") from None
-    if manifest.get("format") != FORMAT:
-        raise ScenarioError(
-            f"{mpath}: field 'format' is {manifest.get('format')!r}, expected {FORMAT!r}"
-        )
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise DatasetError(f"{mpath}: not valid JSON ({e})") from None
+    project_files.check_header(manifest, FORMAT, VERSION, mpath, error=DatasetError)
     try:
         got = Split(manifest.get("split"))
     except ValueError:
-        raise ScenarioError(f"{mpath}: field 'split' is {manifest.get('split')!r}") from None
+        raise DatasetError(f"{mpath}: field 'split' is {manifest.get('split')!r}") from None
+    sources = manifest.get("sources")
+    if not isinstance(sources, list) or not all(
+        isinstance(s, dict) and isinstance(s.get("path"), str) for s in sources
+    ):
+        raise DatasetError(f"{mpath}: field 'sources' must be a list of {{'path': ...}} entries")
     if split is not None and got is not split:
         raise SplitError(f"{path}: is a {got.value} dataset, not {split.value}")
-    if got is Split.TRAIN and any(
-        split_of(s["path"]) is Split.HELDOUT for s in manifest["sources"]
-    ):
-        raise SplitError(f"{mpath}: a train dataset lists held-out sources")
+    if got is Split.TRAIN:
+        known = heldout_hashes()
+        if any(
+            split_of(s["path"]) is Split.HELDOUT or str(s.get("sha256")) in known for s in sources
+        ):
+            raise SplitError(f"{mpath}: a train dataset lists held-out sources")
     windows = scenario_io.load(path / "windows.scn.safetensors")
-    idx = load_file(str(path / "index.safetensors"))
+    ipath = path / "index.safetensors"
+    if not ipath.is_file():
+        raise DatasetError(f"{ipath}: no such index file")
+    try:
+        idx = load_file(str(ipath))
+    except Exception as e:  # noqa: BLE001 - safetensors raises its own and OS errors
+        raise DatasetError(f"{ipath}: not a readable safetensors file ({e})") from None
     for k in ("source", "start", "ego", "origin"):
         if k not in idx:
-            raise ScenarioError(f"{path / 'index.safetensors'}: field '{k}' is missing")
+            raise DatasetError(f"{ipath}: field '{k}' is missing")
         if idx[k].shape[0] != windows.batch_size:
-            raise ScenarioError(
-                f"{path / 'index.safetensors'}: field '{k}' has {idx[k].shape[0]} rows for {windows.batch_size} windows"
+            raise DatasetError(
+                f"{ipath}: field '{k}' has {idx[k].shape[0]} rows for {windows.batch_size} windows"
             )
     return Dataset(path, windows, idx["source"], idx["start"], idx["ego"], idx["origin"], manifest)

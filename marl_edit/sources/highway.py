@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from marl_edit.config.fields import check_int, check_number
 from marl_edit.scenario import AgentType, Scenario, ScenarioError
 
 WORLDS = ("highway", "merge", "intersection")
@@ -29,6 +30,10 @@ CURVE_SPACING = 1.0
 """Sampling step of curved lanes (sine, circular, poly) into polylines [m]."""
 SUCCESSOR_TOLERANCE = 0.5
 """Max distance between a lane's end and another's start to count as successor [m]."""
+
+
+class HighwayError(ScenarioError):
+    """A bad request for highway-env traffic (unknown world, bad count or seed)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -65,17 +70,43 @@ class TrafficConfig:
     """IDM velocity exponent."""
 
     def __post_init__(self):
-        if self.n_agents < 1:
-            raise ValueError(f"TrafficConfig.n_agents must be >= 1, got {self.n_agents}")
-        if self.history_steps < 0 or self.future_steps < 1:
+        for name, low in (
+            ("n_agents", 1),
+            ("history_steps", 0),
+            ("future_steps", 1),
+            ("warmup_steps", 0),
+        ):
+            check_int(f"TrafficConfig.{name}", getattr(self, name), low)
+        # (field, integer range, lower bound, the bound is strict)
+        ranges = (
+            ("vehicles_count", True, 1, False),
+            ("lanes_count", True, 1, False),
+            ("density", False, 0.0, True),
+            ("target_speed", False, 0.0, True),
+            ("time_wanted", False, 0.0, True),
+            ("distance_wanted", False, 0.0, True),
+            ("comfort_acc_max", False, 0.0, True),
+            ("comfort_acc_min", False, None, False),
+            ("politeness", False, 0.0, False),
+            ("delta", False, 0.0, True),
+        )
+        for name, integer, low, strict in ranges:
+            v = getattr(self, name)
+            where = f"TrafficConfig.{name}"
+            if not isinstance(v, tuple) or len(v) != 2:
+                raise ValueError(f"{where} must be a (low, high) pair, got {v!r}")
+            for i, x in enumerate(v):
+                if integer:
+                    check_int(f"{where}[{i}]", x, low)
+                else:
+                    check_number(f"{where}[{i}]", x, low=low, strict=strict)
+            if v[0] > v[1]:
+                raise ValueError(f"{where} range is empty: {v}")
+        if self.comfort_acc_min[1] >= 0:
             raise ValueError(
-                f"TrafficConfig history_steps/future_steps must be >= 0/1, got "
-                f"{self.history_steps}/{self.future_steps}"
+                f"TrafficConfig.comfort_acc_min must be < 0 (a deceleration), got "
+                f"{self.comfort_acc_min!r}"
             )
-        for f in dataclasses.fields(self):
-            v = getattr(self, f.name)
-            if isinstance(v, tuple) and v[0] > v[1]:
-                raise ValueError(f"TrafficConfig.{f.name} range is empty: {v}")
 
 
 # ------------------------------------------------------------------------------------ map
@@ -154,7 +185,7 @@ def _env_class(world: str):
 
     classes = {"highway": HighwayEnv, "merge": MergeEnv, "intersection": IntersectionEnv}
     if world not in classes:
-        raise ScenarioError(f"unknown world {world!r}; known worlds: {', '.join(WORLDS)}")
+        raise HighwayError(f"unknown world {world!r}; known worlds: {', '.join(WORLDS)}")
     return classes[world]
 
 
@@ -405,8 +436,8 @@ def generate(
     ``progress(done, total)`` is called after each scenario if given.
     """
     _env_class(world)  # fail fast on unknown world names
-    if n < 1:
-        raise ScenarioError(f"generate: n must be >= 1, got {n}")
+    for name, v, low in (("n", n, 1), ("seed", seed, 0), ("workers", workers, 1)):
+        check_int(f"generate: {name}", v, low, HighwayError)
     cache_path = None
     if cache_dir is not None:
         cache_path = (

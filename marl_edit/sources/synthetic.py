@@ -12,6 +12,7 @@ import math
 
 import torch
 
+from marl_edit.config.fields import check_int, check_number
 from marl_edit.scenario import AgentType, Scenario
 
 
@@ -28,6 +29,14 @@ class AgentSpec:
     width: float = 2.0
     kind: AgentType = AgentType.CAR
 
+    def __post_init__(self):
+        for name in ("x", "y", "yaw", "speed", "accel"):
+            check_number(f"AgentSpec.{name}", getattr(self, name))
+        check_number("AgentSpec.length", self.length, low=0.0)
+        check_number("AgentSpec.width", self.width, low=0.0)
+        if not isinstance(self.kind, AgentType):
+            raise ValueError(f"AgentSpec.kind must be an AgentType, got {self.kind!r}")
+
 
 def straight_road(
     n_lanes: int = 3,
@@ -37,6 +46,11 @@ def straight_road(
     start: float = -100.0,
 ) -> dict:
     """Map fields (B = 1) of ``n_lanes`` parallel straight lanes from x = start to start + length."""
+    check_int("straight_road: n_lanes", n_lanes, 1)
+    check_number("straight_road: length", length, low=0.0)
+    check_number("straight_road: width", width, low=0.0)
+    check_number("straight_road: speed_limit", speed_limit, low=0.0, strict=False)
+    check_number("straight_road: start", start)
     xs = torch.tensor([start, start + length], dtype=torch.float64)
     lane_xy = torch.stack(
         [torch.stack([xs, torch.full_like(xs, i * width)], -1) for i in range(n_lanes)]
@@ -70,6 +84,13 @@ def make_scenario(
     Track: v(t) = max(v0 + a t, 0), s(t) = integral of v, along the agent's heading, with
     t measured from ``t_now`` (history steps before it are extrapolated backwards).
     """
+    check_int("make_scenario: steps", steps, 1)
+    check_int("make_scenario: t_now", t_now, 0)
+    if t_now >= steps:
+        raise ValueError(f"make_scenario: t_now must be < steps = {steps}, got {t_now}")
+    check_number("make_scenario: dt", dt, low=0.0)
+    if not agents:
+        raise ValueError("make_scenario: agents must hold at least one AgentSpec (the AV)")
     road = road if road is not None else straight_road()
     t = (torch.arange(steps, dtype=torch.float64) - t_now) * dt
     xy, yaw, speed, size, kinds = [], [], [], [], []

@@ -81,9 +81,8 @@ def test_scenario_collided_from_step_flags():
 
 # ----------------------------------------------------------------------------- registry
 def test_registry_lookup():
-    assert {"ade", "fde", "collision_rate", "js_divergence", "kinematics_jsd"} <= set(
-        metrics.names()
-    )
+    expected = {"ade", "fde", "collision_rate", "js_divergence", "motion_jsd", "rule_violations"}
+    assert expected <= set(metrics.names())
     assert list(metrics.names()) == sorted(metrics.names())
     assert registry.get("ade") is ade
     with pytest.raises(KeyError) as err:

@@ -12,12 +12,12 @@ from marl_edit.metrics.histogram import (
     HistogramEdges,
     HistogramEdgesError,
     fit_edges,
-    fit_kinematics_edges,
+    fit_motion_edges,
     histogram,
     histogram_counts,
     js_divergence,
-    kinematics_histograms,
-    kinematics_jsd,
+    motion_histograms,
+    motion_jsd,
 )
 
 DT = 0.1
@@ -183,22 +183,22 @@ def tracks(speed_scale=1.0, seed=0, B=8, T=60):
     return xy, torch.ones(B, T, dtype=torch.bool)
 
 
-def test_kinematics_jsd_same_data_is_zero_and_shift_is_positive():
+def test_motion_jsd_same_data_is_zero_and_shift_is_positive():
     xy, valid = tracks()
-    edges = fit_kinematics_edges(xy, valid, DT, n_bins=20, fitted_on="tracks(seed=0)")
+    edges = fit_motion_edges(xy, valid, DT, n_bins=20, fitted_on="tracks(seed=0)")
     assert edges.names == ("speed", "accel", "jerk")
-    probs = kinematics_histograms(xy, valid, DT, edges)
+    probs = motion_histograms(xy, valid, DT, edges)
     assert {k: v.shape for k, v in probs.items()} == {k: (20,) for k in edges.names}
-    same = kinematics_jsd(xy, valid, xy, valid, DT, edges)
+    same = motion_jsd(xy, valid, xy, valid, DT, edges)
     assert same == pytest.approx({"speed": 0.0, "accel": 0.0, "jerk": 0.0}, abs=1e-12)
     fast_xy, fast_valid = tracks(speed_scale=2.0)
-    diff = kinematics_jsd(xy, valid, fast_xy, fast_valid, DT, edges)
+    diff = motion_jsd(xy, valid, fast_xy, fast_valid, DT, edges)
     assert all(0.0 <= v <= 1.0 for v in diff.values())
     assert diff["speed"] > 0.5
 
 
-def test_kinematics_histograms_needs_long_enough_tracks():
+def test_motion_histograms_needs_long_enough_tracks():
     xy, valid = tracks()
-    edges = fit_kinematics_edges(xy, valid, DT)
+    edges = fit_motion_edges(xy, valid, DT)
     with pytest.raises(ValueError, match="jerk"):
-        kinematics_histograms(xy[:, :13], valid[:, :13], DT, edges)
+        motion_histograms(xy[:, :13], valid[:, :13], DT, edges)

@@ -3,7 +3,7 @@
 import torch
 
 from marl_edit.plausibility.autoregressive import split_normal_nll, split_normal_quantile, step_nll
-from marl_edit.plausibility.testing import tiny, traffic
+from marl_edit.testing.plausibility import tiny, traffic
 
 
 def test_teacher_forced_score_equals_step_by_step_nll():

@@ -5,7 +5,7 @@ import dataclasses
 import torch
 
 from marl_edit.plausibility.base import gaussian_kl, gaussian_nll
-from marl_edit.plausibility.testing import tiny, traffic
+from marl_edit.testing.plausibility import tiny, traffic
 
 
 def test_gaussian_kl_and_nll_known_answers():

@@ -5,8 +5,8 @@ import math
 import torch
 
 from marl_edit.plausibility.features import FeatureConfig, extract, mirror_y
-from marl_edit.plausibility.testing import transform
 from marl_edit.sources.synthetic import AgentSpec, make_scenario, straight_road
+from marl_edit.testing.plausibility import transform
 
 CFG = FeatureConfig(max_agents=3, max_lanes=3, lane_points=8, lane_back=10.0, lane_ahead=60.0)
 

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from marl_edit.plausibility.normalizer import NormalizerError, PiecewiseNormalizer
-from marl_edit.plausibility.testing import tiny
+from marl_edit.testing.plausibility import tiny
 
 
 def fitted(k=10):

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from marl_edit.plausibility.base import PlausibilityModel, displacements_to_states
-from marl_edit.plausibility.testing import tiny, traffic, transform
+from marl_edit.testing.plausibility import tiny, traffic, transform
 
 KINDS = ["cvae", "ar"]
 

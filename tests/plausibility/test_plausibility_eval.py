@@ -14,8 +14,8 @@ from marl_edit.plausibility.evaluation import (
     zigzag,
 )
 from marl_edit.plausibility.features import extract
-from marl_edit.plausibility.testing import transform
 from marl_edit.sources.synthetic import AgentSpec, make_scenario, straight_road
+from marl_edit.testing.plausibility import transform
 
 
 def test_roc_auc_known_answers():

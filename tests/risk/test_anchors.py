@@ -7,7 +7,8 @@ import math
 import pytest
 import torch
 
-from marl_edit.risk.anchors import (
+from marl_edit.geometry import lanes as L
+from marl_edit.risk import (
     GridAnchorConfig,
     Lateral,
     ego_futures,
@@ -17,7 +18,6 @@ from marl_edit.risk.anchors import (
     virtual_lane_scenario,
 )
 from marl_edit.scenario import Scenario
-from marl_edit.sim import lanes as L
 from marl_edit.sources.synthetic import AgentSpec, make_scenario, straight_road
 
 WIDTH = 4.0  # [m] lane width of straight_road

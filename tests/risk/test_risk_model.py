@@ -8,11 +8,11 @@ import math
 import pytest
 import torch
 
+from marl_edit.geometry import lanes as L
 from marl_edit.risk import AnchorRisk, RiskConfig, place_prototypes, reward
 from marl_edit.risk import model as RM
 from marl_edit.risk.anchors import Anchors
 from marl_edit.scenario import Scenario
-from marl_edit.sim import lanes as L
 from marl_edit.sim.collision import box_corners
 from marl_edit.sources.synthetic import AgentSpec, make_scenario, straight_road
 
@@ -57,7 +57,7 @@ def test_empty_road_all_safe():
     res = AnchorRisk()(empty_road())
     assert res.safe.tolist() == [[True] * 9]
     assert res.n_safe.tolist() == [9] and res.n_anchors.tolist() == [9]
-    assert res.risk.tolist() == [0.0] and res.ttc_risk.tolist() == [0.0]
+    assert res.risk.tolist() == [0.0] and res.time_weighted_risk.tolist() == [0.0]
     assert res.solvable.tolist() == [True]
     assert res.first_unsafe_step.tolist() == [[-1] * 9]
     assert reward(res).tolist() == [0.0]
@@ -78,10 +78,10 @@ def test_stopped_car_ahead_blocks_lane_keeping(speed):
     assert bool((first[list(KEEP)] >= 1).all()) and bool((first[3:] == -1).all())
     # Braking hits later than holding speed, which hits later than accelerating.
     assert first[0] > first[1] > first[2]
-    # ttc_risk = (1 / 9) sum over the unsafe anchors of (1 - (k - 1) / H).
+    # time_weighted_risk = (1 / 9) sum over the unsafe anchors of (1 - (k - 1) / H).
     expect = sum(1 - (int(k) - 1) / 50 for k in first[list(KEEP)]) / 9
-    assert res.ttc_risk[0].item() == pytest.approx(expect, rel=1e-6)
-    assert 0 < res.ttc_risk[0].item() < res.risk[0].item()
+    assert res.time_weighted_risk[0].item() == pytest.approx(expect, rel=1e-6)
+    assert 0 < res.time_weighted_risk[0].item() < res.risk[0].item()
     assert res.time_to_unsafe()[0, 0].item() == pytest.approx(0.1 * int(first[0]))
 
 
@@ -160,7 +160,7 @@ def test_batch_equals_one_by_one():
         for f in ("safe", "exists", "n_safe", "n_anchors", "first_unsafe_step", "solvable"):
             assert torch.equal(getattr(batch, f)[i], getattr(one, f)[0]), (i, f)
         assert batch.risk[i].item() == pytest.approx(one.risk[0].item())
-        assert batch.ttc_risk[i].item() == pytest.approx(one.ttc_risk[0].item())
+        assert batch.time_weighted_risk[i].item() == pytest.approx(one.time_weighted_risk[0].item())
     assert batch.n_safe.tolist() == [9, 6, 0, 6, 6, 3]
 
 
@@ -273,16 +273,6 @@ def test_straight_road_fast_path_equals_on_road():
         assert torch.equal(RM.off_road_steps(geom, ego, margin), ref)
         assert torch.equal(RM._off_road_straight(geom, ego, margin, chunk=2), ref)
     assert 0 < int(ref.sum()) < ref.numel()
-
-
-def test_corner_xy_is_box_corners():
-    g = torch.Generator().manual_seed(3)
-    box = torch.cat(
-        [100 * torch.rand(4, 7, 3, generator=g), 1 + 4 * torch.rand(4, 7, 2, generator=g)], -1
-    )
-    px, py = RM._corner_xy(box)
-    ref = box_corners(box)
-    assert torch.equal(px, ref[..., 0]) and torch.equal(py, ref[..., 1])
 
 
 def test_curved_road_uses_general_path():

@@ -162,13 +162,13 @@ def test_wrong_format_or_version_metadata(tmp_path, key, value):
     else:
         meta[key] = value
     path = write(tmp_path, tensors, meta)
-    expect_load_error(path, f"metadata field '{key}'", repr(value))
+    expect_load_error(path, f"(metadata): field '{key}'", repr(value))
 
 
 def test_no_metadata_at_all(tmp_path):
     tensors, _ = good_parts(make_scene())
     path = write(tmp_path, tensors, None)
-    expect_load_error(path, "metadata field 'format'")
+    expect_load_error(path, "(metadata): field 'format'")
 
 
 @pytest.mark.parametrize("field", ["agent_xy", "lane_succ", "region_valid"])

@@ -260,22 +260,22 @@ def test_constant_acceleration_gives_exact_accel_and_zero_jerk():
     a = 2.0
     s = constant_accel_scene(a=a)
     T = s.num_steps
-    assert s.accel.shape == (1, 2, T - 1)
-    assert s.jerk.shape == (1, 2, T - 2)
+    assert s.logged_accel.shape == (1, 2, T - 1)
+    assert s.logged_jerk.shape == (1, 2, T - 2)
     # Agent 0: every step valid, accel exactly a, jerk exactly 0.
-    assert s.accel_valid[0, 0].all()
-    assert torch.equal(s.accel[0, 0], torch.full((T - 1,), a))
-    assert s.jerk_valid[0, 0].all()
-    assert torch.equal(s.jerk[0, 0], torch.zeros(T - 2))
+    assert s.logged_accel_valid[0, 0].all()
+    assert torch.equal(s.logged_accel[0, 0], torch.full((T - 1,), a))
+    assert s.logged_jerk_valid[0, 0].all()
+    assert torch.equal(s.logged_jerk[0, 0], torch.zeros(T - 2))
     # Agent 1: the pairs touching step 4 are invalid and read 0; the rest are exact.
     expected_av = torch.ones(T - 1, dtype=torch.bool)
     expected_av[[3, 4]] = False
-    assert torch.equal(s.accel_valid[0, 1], expected_av)
-    assert torch.equal(s.accel[0, 1], torch.where(expected_av, a, 0.0))
+    assert torch.equal(s.logged_accel_valid[0, 1], expected_av)
+    assert torch.equal(s.logged_accel[0, 1], torch.where(expected_av, a, 0.0))
     expected_jv = torch.ones(T - 2, dtype=torch.bool)
     expected_jv[[2, 3, 4]] = False
-    assert torch.equal(s.jerk_valid[0, 1], expected_jv)
-    assert torch.equal(s.jerk[0, 1], torch.zeros(T - 2))
+    assert torch.equal(s.logged_jerk_valid[0, 1], expected_jv)
+    assert torch.equal(s.logged_jerk[0, 1], torch.zeros(T - 2))
 
 
 def test_speed_and_velocity_are_zero_where_invalid():
@@ -291,8 +291,8 @@ def test_speed_and_velocity_are_zero_where_invalid():
 def test_acceleration_finite_difference_of_a_known_step():
     s = make_scene(N=1, T=3, dt=0.5)
     s = s.replace(agent_speed=torch.tensor([[[2.0, 3.0, 3.0]]]))
-    assert torch.equal(s.accel, torch.tensor([[[2.0, 0.0]]]))
-    assert torch.equal(s.jerk, torch.tensor([[[-4.0]]]))
+    assert torch.equal(s.logged_accel, torch.tensor([[[2.0, 0.0]]]))
+    assert torch.equal(s.logged_jerk, torch.tensor([[[-4.0]]]))
 
 
 def test_agent_box_shape_and_content():
@@ -517,5 +517,5 @@ def test_to_cuda_moves_every_field():
     assert all(getattr(s, k).is_cuda for k in FIELDS)
     assert s.device.type == "cuda"
     s.validate()
-    assert math.isclose(float(s.accel.sum()), 0.0)
+    assert math.isclose(float(s.logged_accel.sum()), 0.0)
     assert s.index(torch.tensor([True, False], device="cuda")).batch_size == 1

@@ -23,12 +23,12 @@ from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.controller import MDPVehicle
 from highway_env.vehicle.kinematics import Vehicle
 
+from marl_edit.geometry import lanes as L
 from marl_edit.planners import IDMPlanner
 from marl_edit.scenario import Scenario
 from marl_edit.sim import controllers as C
 from marl_edit.sim import idm
-from marl_edit.sim import lanes as L
-from marl_edit.sim.kinematics import bicycle_step
+from marl_edit.sim.bicycle import bicycle_step
 from marl_edit.sim.rollout import rollout
 from marl_edit.sources.highway import map_scenario, preserve_idm_class_params
 

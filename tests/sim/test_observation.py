@@ -18,8 +18,8 @@ from highway_env.envs.common.observation import KinematicObservation
 from highway_env.envs.highway_env import HighwayEnv
 from highway_env.envs.merge_env import MergeEnv
 
+from marl_edit.geometry import lanes as L
 from marl_edit.scenario import Scenario
-from marl_edit.sim import lanes as L
 from marl_edit.sim.observation import KinematicsConfig, kinematics_observation
 from marl_edit.sources.highway import map_scenario
 

@@ -7,9 +7,9 @@ from highway_env.road.road import Road, RoadNetwork
 from highway_env.vehicle.controller import MDPVehicle
 from highway_env.vehicle.kinematics import Vehicle
 
+from marl_edit.geometry import lanes as L
 from marl_edit.sim import controllers as C
-from marl_edit.sim import lanes as L
-from marl_edit.sim.kinematics import bicycle_step
+from marl_edit.sim.bicycle import bicycle_step
 from marl_edit.sources.highway import map_scenario
 
 STEPS = 50

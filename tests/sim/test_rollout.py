@@ -17,7 +17,7 @@ class ConstantPlanner:
         self.action = action
         self.action_kind = kind
 
-    def reset(self, scenario, geometry):
+    def reset(self, scenario, geometry, mask=None):
         self.b = scenario.batch_size
 
     def act(self, obs):

@@ -22,6 +22,7 @@ import pyarrow.parquet as pq
 import pytest
 import torch
 
+from marl_edit.errors import MarlEditError
 from marl_edit.scenario import AgentType, Scenario, ScenarioError
 from marl_edit.sources import argoverse2 as av2
 from marl_edit.sources.argoverse2 import Argoverse2Error
@@ -487,3 +488,45 @@ def test_lane_centreline_mixed_point_counts():
     right = np.array([[0.0, 0.0], [5.0, 0.0], [10.0, 0.0]])
     centre, width = av2.lane_centreline(left, right, 3)
     assert np.allclose(centre, [[0, 1], [5, 1], [10, 1]]) and width == pytest.approx(2.0)
+
+
+# ----------------------------------------------------------------------------- careless inputs
+def test_out_of_range_values_and_wrong_paths(tmp_path):
+    rows = make_rows()
+    rows["velocity_x"][rows["track_id"].index("F")] = 1e300
+    with pytest.raises(Argoverse2Error, match="'velocity_x' has out-of-range value 1e\\+300"):
+        av2.load(write_scenario(tmp_path / "a", rows=rows))
+    scene = write_scenario(tmp_path / "b")
+    parquet = scene / f"scenario_{SID}.parquet"
+    with pytest.raises(Argoverse2Error, match=f"{parquet.name}: is a file; expected a scenario"):
+        av2.load(parquet)
+    with pytest.raises(Argoverse2Error, match="nowhere: no such scenario folder"):
+        av2.load(tmp_path / "nowhere")
+    empty = write_scenario(tmp_path / "c", rows=False)
+    (empty / f"scenario_{SID}.parquet").write_bytes(b"")
+    with pytest.raises(Argoverse2Error, match="not a readable parquet file"):
+        av2.load(empty)
+    assert issubclass(Argoverse2Error, MarlEditError)
+
+
+def test_dataset_build_from_scenario_folders(tmp_path):
+    """The dataset builder takes AV2 split folders or scenario folders; a folder source is
+    hashed over its files, so an edited map is a cache miss."""
+    from marl_edit.sources import dataset as D
+
+    scene = write_scenario(tmp_path / "val")
+    window = D.WindowConfig(history_steps=10, future_steps=20, stride=40)
+    ds, hit = D.build(
+        [tmp_path / "val"], tmp_path / "ds", split=D.Split.TRAIN, window=window, loader="argoverse2"
+    )
+    assert not hit and len(ds) > 0 and ds.manifest["sources"][0]["path"] == str(scene)
+    ds2, hit = D.build(
+        [scene], tmp_path / "ds", split=D.Split.TRAIN, window=window, loader="argoverse2"
+    )
+    assert hit and ds2.manifest == ds.manifest
+    archive = scene / f"log_map_archive_{SID}.json"
+    archive.write_text(archive.read_text() + " ")
+    _, hit = D.build(
+        [scene], tmp_path / "ds", split=D.Split.TRAIN, window=window, loader="argoverse2"
+    )
+    assert not hit

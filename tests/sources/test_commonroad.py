@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 
+from marl_edit.errors import MarlEditError
 from marl_edit.scenario import AgentType, ScenarioError
 from marl_edit.sources import commonroad as cr
 from marl_edit.sources.commonroad import CommonRoadError
@@ -265,7 +266,7 @@ def test_2018b_file(tmp_path):
     _close(s.agent_xy[0, 0, 0], [0.5, -1.0])
     assert s.agent_yaw[0, 0, 0].item() == pytest.approx(-0.05)
     assert s.agent_speed[0, 0, 0].item() == pytest.approx(8)
-    _close(s.agent_size[0, 0], [cr.EGO_LENGTH, cr.EGO_WIDTH])
+    _close(s.agent_size[0, 0], [cr.PLANNING_PROBLEM_LENGTH, cr.PLANNING_PROBLEM_WIDTH])
     # truck 100: initialState (t=0) + trajectory (t=1, 2), integer time steps
     assert v[1].tolist() == [True, True, True, False]
     _close(s.agent_xy[0, 1, :3], [[1, -1], [3, -1.2], [5, -1.4]])
@@ -706,3 +707,138 @@ def test_real_meta():
     assert meta["num_lanelets"] == len(re.findall(r'<lanelet id="', text))
     assert meta["num_planning_problems"] == 1
     assert cr.default_data_dir() is not None
+
+
+# ----------------------------------------------------------------------------- sanity bounds
+@pytest.mark.parametrize(
+    ("make", "message"),
+    [
+        pytest.param(
+            lambda: xml_2018a([(10, 2, 0.0, 0.5, 12), (11, 2, 0.0, 2000.0, 12)]),
+            "bad.xml: obstacle 123, state 1: field 'time/exact' = 2000.0 is step 20000, not "
+            "below max_steps = 10000 (seconds, timeStepSize 0.1)",
+            id="too-many-steps-2018a",
+        ),
+        pytest.param(
+            lambda: xml_2018b().replace(
+                "<time><exact>3</exact></time>", "<time><exact>123456</exact></time>", 1
+            ),
+            "bad.xml: dynamicObstacle 102, state 0: field 'time/exact' = 123456.0 is step "
+            "123456, not below max_steps = 10000 (integer time steps)",
+            id="too-many-steps-2018b",
+        ),
+        pytest.param(
+            lambda: xml_2018a([(10, 2, 0.0, 0.5, 12), (11, 2, 0.0, -1e300, 12)]),
+            "bad.xml: obstacle 123, state 1: field 'time/exact' = '-1e+300' is out of range",
+            id="huge-negative-time",
+        ),
+        pytest.param(
+            lambda: xml_2018a(dt="0"),
+            "bad.xml: commonRoad: attribute 'timeStepSize' must be > 0, got '0'",
+            id="zero-dt",
+        ),
+        pytest.param(
+            lambda: xml_2018a(dt="-0.1"),
+            "bad.xml: commonRoad: attribute 'timeStepSize' must be > 0, got '-0.1'",
+            id="negative-dt",
+        ),
+        pytest.param(
+            lambda: xml_2018a(dt="nan"),
+            "bad.xml: commonRoad: field '@timeStepSize' is not finite: 'nan'",
+            id="nan-dt",
+        ),
+        pytest.param(
+            lambda: xml_2018a(dt="inf"),
+            "bad.xml: commonRoad: field '@timeStepSize' is not finite: 'inf'",
+            id="inf-dt",
+        ),
+        pytest.param(
+            lambda: xml_2018a(dt="1e-7"),
+            "bad.xml: commonRoad: attribute 'timeStepSize' = '1e-7' is outside [0.001, 10.0] s",
+            id="tiny-dt",
+        ),
+        pytest.param(
+            lambda: xml_2018a(dt="3600"),
+            "bad.xml: commonRoad: attribute 'timeStepSize' = '3600' is outside [0.001, 10.0] s",
+            id="absurd-dt",
+        ),
+        pytest.param(
+            lambda: xml_2018a([(10, 2, 0.0, 0.5, 12), (11, 2, 0.0, 0.6, "NaN")]),
+            "bad.xml: obstacle 123, state 1: field 'velocity/exact' is not finite: 'NaN'",
+            id="nan-velocity",
+        ),
+        pytest.param(
+            lambda: xml_2018a([(10, 2, 0.0, 0.5, 12), ("nan", 2, 0.0, 0.6, 12)]),
+            "bad.xml: obstacle 123, state 1: field 'position/point/x' is not finite: 'nan'",
+            id="nan-position",
+        ),
+        pytest.param(
+            lambda: xml_2018a([(10, 2, 0.0, 0.5, 12), (1e300, 2, 0.0, 0.6, 12)]),
+            "bad.xml: obstacle 123, state 1: field 'position/point/x' = '1e+300' is out of "
+            "range (|value| > 1e+08)",
+            id="huge-position",
+        ),
+        pytest.param(
+            lambda: xml_2018a().replace("<x>5</x><y>3</y>", "<x>5</x><y>-1e40</y>"),
+            "bad.xml: lanelet 10: field 'leftBound/point[1]/y' = '-1e40' is out of range",
+            id="huge-bound-point",
+        ),
+        pytest.param(
+            lambda: xml_2018a().replace("<length>4.2</length>", "<length>NaN</length>"),
+            "bad.xml: obstacle 123: field 'shape/rectangle/length' is not finite: 'NaN'",
+            id="nan-length",
+        ),
+        pytest.param(
+            lambda: xml_2018a().replace(
+                "<speedLimit>13.9</speedLimit>", "<speedLimit>nan</speedLimit>"
+            ),
+            "bad.xml: lanelet 10: field 'speedLimit' is not finite: 'nan'",
+            id="nan-speed-limit",
+        ),
+        pytest.param(
+            lambda: "",
+            "bad.xml: the file is empty (expected CommonRoad XML)",
+            id="empty-file",
+        ),
+        pytest.param(
+            lambda: "   \n",
+            "bad.xml: XML parse error: no element found",
+            id="whitespace-file",
+        ),
+    ],
+)
+def test_sanity_bounds(tmp_path, make, message):
+    path = _write(tmp_path, "bad.xml", make())
+    with pytest.raises(CommonRoadError) as info:
+        cr.load(path)
+    msg = str(info.value).replace(str(tmp_path) + os.sep, "")
+    assert msg.startswith(message), msg
+
+
+def test_max_steps_is_a_keyword(tmp_path):
+    path = _write(tmp_path, "f.xml", xml_2018a())  # obstacle 123 reaches step 10 (1.0 s)
+    assert cr.load(path, max_steps=11).num_steps == 11
+    with pytest.raises(CommonRoadError, match="= 1.0 is step 10, not below max_steps = 10"):
+        cr.load(path, max_steps=10)
+    with pytest.raises(CommonRoadError, match="not below max_steps = 10"):
+        cr.load_dir(tmp_path, max_steps=10)
+    for bad in (0, -5, 2.5, True):
+        with pytest.raises(ValueError, match=f"max_steps must be an int >= 1, got {bad!r}"):
+            cr.parse_file(path, max_steps=bad)
+    assert cr.MAX_STEPS == 10_000
+
+
+def test_paths_that_are_not_files(tmp_path):
+    folder = tmp_path / "scene.xml"
+    folder.mkdir()
+    for fn in (cr.load, cr.parse_file, cr.read_file_meta):
+        with pytest.raises(CommonRoadError, match="scene.xml: is a folder, not a CommonRoad XML"):
+            fn(folder)
+        with pytest.raises(CommonRoadError, match="missing.xml: no such file"):
+            fn(tmp_path / "missing.xml")
+    empty = _write(tmp_path, "empty.xml", "")
+    with pytest.raises(CommonRoadError, match="empty.xml: the file is empty"):
+        cr.read_file_meta(empty)
+    with pytest.raises(CommonRoadError, match="no file matches"):
+        cr.load_dir(tmp_path / "scene.xml")
+    assert issubclass(CommonRoadError, MarlEditError)

@@ -1,14 +1,19 @@
 """Dataset builder: window cutting, frames, the train/held-out guard, the cache manifest."""
 
+import dataclasses
 import json
 import math
 import os
+import re
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
 import torch
 
+from marl_edit.errors import MarlEditError
 from marl_edit.sources import dataset as D
 from marl_edit.sources.commonroad import default_data_dir
 from marl_edit.sources.synthetic import AgentSpec, make_scenario
@@ -195,3 +200,316 @@ def test_load_errors_name_the_file(tmp_path):
     with pytest.raises(D.ScenarioError, match="field 'format' is 'other'"):
         D.load(tmp_path)
     assert os.listdir(tmp_path) == ["manifest.json"]
+
+
+# ----------------------------------------------------------------------------- output folder
+# A build deletes nothing it did not create: these tests use tiny synthetic CommonRoad files, so
+# they run without the NGSIM data.
+SMALL = D.WindowConfig(history_steps=5, future_steps=14, stride=10, max_agents=4)
+
+
+def _commonroad_text(n_steps: int = 40, seed: int = 0) -> str:
+    """A 2018a file: one lanelet along +x, three cars on it for ``n_steps`` steps at 10 Hz with
+    seed-dependent, slowly varying accelerations (so speed/accel/jerk histograms have spread)."""
+    rng = torch.Generator().manual_seed(seed)
+    body = (
+        '<lanelet id="1"><leftBound><point><x>-50</x><y>2</y></point><point><x>600</x><y>2</y>'
+        "</point></leftBound><rightBound><point><x>-50</x><y>-2</y></point><point><x>600</x>"
+        "<y>-2</y></point></rightBound></lanelet>"
+    )
+    for k in range(3):
+        a = 0.5 * torch.randn(n_steps, generator=rng).cumsum(0) / n_steps
+        v = (10.0 + 2 * k + torch.cumsum(a, 0) * 0.1).clamp(min=1.0)
+        x = 20.0 * k + torch.cumsum(v, 0) * 0.1
+        states = "".join(
+            f"<state><position><point><x>{float(x[i]):.4f}</x><y>0</y></point></position>"
+            f"<orientation><exact>0</exact></orientation><time><exact>{i / 10:.1f}</exact></time>"
+            f"<velocity><exact>{float(v[i]):.4f}</exact></velocity></state>"
+            for i in range(n_steps)
+        )
+        body += (
+            f'<obstacle id="{10 + k}"><role>dynamic</role><type>car</type><shape><rectangle>'
+            f"<length>4.5</length><width>1.8</width></rectangle></shape>"
+            f"<trajectory>{states}</trajectory></obstacle>"
+        )
+    return (
+        '<?xml version="1.0" encoding="utf-8"?>\n<commonRoad commonRoadVersion="2018a" '
+        f'benchmarkID="T" timeStepSize="0.1">{body}</commonRoad>\n'
+    )
+
+
+def _inputs(tmp_path: Path, n: int = 2) -> Path:
+    """``tmp_path/train`` with ``n`` synthetic recordings."""
+    src = tmp_path / "train"
+    src.mkdir()
+    for i in range(n):
+        (src / f"rec{i}.xml").write_text(_commonroad_text(seed=i))
+    return src
+
+
+def _snapshot(folder: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in folder.rglob("*") if p.is_file()}
+
+
+def test_out_that_is_or_holds_an_input_is_refused_and_inputs_survive(tmp_path):
+    src = _inputs(tmp_path)
+    before = _snapshot(tmp_path)
+    (tmp_path / "sub").mkdir()
+    for out, why in (
+        (src, "is the input"),
+        (src / ".", "is the input"),
+        (src / "rec0.xml", "is the input"),
+        (tmp_path, "contains the input"),
+        (src / ".." / "sub" / "..", "contains the input"),
+        (Path("/"), "contains the input"),
+    ):
+        with pytest.raises(D.OutputFolderError, match=why) as info:
+            D.build([src], out, split=D.Split.TRAIN, window=SMALL)
+        assert str(out) in str(info.value)
+        assert isinstance(info.value, MarlEditError)
+    # the same when the input is named by file
+    with pytest.raises(D.OutputFolderError, match="is the input"):
+        D.build([src / "rec1.xml"], src / "rec1.xml", split=D.Split.TRAIN, window=SMALL)
+    (tmp_path / "sub").rmdir()
+    assert _snapshot(tmp_path) == before and sorted(os.listdir(tmp_path)) == ["train"]
+
+
+def test_out_that_is_not_our_dataset_is_refused_and_survives(tmp_path):
+    src = _inputs(tmp_path, 1)
+    notes = tmp_path / "notes"
+    notes.mkdir()
+    (notes / "todo.txt").write_text("keep me")
+    a_file = tmp_path / "file.bin"
+    a_file.write_bytes(b"\x00data")
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "manifest.json").write_text(json.dumps({"format": "someone-else", "version": 1}))
+    cases = [
+        (notes, "not a dataset \\(no manifest.json; it holds todo.txt\\)"),
+        (a_file, "is a file, not a folder"),
+        (other, "manifest.json is not a marl-edit-dataset manifest"),
+    ]
+    before = _snapshot(tmp_path)
+    for out, why in cases:
+        with pytest.raises(D.OutputFolderError, match=why) as info:
+            D.build([src], out, split=D.Split.TRAIN, window=SMALL)
+        assert str(out) in str(info.value)
+    # build_highway applies the same rules (and refuses before simulating anything)
+    with pytest.raises(D.OutputFolderError, match="not a dataset"):
+        D.build_highway(notes, n=1)
+    # one of our datasets holding a file a build did not write is refused too
+    ds_dir = tmp_path / "ds"
+    D.build([src], ds_dir, split=D.Split.TRAIN, window=SMALL)
+    (ds_dir / "my_notes.md").write_text("mine")
+    with pytest.raises(D.OutputFolderError, match="entries a build did not write: my_notes.md"):
+        D.build([src], ds_dir, split=D.Split.TRAIN, window=SMALL, force=True)
+    assert (ds_dir / "my_notes.md").read_text() == "mine"
+    after = _snapshot(tmp_path)
+    assert {k: v for k, v in after.items() if not k.startswith("ds/")} == before
+
+
+def test_empty_folder_and_missing_parents_are_used(tmp_path):
+    src = _inputs(tmp_path, 1)
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    ds, hit = D.build([src], empty, split=D.Split.TRAIN, window=SMALL)
+    assert not hit and len(ds) > 0 and sorted(os.listdir(empty)) == sorted(D.DATASET_FILES)
+    deep = tmp_path / "a" / "b" / "ds"
+    ds, _ = D.build([src], deep, split=D.Split.TRAIN, window=SMALL)
+    assert (deep / "manifest.json").is_file()
+    assert os.listdir(tmp_path / "a" / "b") == ["ds"]  # no temporary folder left beside it
+
+
+def test_rebuild_replaces_a_previous_dataset_and_never_uses_a_fixed_sibling(tmp_path):
+    src = _inputs(tmp_path)
+    out = tmp_path / "ds"
+    # the old builder wiped and reused "<out>.tmp": a user's folder of that name must survive
+    (tmp_path / "ds.tmp").mkdir()
+    (tmp_path / "ds.tmp" / "precious.txt").write_text("x")
+    first, hit = D.build([src], out, split=D.Split.TRAIN, window=SMALL)
+    assert not hit
+    wider = dataclasses.replace(SMALL, stride=5)
+    second, hit = D.build([src], out, split=D.Split.TRAIN, window=wider)
+    assert not hit and len(second) > len(first)
+    assert D.load(out).manifest["window"]["stride"] == 5
+    third, hit = D.build([src], out, split=D.Split.TRAIN, window=wider, force=True)
+    assert not hit and torch.equal(third.windows.agent_xy, second.windows.agent_xy)
+    assert sorted(os.listdir(tmp_path)) == ["ds", "ds.tmp", "train"]
+    assert (tmp_path / "ds.tmp" / "precious.txt").read_text() == "x"
+    # a damaged dataset of ours (a file deleted) is rebuilt, not a crash
+    (out / "index.safetensors").unlink()
+    _, hit = D.build([src], out, split=D.Split.TRAIN, window=wider)
+    assert not hit and (out / "index.safetensors").is_file()
+
+
+def test_interrupted_build_keeps_the_previous_dataset_and_leaves_no_temp_folder(
+    tmp_path, monkeypatch
+):
+    src = _inputs(tmp_path)
+    out = tmp_path / "ds"
+    D.build([src], out, split=D.Split.TRAIN, window=SMALL)
+    before = _snapshot(out)
+
+    def stop(done, total, name):
+        raise KeyboardInterrupt  # Ctrl-C after the first file
+
+    wider = dataclasses.replace(SMALL, stride=5)
+    with pytest.raises(KeyboardInterrupt):
+        D.build([src], out, split=D.Split.TRAIN, window=wider, progress=stop)
+    assert _snapshot(out) == before and sorted(os.listdir(tmp_path)) == ["ds", "train"]
+
+    # interrupted while writing the new folder: its temporary folder is removed
+    def broken_save(*args, **kwargs):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(D.scenario_io, "save", broken_save)
+    with pytest.raises(OSError, match="disk full"):
+        D.build([src], out, split=D.Split.TRAIN, window=wider)
+    assert _snapshot(out) == before and sorted(os.listdir(tmp_path)) == ["ds", "train"]
+    assert D.load(out).manifest["window"]["stride"] == SMALL.stride
+
+
+def test_bad_sources_give_clear_errors_and_write_nothing(tmp_path):
+    src = _inputs(tmp_path, 1)
+    out = tmp_path / "ds"
+    with pytest.raises(D.DatasetError, match="nowhere: no such file or folder"):
+        D.build([tmp_path / "nowhere"], out, split=D.Split.TRAIN)
+    (tmp_path / "none").mkdir()
+    with pytest.raises(D.DatasetError, match="none: no recordings found for loader 'commonroad'"):
+        D.build([tmp_path / "none"], out, split=D.Split.TRAIN)
+    with pytest.raises(D.DatasetError, match="unknown loader 'csv'"):
+        D.build([src], out, split=D.Split.TRAIN, loader="csv")
+    with pytest.raises(D.DatasetError, match="rec0.xml: is a file; the argoverse2 loader"):
+        D.build([src / "rec0.xml"], out, split=D.Split.TRAIN, loader="argoverse2")
+    # a folder whose name ends in .xml is not a recording; an empty file names itself
+    (src / "folder.xml").mkdir()
+    (src / "empty.xml").write_text("")
+    from marl_edit.sources.commonroad import CommonRoadError
+
+    with pytest.raises(CommonRoadError, match="empty.xml: the file is empty"):
+        D.build([src], out, split=D.Split.TRAIN, window=SMALL)
+    (src / "empty.xml").write_text(_commonroad_text().replace("<x>", "<x>nan", 1))
+    with pytest.raises(CommonRoadError, match="empty.xml: lanelet 1: field 'leftBound/point"):
+        D.build([src], out, split=D.Split.TRAIN, window=SMALL)
+    assert sorted(os.listdir(tmp_path)) == ["none", "train"]
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"n": 0}, "build_highway: n must be >= 1, got 0"),
+        ({"seed": -1}, "build_highway: seed must be >= 0, got -1"),
+        ({"seed": 1.5}, "build_highway: seed must be an int, got 1.5"),
+        ({"workers": 0}, "build_highway: workers must be >= 1, got 0"),
+        ({"world": "moon"}, "unknown world 'moon'"),
+    ],
+)
+def test_build_highway_arguments(tmp_path, kwargs, message):
+    with pytest.raises(D.DatasetError, match=message):
+        D.build_highway(tmp_path / "hw", **kwargs)
+    assert os.listdir(tmp_path) == []
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "message"),
+    [
+        ("history_steps", -1, "WindowConfig.history_steps must be >= 0, got -1"),
+        ("future_steps", 0, "WindowConfig.future_steps must be >= 1, got 0"),
+        ("stride", 2.0, "WindowConfig.stride must be an int, got 2.0"),
+        ("max_agents", 0, "WindowConfig.max_agents must be >= 1, got 0"),
+        ("max_lanes", True, "WindowConfig.max_lanes must be an int, got True"),
+        ("lane_radius", float("nan"), "WindowConfig.lane_radius must be a finite number, got nan"),
+        ("lane_radius", float("inf"), "WindowConfig.lane_radius must be a finite number, got inf"),
+        ("lane_radius", 0.0, "WindowConfig.lane_radius must be > 0, got 0.0"),
+        ("min_speed", -0.5, "WindowConfig.min_speed must be >= 0, got -0.5"),
+        ("min_speed", float("nan"), "WindowConfig.min_speed must be a finite number, got nan"),
+        ("centric", "agent", "WindowConfig.centric must be a Centric, got 'agent'"),
+    ],
+)
+def test_window_config_checks_each_field(field, value, message):
+    with pytest.raises(ValueError, match=re.escape(message)):
+        D.WindowConfig(**{field: value})
+
+
+# ----------------------------------------------------------------------------- held-out content
+def test_shipped_heldout_hash_list_is_well_formed():
+    data = json.loads(D.HELDOUT_HASHES.read_text())
+    assert data["format"] == D.HELDOUT_HASHES_FORMAT and data["version"] == 1
+    assert len(data["files"]) == 12  # the NGSIM heldout/ folder (see its README)
+    assert all(re.fullmatch(r"[0-9a-f]{64}", h) for h in data["files"].values())
+    assert set(D.heldout_hashes().values()) == set(data["files"])
+
+
+def test_a_train_build_refuses_content_from_the_heldout_list(tmp_path, monkeypatch):
+    """Without the real data: pretend one synthetic file is held out by its hash."""
+    src = _inputs(tmp_path)
+    sha = D.sha256_file(src / "rec1.xml")
+    monkeypatch.setattr(D, "heldout_hashes", lambda: {sha: "USA_Fake-1.xml"})
+    with pytest.raises(D.SplitError) as info:
+        D.build([src], tmp_path / "ds", split=D.Split.TRAIN, window=SMALL)
+    msg = str(info.value)
+    assert "rec1.xml: has the content of the held-out file USA_Fake-1.xml" in msg
+    assert not (tmp_path / "ds").exists()
+    # a held-out build of it is fine by content (path decides the split there)
+    held = tmp_path / "heldout"
+    shutil.copytree(src, held)
+    ds, _ = D.build([held], tmp_path / "hd", split=D.Split.HELDOUT, window=SMALL)
+    assert ds.split is D.Split.HELDOUT
+
+
+@need_data
+@pytest.mark.data
+def test_a_copied_and_renamed_heldout_file_is_refused(tmp_path):
+    (tmp_path / "train").mkdir()
+    shutil.copy(DATA / "heldout" / SMALL_HELDOUT, tmp_path / "train" / "x.xml")
+    with pytest.raises(D.SplitError) as info:
+        D.build([tmp_path / "train"], tmp_path / "out", split=D.Split.TRAIN)
+    msg = str(info.value)
+    assert str(tmp_path / "train" / "x.xml") in msg and SMALL_HELDOUT in msg
+    assert "cannot enter a train dataset" in msg
+    assert sorted(os.listdir(tmp_path)) == ["train"]
+    # a train manifest edited to list that content under an innocent path is refused on load
+    shutil.copy(DATA / "train" / SMALL_TRAIN, tmp_path / "train" / "x.xml")
+    D.build([tmp_path / "train"], tmp_path / "tr", split=D.Split.TRAIN)
+    m = json.loads((tmp_path / "tr" / "manifest.json").read_text())
+    m["sources"][0]["sha256"] = D.sha256_file(DATA / "heldout" / SMALL_HELDOUT)
+    (tmp_path / "tr" / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(D.SplitError, match="lists held-out sources"):
+        D.load(tmp_path / "tr")
+
+
+@need_data
+@pytest.mark.data
+def test_shipped_heldout_hashes_match_the_heldout_folder():
+    files = sorted(p for p in (DATA / "heldout").rglob("*") if p.is_file())
+    actual = {p.relative_to(DATA / "heldout").as_posix(): D.sha256_file(p) for p in files}
+    assert json.loads(D.HELDOUT_HASHES.read_text())["files"] == actual
+    # and the documented command agrees, byte for byte
+    tool = Path(__file__).resolve().parents[2] / "tools" / "heldout_hashes.py"
+    run = subprocess.run(
+        [sys.executable, str(tool), "--check", "--data", str(DATA)],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    assert run.returncode == 0, run.stderr
+    assert "up to date (12 files)" in run.stdout
+
+
+def test_load_refuses_broken_folders(tmp_path):
+    with pytest.raises(D.DatasetError, match="nowhere: not a dataset folder"):
+        D.load(tmp_path / "nowhere")
+    src = _inputs(tmp_path, 1)
+    out = tmp_path / "ds"
+    D.build([src], out, split=D.Split.TRAIN, window=SMALL)
+    m = json.loads((out / "manifest.json").read_text())
+    (out / "manifest.json").write_text(json.dumps({**m, "sources": "all"}))
+    with pytest.raises(D.DatasetError, match="field 'sources' must be a list"):
+        D.load(out)
+    (out / "manifest.json").write_text(json.dumps({**m, "version": 99}))
+    with pytest.raises(D.DatasetError, match="field 'version' is 99"):
+        D.load(out)
+    (out / "manifest.json").write_text(json.dumps(m))
+    (out / "index.safetensors").write_bytes(b"garbage")
+    with pytest.raises(D.DatasetError, match="index.safetensors: not a readable safetensors"):
+        D.load(out)

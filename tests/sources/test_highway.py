@@ -11,6 +11,7 @@ import dataclasses
 import pytest
 import torch
 
+from marl_edit.errors import MarlEditError
 from marl_edit.scenario import AgentType, Scenario, ScenarioError
 from marl_edit.scenario.scenario import FIELDS
 from marl_edit.sources import highway
@@ -211,6 +212,53 @@ def test_n_below_one_raises(n):
 def test_traffic_config_rejects_bad_values(changes, field):
     with pytest.raises(ValueError, match=field):
         TrafficConfig(**changes)
+
+
+@pytest.mark.parametrize(
+    ("changes", "message"),
+    [
+        (dict(n_agents=2.0), "TrafficConfig.n_agents must be an int, got 2.0"),
+        (dict(warmup_steps=-1), "TrafficConfig.warmup_steps must be >= 0, got -1"),
+        (dict(vehicles_count=(0, 5)), "TrafficConfig.vehicles_count[0] must be >= 1, got 0"),
+        (dict(lanes_count=(2, 3.5)), "TrafficConfig.lanes_count[1] must be an int, got 3.5"),
+        (dict(density=(0.0, 1.0)), "TrafficConfig.density[0] must be > 0, got 0.0"),
+        (
+            dict(density=(1.0, float("nan"))),
+            "TrafficConfig.density[1] must be a finite number, got nan",
+        ),
+        (
+            dict(target_speed=(20.0, float("inf"))),
+            "TrafficConfig.target_speed[1] must be a finite number, got inf",
+        ),
+        (dict(time_wanted=(-1.0, 1.0)), "TrafficConfig.time_wanted[0] must be > 0, got -1.0"),
+        (dict(distance_wanted=(0.0, 5.0)), "TrafficConfig.distance_wanted[0] must be > 0"),
+        (dict(comfort_acc_max=(0.0, 2.0)), "TrafficConfig.comfort_acc_max[0] must be > 0"),
+        (dict(comfort_acc_min=(-5.0, 1.0)), "TrafficConfig.comfort_acc_min must be < 0"),
+        (dict(politeness=(-0.1, 0.5)), "TrafficConfig.politeness[0] must be >= 0, got -0.1"),
+        (dict(delta=(0.0, 4.0)), "TrafficConfig.delta[0] must be > 0, got 0.0"),
+        (dict(delta=(4.0,)), "TrafficConfig.delta must be a (low, high) pair, got (4.0,)"),
+    ],
+)
+def test_traffic_config_checks_each_field(changes, message):
+    with pytest.raises(ValueError) as info:
+        TrafficConfig(**changes)
+    assert str(info.value).startswith(message), str(info.value)
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (("highway", 1, -1), "generate: seed must be >= 0, got -1"),
+        (("highway", 1, 0.5), "generate: seed must be an int, got 0.5"),
+        (("highway", 2.0, 0), "generate: n must be an int, got 2.0"),
+    ],
+)
+def test_generate_checks_its_arguments(args, message):
+    with pytest.raises(highway.HighwayError, match=message) as info:
+        generate(*args)
+    assert isinstance(info.value, MarlEditError)
+    with pytest.raises(highway.HighwayError, match="workers must be >= 1, got 0"):
+        generate("highway", 1, 0, workers=0)
 
 
 def test_traffic_config_accepts_a_single_point_range():

@@ -49,17 +49,19 @@ import scipy.signal
 import torch
 import torch.nn.functional as F
 
+from marl_edit.geometry.angles import wrap_angle
+
 SG_WINDOW = 11
 """Savitzky-Golay window length [samples] (1.0 s at 10 Hz). Must be odd."""
 SG_POLYORDER = 3
 """Savitzky-Golay polynomial degree."""
 QUANTITIES = ("speed", "accel", "jerk")
-"""Names of the kinematic quantities, in order (also the histogram keys)."""
+"""Names of the motion quantities, in order (also the histogram keys)."""
 
 
 @dataclasses.dataclass(frozen=True)
-class Kinematics:
-    """Smoothed kinematics of a batch of tracks. All fields share the shape ``[..., T]``."""
+class Motion:
+    """Smoothed motion of a batch of tracks. All fields share the shape ``[..., T]``."""
 
     speed: torch.Tensor
     """Speed ||v|| [m/s]; 0 where invalid."""
@@ -83,7 +85,7 @@ class Kinematics:
     def get(self, name: str) -> tuple[torch.Tensor, torch.Tensor]:
         """(value, valid) of one quantity in :data:`QUANTITIES`."""
         if name not in QUANTITIES:
-            raise KeyError(f"unknown kinematic quantity {name!r}; known: {', '.join(QUANTITIES)}")
+            raise KeyError(f"unknown motion quantity {name!r}; known: {', '.join(QUANTITIES)}")
         return getattr(self, name), getattr(self, f"{name}_valid")
 
 
@@ -121,14 +123,14 @@ def _central_diff(x: torch.Tensor, valid: torch.Tensor, dt: float):
     return torch.where(v, d, torch.zeros_like(d)), v
 
 
-def smoothed_kinematics(
+def smoothed_motion(
     xy: torch.Tensor,
     valid: torch.Tensor,
     dt: float,
     *,
     window: int = SG_WINDOW,
     polyorder: int = SG_POLYORDER,
-) -> Kinematics:
+) -> Motion:
     """Speed, longitudinal acceleration and jerk from positions (see the module docstring).
 
     Args:
@@ -138,7 +140,7 @@ def smoothed_kinematics(
         window, polyorder: SG filter parameters (defaults :data:`SG_WINDOW`, :data:`SG_POLYORDER`).
 
     Returns:
-        :class:`Kinematics` with fields of shape [..., T] in ``xy.dtype``.
+        :class:`Motion` with fields of shape [..., T] in ``xy.dtype``.
     """
     if xy.shape[-1] != 2 or xy.shape[:-1] != valid.shape:
         raise ValueError(
@@ -175,7 +177,7 @@ def smoothed_kinematics(
     yaw_rate = torch.zeros_like(psi)
     yaw_rate_valid = torch.zeros_like(speed_valid)
     if T >= 3:
-        dpsi = torch.remainder(psi[:, 2:] - psi[:, :-2] + torch.pi, 2 * torch.pi) - torch.pi
+        dpsi = wrap_angle(psi[:, 2:] - psi[:, :-2])
         yaw_rate[:, 1:-1] = dpsi / (2.0 * dt)
         yaw_rate_valid[:, 1:-1] = speed_valid[:, 2:] & speed_valid[:, :-2]
     yaw_rate = torch.where(yaw_rate_valid, yaw_rate, torch.zeros_like(yaw_rate))
@@ -186,7 +188,7 @@ def smoothed_kinematics(
     def back_m(x: torch.Tensor) -> torch.Tensor:
         return x.reshape(*lead, T)
 
-    return Kinematics(
+    return Motion(
         speed=back(speed),
         speed_valid=back_m(speed_valid),
         accel=back(accel),

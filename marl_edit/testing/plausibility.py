@@ -1,4 +1,4 @@
-"""Hand-built scenes and tiny untrained models for the plausibility tests and examples."""
+"""Hand-built scenes and tiny untrained models for the plausibility tests, tools and examples."""
 
 from __future__ import annotations
 

@@ -1,4 +1,8 @@
-"""The planner protocol: what the simulator hands a planner each step and what it gets back."""
+"""The planner protocol: what the simulator hands a planner each step and what it gets back.
+
+The simulator owns this contract (as rsl-rl's ``VecEnv`` owns its own), so :mod:`marl_edit.sim`
+imports nothing above it; planners implement it in :mod:`marl_edit.planners` or in user code.
+"""
 
 from __future__ import annotations
 
@@ -10,8 +14,8 @@ from typing import Protocol, runtime_checkable
 
 import torch
 
+from marl_edit.geometry.lanes import LaneGeometry
 from marl_edit.scenario import Scenario
-from marl_edit.sim.lanes import LaneGeometry
 
 
 class ActionKind(enum.Enum):
@@ -35,10 +39,10 @@ class Observation:
     """Shape: [B, N]."""
     ego_lane: torch.Tensor
     """Index of the lane the AV is on. Shape: [B]."""
-    step: int
-    """Steps since the rollout started."""
+    step: torch.Tensor
+    """Steps since each scenario was (re)set, 0 at its first step. Shape: [B] (long)."""
     scenario: Scenario
-    """The scenario being driven (static context, sizes, logged history)."""
+    """The scenarios being driven (static context, sizes, logged history)."""
     geometry: LaneGeometry
     """Precomputed lane segments of ``scenario``."""
     kinematics_fn: Callable[[], torch.Tensor] = dataclasses.field(
@@ -56,10 +60,18 @@ class Observation:
 
 @runtime_checkable
 class Planner(Protocol):
-    """An AV planner. ``reset`` is called once per rollout, then ``act`` once per 0.1 s step."""
+    """An AV planner, batched over B scenarios.
+
+    ``reset(scenario, geometry, mask)`` is called when scenarios start: for the whole batch with
+    ``mask=None``, or for the rows where ``mask [B]`` is True after ``sim.reset_where`` replaced
+    them (``scenario`` then holds the new rows; a planner must reset exactly those rows of any
+    state it keeps and leave the others untouched). ``act`` is then called once per 0.1 s step.
+    """
 
     action_kind: ActionKind
 
-    def reset(self, scenario: Scenario, geometry: LaneGeometry) -> None: ...
+    def reset(
+        self, scenario: Scenario, geometry: LaneGeometry, mask: torch.Tensor | None = None
+    ) -> None: ...
 
     def act(self, obs: Observation) -> torch.Tensor: ...

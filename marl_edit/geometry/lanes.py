@@ -15,7 +15,7 @@ import dataclasses
 
 import torch
 
-from marl_edit.scenario import Scenario
+from marl_edit.geometry.angles import wrap_angle
 
 MAX_PROJECTIONS = 1 << 23
 """Point-segment pairs evaluated at once by the all-lanes queries (bounds their memory)."""
@@ -38,10 +38,15 @@ class LaneGeometry:
     """[B, L, Q, 9]: start(2), direction(2), lo, hi, s0, valid, penalty; one gather per query."""
 
     @staticmethod
-    def from_scenario(sc: Scenario) -> LaneGeometry:
-        xy = sc.lane_xy
+    def from_scenario(sc) -> LaneGeometry:
+        """Segments of ``sc.lane_xy`` / ``sc.lane_valid`` / ``sc.lane_width`` (a Scenario)."""
+        return LaneGeometry.from_lanes(sc.lane_xy, sc.lane_valid, sc.lane_width)
+
+    @staticmethod
+    def from_lanes(xy: torch.Tensor, lane_valid: torch.Tensor, width: torch.Tensor) -> LaneGeometry:
+        """xy [B, L, P, 2] polylines, lane_valid [B, L, P], width [B, L] [m]."""
         seg = xy[:, :, 1:] - xy[:, :, :-1]
-        valid = sc.lane_valid[:, :, 1:] & sc.lane_valid[:, :, :-1]
+        valid = lane_valid[:, :, 1:] & lane_valid[:, :, :-1]
         length = seg.norm(dim=-1)
         valid = valid & (length > 1e-9)
         length = torch.where(valid, length, torch.ones_like(length))
@@ -66,7 +71,7 @@ class LaneGeometry:
             valid=valid,
             n_valid=n_valid,
             lane_length=length.sum(-1),
-            width=sc.lane_width,
+            width=width,
             lane_valid=valid.any(-1),
             packed=packed,
         )
@@ -86,8 +91,11 @@ def _batch_offsets(B: int, n_lanes: int, device: torch.device) -> torch.Tensor:
     return off
 
 
-def _gather_lane(t: torch.Tensor, lane: torch.Tensor) -> torch.Tensor:
-    """t [B, L, ...], lane [B, K...] -> [B, K..., ...] (lane -1 reads lane 0; mask it yourself)."""
+def gather_lane(t: torch.Tensor, lane: torch.Tensor) -> torch.Tensor:
+    """Per-lane values at lane indices: t [B, L, ...], lane [B, K...] -> [B, K..., ...].
+
+    Lane -1 (none) reads lane 0; mask the result yourself.
+    """
     B, n_lanes = t.shape[:2]
     offset = _batch_offsets(B, n_lanes, t.device).view(-1, *([1] * (lane.dim() - 1)))
     flat = (lane.clamp(min=0) + offset).view(-1)
@@ -116,7 +124,7 @@ def project(geom: LaneGeometry, lane: torch.Tensor, xy: torch.Tensor):
 
     lane [B, K] (long), xy [B, K, 2] -> (s [B, K], lat [B, K], seg [B, K]) on each point's lane.
     """
-    g = _gather_lane(geom.packed, lane)
+    g = gather_lane(geom.packed, lane)
     tc, lat, dist2 = _project_segments(g, xy)
     if g.shape[-2] == 1:  # single-segment lanes (straight maps): nothing to choose
         return g[..., 0, 6] + tc[..., 0], lat[..., 0], torch.zeros_like(lane)
@@ -127,7 +135,7 @@ def project(geom: LaneGeometry, lane: torch.Tensor, xy: torch.Tensor):
 
 def project_many(geom: LaneGeometry, lane: torch.Tensor, xy: torch.Tensor):
     """Coordinates of M points on each of K lanes: lane [B, K], xy [B, M, 2] -> s, lat [B, K, M]."""
-    g = _gather_lane(geom.packed, lane)[:, :, None]  # [B, K, 1, Q, 9]
+    g = gather_lane(geom.packed, lane)[:, :, None]  # [B, K, 1, Q, 9]
     tc, lat, dist2 = _project_segments(g, xy[:, None])
     if g.shape[-2] == 1:  # single-segment lanes (straight maps): nothing to choose
         return g[..., 0, 6] + tc[..., 0], lat[..., 0]
@@ -138,7 +146,7 @@ def project_many(geom: LaneGeometry, lane: torch.Tensor, xy: torch.Tensor):
 
 def _segment_at(geom: LaneGeometry, lane: torch.Tensor, s: torch.Tensor):
     """Packed row of the segment containing arc length s (clamped to the lane). [B, K, 9]."""
-    g = _gather_lane(geom.packed, lane)  # [B, K, Q, 9]
+    g = gather_lane(geom.packed, lane)  # [B, K, Q, 9]
     if g.shape[-2] == 1:  # single-segment lanes
         return g[..., 0, :]
     inside = (g[..., 6] <= s[..., None]) & (g[..., 7] > 0.5)
@@ -178,7 +186,7 @@ def closest_lane(
     dist = lat.abs() + over
     if yaw is not None:
         h = heading_at(geom, lanes[:, :, None].expand_as(s).reshape(B, -1), s.reshape(B, -1))
-        err = torch.remainder(yaw[:, None, :] - h.view_as(s) + torch.pi, 2 * torch.pi) - torch.pi
+        err = wrap_angle(yaw[:, None, :] - h.view_as(s))
         dist = dist + heading_weight * err.abs()
     dist = torch.where(geom.lane_valid[..., None], dist, torch.full_like(dist, torch.inf))
     return dist.argmin(1)
@@ -211,7 +219,7 @@ def project_all(geom: LaneGeometry, xy: torch.Tensor):
     lanes = torch.arange(L, device=xy.device).expand(B, L)
     chunk = max(1, MAX_PROJECTIONS // max(1, B * L * Q))
     outs = []
-    g = _gather_lane(geom.packed, lanes)[:, :, None]  # [B, L, 1, Q, 9]
+    g = gather_lane(geom.packed, lanes)[:, :, None]  # [B, L, 1, Q, 9]
     for lo in range(0, xy.shape[1], chunk):
         tc, lat, dist2 = _project_segments(g, xy[:, None, lo : lo + chunk])
         seg = dist2.argmin(-1, keepdim=True)
@@ -234,7 +242,7 @@ def track_lane(
     B, K, C = candidates.shape
     cand = candidates.clamp(min=0).reshape(B, K * C)
     s, lat, _ = project(geom, cand, xy[:, :, None].expand(B, K, C, 2).reshape(B, K * C, 2))
-    length = _gather_lane(geom.lane_length, cand)
+    length = gather_lane(geom.lane_length, cand)
     dist = lat.abs() + (s - length).clamp(min=0) + (-s).clamp(min=0)
     dist = dist.view(B, K, C)
     dist = torch.where(candidates >= 0, dist, torch.full_like(dist, torch.inf))
@@ -253,9 +261,9 @@ def lane_candidates(
     parts = [
         lane[..., None],
         target[..., None],
-        _gather_lane(lane_left, lane)[..., None],
-        _gather_lane(lane_right, lane)[..., None],
-        _gather_lane(lane_succ, lane),
+        gather_lane(lane_left, lane)[..., None],
+        gather_lane(lane_right, lane)[..., None],
+        gather_lane(lane_succ, lane),
     ]
     return torch.cat(parts, -1)
 
@@ -269,6 +277,6 @@ def count_side_lanes(
     for side in (lane_left, lane_right):
         cur = lane
         for _ in range(max_hops):
-            cur = torch.where(cur >= 0, _gather_lane(side, cur), cur)
+            cur = torch.where(cur >= 0, gather_lane(side, cur), cur)
             count = count + (cur >= 0).long()
     return count

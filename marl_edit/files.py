@@ -1,0 +1,129 @@
+"""File helpers shared by every module that writes or reads a project file.
+
+- :func:`atomic_write` / :func:`atomic_torch_save` / :func:`atomic_text`: write to a temporary
+  file in the destination folder, then ``os.replace`` it onto the destination, so a reader never
+  sees half a file and an interrupted job never destroys the previous version.
+- :func:`fresh_dir`: a new, uniquely named temporary folder beside a destination (for jobs that
+  build a folder and swap it in).
+- :func:`check_header`: the ``format`` / ``version`` header every versioned project file carries,
+  checked with errors that name the file and field.
+- :func:`load_torch`: ``torch.load(weights_only=True)`` with errors that name the file.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import tempfile
+from collections.abc import Callable, Iterable, Iterator
+from pathlib import Path
+from typing import IO
+
+from marl_edit.errors import MarlEditError
+
+
+class FileFormatError(MarlEditError):
+    """A project file is missing, unreadable or has the wrong header; names file and field."""
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+@contextlib.contextmanager
+def _temp_beside(path: Path) -> Iterator[str]:
+    """A temporary file name beside ``path``; on success the file replaces ``path``, on any
+    exception it is removed and ``path`` is left as it was. Parent folders are created. The file
+    gets the usual mode (0666 & ~umask), not ``mkstemp``'s 0600."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        yield tmp
+        os.chmod(tmp, 0o666 & ~_umask())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.remove(tmp)
+        raise
+
+
+@contextlib.contextmanager
+def atomic_write(path: str | os.PathLike, mode: str = "wb") -> Iterator[IO]:
+    """Open a temporary file beside ``path`` for writing; on success it replaces ``path``.
+
+    On any exception the temporary file is removed and ``path`` is left as it was.
+    """
+    with _temp_beside(Path(path)) as tmp, open(tmp, mode) as f:
+        yield f
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def atomic_torch_save(obj, path: str | os.PathLike) -> Path:
+    """``torch.save(obj)`` to ``path`` atomically. Returns the path."""
+    import torch
+
+    with atomic_write(path, "wb") as f:
+        torch.save(obj, f)
+    return Path(path)
+
+
+def atomic_text(path: str | os.PathLike, text: str) -> Path:
+    """Write ``text`` (UTF-8) to ``path`` atomically. Returns the path."""
+    with atomic_write(path, "w") as f:
+        f.write(text)
+    return Path(path)
+
+
+def atomic_with(path: str | os.PathLike, write: Callable[[str], None]) -> Path:
+    """Atomic write through a writer that only takes a file name (e.g. ``safetensors``).
+
+    ``write(tmp_name)`` must create the file ``tmp_name``; it then replaces ``path``.
+    """
+    with _temp_beside(Path(path)) as tmp:
+        write(tmp)
+    return Path(path)
+
+
+def fresh_dir(dest: str | os.PathLike) -> Path:
+    """A new, empty, uniquely named folder beside ``dest`` (same file system, so a later
+    ``os.replace`` onto ``dest`` is atomic). Never a fixed sibling name."""
+    dest = Path(dest)
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    return Path(tempfile.mkdtemp(prefix=f".{dest.name}.", suffix=".tmp", dir=dest.parent))
+
+
+def check_header(
+    data,
+    fmt: str,
+    version: int | str | Iterable[int | str],
+    where: str | os.PathLike,
+    error: type[Exception] = FileFormatError,
+) -> None:
+    """Check that ``data`` is a mapping whose ``format`` is ``fmt`` and ``version`` is one of
+    ``version``. Raises ``error`` naming ``where`` (a file name) and the field."""
+    if not isinstance(data, dict):
+        raise error(f"{where}: top level must be a mapping, got {type(data).__name__}")
+    if data.get("format") != fmt:
+        raise error(f"{where}: field 'format' is {data.get('format')!r}, expected {fmt!r}")
+    versions = (version,) if isinstance(version, int | str) else tuple(version)
+    if data.get("version") not in versions:
+        want = versions[0] if len(versions) == 1 else list(versions)
+        raise error(f"{where}: field 'version' is {data.get('version')!r}, expected {want!r}")
+
+
+def load_torch(path: str | os.PathLike, what: str, error: type[Exception] = FileFormatError):
+    """``torch.load(path, weights_only=True)`` on the CPU; a missing or corrupt file raises
+    ``error`` naming the file and ``what`` it should have been."""
+    import torch
+
+    path = Path(path)
+    if not path.is_file():
+        raise error(f"{path}: no such {what} file")
+    try:
+        return torch.load(path, weights_only=True, map_location="cpu")
+    except Exception as e:  # noqa: BLE001 - torch raises many types for corrupt files
+        raise error(f"{path}: not a readable {what} file ({type(e).__name__}: {e})") from None

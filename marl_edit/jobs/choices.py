@@ -1,0 +1,30 @@
+"""Closed choices shared by several jobs."""
+
+from __future__ import annotations
+
+import enum
+
+
+class World(enum.Enum):
+    """highway-env road worlds."""
+
+    HIGHWAY = "highway"
+    MERGE = "merge"
+    INTERSECTION = "intersection"
+
+
+class DataSource(enum.Enum):
+    """Where recordings (``data build``) or training samples (``pretrain``) come from."""
+
+    COMMONROAD = "commonroad"
+    """CommonRoad XML files: the NGSIM data (``$MARL_EDIT_DATA/train`` by default). Also accepted as ``ngsim``."""
+    ARGOVERSE2 = "argoverse2"
+    """Argoverse 2 motion-forecasting files (``data build`` only)."""
+    HIGHWAY = "highway"
+    """The embedded default: highway-env IDM/MOBIL traffic (no data download)."""
+    FILE = "file"
+    """A saved scenario file (``pretrain plausibility`` only)."""
+
+    @classmethod
+    def _missing_(cls, value):
+        return cls.COMMONROAD if value == "ngsim" else None

@@ -1,0 +1,433 @@
+"""The steppable simulator: ``reset``, ``reset_where``, ``observe`` and ``step`` over an explicit,
+batched :class:`SimState`.
+
+From ``t_now`` on, the AV (agent 0) is driven by the planner's actions through the kinematic
+bicycle; the other agents replay their logged trajectories, or, where ``reactive`` is set, are
+driven by batched IDM/MOBIL from their state at ``t_now``. Each step checks the AV against every
+agent and undrivable region (exact SAT) and the drivable area. A scenario's AV stops moving after
+its first collision; the other scenarios go on. Every scenario keeps its own step counter, so a
+masked reset (:func:`reset_where`) restarts some scenarios while the others carry on. No Python
+loop runs over scenarios.
+
+One step of the closed loop::
+
+    obs = observe(state)                  # what the planner sees
+    action = planner.act(obs)             # [B, 2] (accel, steer) or [B] meta-actions
+    state, info = step(state, action)     # physics, replay / IDM traffic, collisions
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+
+from marl_edit.errors import InputError
+from marl_edit.geometry import lanes as L
+from marl_edit.scenario import AgentType, Scenario
+from marl_edit.scenario.checks import check_scenario
+from marl_edit.sim import controllers as C
+from marl_edit.sim import idm
+from marl_edit.sim.bicycle import bicycle_step
+from marl_edit.sim.collision import box_corners, overlap_with
+from marl_edit.sim.observation import KinematicsConfig, kinematics_observation
+from marl_edit.sim.planner import ActionKind, Observation
+
+
+@dataclasses.dataclass(frozen=True)
+class SimConfig:
+    """Static settings of a simulation (the same for every scenario of the batch)."""
+
+    action_kind: ActionKind = ActionKind.CONTINUOUS
+    """What the planner's actions are: (accel, steer) or highway-env meta-actions."""
+    obs_config: KinematicsConfig = KinematicsConfig()
+    """The planner's ``Kinematics`` observation."""
+    idm_params: idm.IDMParams = idm.IDMParams()
+    """IDM/MOBIL parameters of reactive agents."""
+    target_speeds: tuple[float, ...] = C.DEFAULT_TARGET_SPEEDS
+    """Speeds [m/s] of the FASTER/SLOWER meta-actions."""
+
+
+@dataclasses.dataclass(frozen=True)
+class SimState:
+    """Everything a step needs, batched over B scenarios. Tensors are never modified in place
+    by :func:`step` except the scratch table ``box_table``."""
+
+    scenario: Scenario
+    """The scenarios (static context, sizes, logged trajectories)."""
+    geometry: L.LaneGeometry
+    """Lane segments of ``scenario``."""
+    config: SimConfig
+    horizon: int
+    """Steps after which a scenario is done (its logged future by default)."""
+    step: torch.Tensor
+    """Steps taken since each scenario was (re)set. Shape: [B] (long)."""
+    common_step: int | None
+    """The step of every scenario when they all share one (no partial reset yet), else None;
+    kept on the host so that an aligned batch reads its logged step as a view."""
+    agent_state: torch.Tensor
+    """Current (x, y, yaw, speed) of every agent, AV at 0. Shape: [B, N, 4]."""
+    agent_valid: torch.Tensor
+    """Shape: [B, N]."""
+    ego_lane: torch.Tensor
+    """Lane the AV is on. Shape: [B]."""
+    n_side: torch.Tensor
+    """Lanes of the AV's road at reset (normalises the observation's y). Shape: [B]."""
+    reactive: torch.Tensor
+    """Agents driven by IDM/MOBIL (never the AV). Shape: [B, N]."""
+    any_reactive: bool
+    """``reactive.any()``, kept on the host so replay-only batches skip the IDM work."""
+    reactive_lane: torch.Tensor
+    """Lane of each reactive agent. Shape: [B, N]."""
+    reactive_target: torch.Tensor
+    """MOBIL target lane of each reactive agent. Shape: [B, N]."""
+    reactive_speed: torch.Tensor
+    """IDM desired speed: the speed at reset, capped by the lane's limit. Shape: [B, N]."""
+    meta: C.MetaActionState | None
+    """Targets of a meta-action planner (``config.action_kind`` META), else None. [B, 1] each."""
+    collided: torch.Tensor
+    """The AV has collided (and stopped). Shape: [B]."""
+    first_collision: torch.Tensor
+    """Step index of the first collision, -1 if none. Shape: [B]."""
+    collided_with: torch.Tensor
+    """Agent index hit first (>= 1), or -(1 + r) for region r, 0 if none. Shape: [B]."""
+    went_offroad: torch.Tensor
+    """An AV corner has left the drivable area at some step. Shape: [B]."""
+    logged_state: torch.Tensor
+    """Logged states, time-major for cheap per-step reads. Shape: [T, B, N, 4]."""
+    logged_valid: torch.Tensor
+    """Shape: [T, B, N]."""
+    is_vehicle: torch.Tensor
+    """Rows of the observation's "others" table (agents 1.., then regions) that are vehicles
+    (:meth:`AgentType.vehicle_mask`; static objects and regions obey the see-behind filter as
+    highway-env's obstacles do). Shape: [B, N - 1 + R]."""
+    box_table: torch.Tensor
+    """Scratch: agents' then regions' boxes, refreshed in place by each step. [B, N + R, 5]."""
+
+    @property
+    def batch_size(self) -> int:
+        return self.agent_state.shape[0]
+
+    @property
+    def done(self) -> torch.Tensor:
+        """Collided or at the horizon. Shape: [B]."""
+        return self.collided | (self.step >= self.horizon)
+
+
+@dataclasses.dataclass(frozen=True)
+class StepInfo:
+    """What happened in one :func:`step`. Shapes [B, ...]."""
+
+    action: torch.Tensor
+    """Applied (accel, steer) of the AV. Shape: [B, 2]."""
+    collision: torch.Tensor
+    """The AV overlaps an agent or region after the step (also after it has stopped). [B]."""
+    new_collision: torch.Tensor
+    """This step is the AV's first collision. [B]."""
+    offroad: torch.Tensor
+    """An AV box corner is outside the drivable area after the step. [B]."""
+
+
+def _time_major(sc: Scenario) -> tuple[torch.Tensor, torch.Tensor]:
+    state = torch.cat([sc.agent_xy, sc.agent_yaw[..., None], sc.agent_speed[..., None]], -1)
+    return state.permute(2, 0, 1, 3).contiguous(), sc.agent_valid.permute(2, 0, 1).contiguous()
+
+
+def _logged_at(state: SimState, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Logged states at per-scenario time indices t [B] (the next step's; invalid zeros past
+    the window)."""
+    T = state.logged_state.shape[0]
+    if state.common_step is not None:  # aligned batch: a view, no gather
+        k = state.scenario.t_now + state.common_step + 1
+        if k < T:
+            return state.logged_state[k], state.logged_valid[k]
+        return torch.zeros_like(state.logged_state[0]), torch.zeros_like(state.logged_valid[0])
+    inside = t < T
+    rows = torch.arange(t.shape[0], device=t.device)
+    tc = t.clamp(max=T - 1)
+    s = state.logged_state[tc, rows] * inside[:, None, None]
+    return s, state.logged_valid[tc, rows] & inside[:, None]
+
+
+def reset(
+    scenario: Scenario,
+    config: SimConfig = SimConfig(),
+    *,
+    reactive: bool | torch.Tensor = False,
+    horizon: int | None = None,
+) -> SimState:
+    """Start every scenario at its ``t_now``.
+
+    ``reactive``: True, or a Bool[B, N] mask, makes those non-AV agents IDM/MOBIL drivers.
+    ``horizon``: steps until a scenario is done (default: to the end of the logged window).
+
+    The scenario is checked on entry (:func:`~marl_edit.scenario.checks.check_scenario`, one host
+    sync): a non-finite value under a valid mask, a bad size, dt or lane index, no lanes, or an
+    AV not valid at ``t_now`` raise :class:`~marl_edit.errors.InputError` naming the field.
+    """
+    if horizon is not None and (isinstance(horizon, bool) or not isinstance(horizon, int)):
+        raise InputError(f"sim.reset: horizon must be an int or None, got {horizon!r}")
+    sc = check_scenario(scenario, "sim.reset", av_at_now=True, need_lanes=True)
+    B, N = sc.batch_size, sc.num_agents
+    dev = sc.device
+    H = horizon if horizon is not None else sc.num_steps - 1 - sc.t_now
+    if H < 1:
+        raise InputError(f"sim.reset: horizon must be >= 1, got {H}")
+    geom = L.LaneGeometry.from_scenario(sc)
+    logged_state, logged_valid = _time_major(sc)
+    state, valid = logged_state[sc.t_now], logged_valid[sc.t_now]
+    lanes_all = L.closest_lane(geom, state[..., :2], state[..., 2])  # [B, N]
+    ego_lane = lanes_all[:, 0]
+    n_side = L.count_side_lanes(sc.lane_left, sc.lane_right, ego_lane[:, None])[:, 0]
+    is_vehicle = torch.cat(
+        [AgentType.vehicle_mask(sc.agent_type[:, 1:]), torch.zeros_like(sc.region_valid)], 1
+    )
+    if isinstance(reactive, bool):
+        reactive_mask = torch.full((B, N), reactive, dtype=torch.bool, device=dev)
+    else:
+        reactive_mask = reactive.to(dev).bool().clone()
+    reactive_mask[:, 0] = False
+    reactive_mask = reactive_mask & valid
+    # desired speed: the speed at t_now, capped by the lane's limit (IDMVehicle.acceleration)
+    limit = L.gather_lane(sc.lane_speed_limit, lanes_all)
+    speed0 = state[..., 3].clamp(min=0)
+    speed0 = torch.where(limit > 0, torch.minimum(speed0, limit), speed0)
+    meta = None
+    if config.action_kind is ActionKind.META:
+        ts = torch.tensor(config.target_speeds, dtype=sc.dtype, device=dev)
+        meta = C.init_meta_state(state[:, :1, 3], ego_lane[:, None], ts)
+    box_table = torch.cat([torch.cat([state[..., :3], sc.agent_size], -1), sc.region_box], 1)
+    zeros = torch.zeros(B, dtype=torch.long, device=dev)
+    return SimState(
+        scenario=sc,
+        geometry=geom,
+        config=config,
+        horizon=H,
+        step=zeros,
+        common_step=0,
+        agent_state=state,
+        agent_valid=valid,
+        ego_lane=ego_lane,
+        n_side=n_side,
+        reactive=reactive_mask,
+        any_reactive=bool(reactive_mask.any()),
+        reactive_lane=lanes_all,
+        reactive_target=lanes_all.clone(),
+        reactive_speed=speed0,
+        meta=meta,
+        collided=torch.zeros(B, dtype=torch.bool, device=dev),
+        first_collision=torch.full((B,), -1, dtype=torch.long, device=dev),
+        collided_with=zeros.clone(),
+        went_offroad=torch.zeros(B, dtype=torch.bool, device=dev),
+        logged_state=logged_state,
+        logged_valid=logged_valid,
+        is_vehicle=is_vehicle,
+        box_table=box_table,
+    )
+
+
+def _put_rows(old, rows: torch.Tensor, new, dim: int = 0):
+    """``old`` with ``old[rows] = new`` along ``dim`` (a copy; tensors, or dataclasses of them)."""
+    if old is None:
+        return None
+    if dataclasses.is_dataclass(old):
+        return type(old)(
+            **{
+                f.name: _put_rows(getattr(old, f.name), rows, getattr(new, f.name), dim)
+                for f in dataclasses.fields(old)
+            }
+        )
+    if not isinstance(old, torch.Tensor):
+        return old
+    return old.index_copy(dim, rows, new)
+
+
+def reset_where(
+    state: SimState,
+    mask: torch.Tensor,
+    scenario: Scenario,
+    *,
+    reactive: bool | torch.Tensor = False,
+) -> SimState:
+    """Restart the scenarios where ``mask [B]`` is True from the same rows of ``scenario``;
+    the other rows of ``state`` are left exactly as they were.
+
+    ``scenario``: a batch of B scenarios shaped like ``state.scenario`` (same N, T, L, P, S, R,
+    t_now, dt); only its rows under ``mask`` are read. ``reactive``: as in :func:`reset`, for the
+    new rows (a Bool[B, N] mask is read at the same rows).
+    """
+    mask = mask.to(state.step.device).bool()
+    if mask.shape != (state.batch_size,):
+        raise InputError(
+            f"sim.reset_where: mask must be [{state.batch_size}], got {tuple(mask.shape)}"
+        )
+    old = state.scenario
+    same = (
+        scenario.batch_size == old.batch_size
+        and scenario.t_now == old.t_now
+        and scenario.dt == old.dt
+        and all(getattr(scenario, k).shape == getattr(old, k).shape for k in scenario.tensors())
+    )
+    if not same:
+        raise InputError(
+            "sim.reset_where: the scenario must have the state's batch size, shapes, t_now and dt"
+        )
+    rows = mask.nonzero()[:, 0]
+    if rows.numel() == 0:
+        return state
+    sub = scenario.index(rows)
+    sub_reactive = reactive if isinstance(reactive, bool) else reactive.to(rows.device)[rows]
+    fresh = reset(sub, state.config, reactive=sub_reactive, horizon=state.horizon)
+    ids = list(old.scenario_id) if old.scenario_id else []
+    if scenario.scenario_id:
+        ids = ids or [""] * old.batch_size
+        for r in rows.tolist():
+            ids[r] = scenario.scenario_id[r]
+    merged = old.replace(
+        **{k: getattr(old, k).index_copy(0, rows, getattr(sub, k)) for k in old.tensors()},
+        scenario_id=tuple(ids),
+    )
+    changes = {
+        "scenario": merged,
+        "box_table": state.box_table.index_copy(0, rows, fresh.box_table),
+    }
+    for f in dataclasses.fields(SimState):
+        name = f.name
+        if name in changes or name in ("config", "horizon", "any_reactive", "common_step"):
+            continue
+        dim = 1 if name in ("logged_state", "logged_valid") else 0
+        changes[name] = _put_rows(getattr(state, name), rows, getattr(fresh, name), dim)
+    changes["any_reactive"] = bool(changes["reactive"].any())
+    changes["common_step"] = 0 if rows.numel() == state.batch_size else None
+    return dataclasses.replace(state, **changes)
+
+
+def observe(state: SimState) -> Observation:
+    """The planner's view of the current step (its ``Kinematics`` table is computed lazily)."""
+    sc, geom = state.scenario, state.geometry
+    agents, valid, ego_lane = state.agent_state, state.agent_valid, state.ego_lane
+
+    def kinematics():
+        region = sc.region_box
+        region_state = torch.cat([region[..., :3], torch.zeros_like(region[..., :1])], -1)
+        others = torch.cat([agents[:, 1:], region_state], 1)
+        others_valid = torch.cat([valid[:, 1:], sc.region_valid], 1)
+        return kinematics_observation(
+            geom,
+            agents[:, 0],
+            ego_lane,
+            state.n_side,
+            others,
+            others_valid,
+            state.config.obs_config,
+            state.is_vehicle,
+        )
+
+    return Observation(agents[:, 0], agents, valid, ego_lane, state.step, sc, geom, kinematics)
+
+
+def _reactive_step(state: SimState, next_state, next_valid):
+    """IDM/MOBIL drivers: their next states (where reactive) and lane bookkeeping."""
+    sc, geom, p = state.scenario, state.geometry, state.config.idm_params
+    agents, valid, mask = state.agent_state, state.agent_valid, state.reactive
+    B, N = mask.shape
+    index = torch.arange(N, device=mask.device).expand(B, N)
+    view = idm.TrafficView(
+        agents[..., :2],
+        agents[..., 2],
+        agents[..., 3],
+        valid,
+        torch.where(mask, state.reactive_speed, agents[..., 3]),
+    )
+    target = C.follow_road(geom, sc.lane_succ, state.reactive_target, agents[..., :2])
+    decide = (state.step % idm.decision_period(sc.dt)) == 0  # [B]
+    if bool(decide.any()):
+        target = idm.mobil_decision(
+            geom,
+            sc.lane_left,
+            sc.lane_right,
+            state.reactive_lane,
+            target,
+            index,
+            view,
+            p,
+            mask & decide[:, None],
+        )
+    acc = idm.idm_step(geom, state.reactive_lane, target, index, view, p)
+    steer = C.steering_control(geom, target, agents)
+    moved = bicycle_step(agents, acc, steer, sc.dt)
+    next_state = torch.where(mask[..., None], moved, next_state)
+    next_valid = next_valid | mask
+    cand = L.lane_candidates(state.reactive_lane, target, sc.lane_left, sc.lane_right, sc.lane_succ)
+    lane = L.track_lane(geom, state.reactive_lane, cand, next_state[..., :2])
+    return next_state, next_valid, lane, target
+
+
+def step(state: SimState, action: torch.Tensor) -> tuple[SimState, StepInfo]:
+    """Advance every scenario by one ``dt``: the AV by ``action``, the others by replay or IDM.
+
+    ``action``: [B, 2] (accel [m/s^2], steer [rad]) for ``ActionKind.CONTINUOUS``, or [B] meta
+    action indices for ``ActionKind.META``. A collided AV stays where it is.
+    """
+    sc, geom = state.scenario, state.geometry
+    B, N = state.agent_valid.shape
+    agents = state.agent_state
+    meta = state.meta
+    if state.config.action_kind is ActionKind.META:
+        ts = torch.tensor(state.config.target_speeds, dtype=sc.dtype, device=sc.device)
+        meta, acc, steer = C.meta_action_control(
+            geom,
+            sc.lane_left,
+            sc.lane_right,
+            sc.lane_succ,
+            meta,
+            action.view(B, 1).long(),
+            agents[:, :1],
+            ts,
+        )
+        applied = torch.stack([acc[:, 0], steer[:, 0]], -1)
+    else:
+        applied = action.to(sc.dtype).view(B, 2)
+    ego_next = bicycle_step(agents[:, 0], applied[:, 0], applied[:, 1], sc.dt)
+    ego_next = torch.where(state.collided[:, None], agents[:, 0], ego_next)
+
+    next_state, next_valid = _logged_at(state, sc.t_now + state.step + 1)
+    r_lane, r_target = state.reactive_lane, state.reactive_target
+    if state.any_reactive:
+        next_state, next_valid, r_lane, r_target = _reactive_step(state, next_state, next_valid)
+    next_state = next_state.clone()
+    next_state[:, 0] = ego_next
+    next_valid = next_valid.clone()
+    next_valid[:, 0] = True
+
+    # Safety checks of the AV after the step: one [B, N + R] box table, refreshed in place.
+    box = state.box_table
+    box[:, :N, :3] = next_state[..., :3]
+    valid_all = torch.cat([next_valid, sc.region_valid], 1)
+    overlap = overlap_with(box[:, :1], box[:, 1:], valid_all[:, 1:])[:, 0]
+    collision = overlap.any(-1)
+    new = collision & ~state.collided
+    corners = box_corners(box[:, :1])[:, 0]  # [B, 4, 2]
+    off = ~L.on_road(geom, corners).all(-1)
+    hit_index = overlap.long().argmax(-1)
+    code = torch.where(hit_index < N - 1, hit_index + 1, -(1 + hit_index - (N - 1)))
+    cand = L.lane_candidates(
+        state.ego_lane[:, None], state.ego_lane[:, None], sc.lane_left, sc.lane_right, sc.lane_succ
+    )
+    ego_lane = L.track_lane(geom, state.ego_lane[:, None], cand, ego_next[:, None, :2])[:, 0]
+    nxt = dataclasses.replace(
+        state,
+        step=state.step + 1,
+        common_step=None if state.common_step is None else state.common_step + 1,
+        agent_state=next_state,
+        agent_valid=next_valid,
+        ego_lane=ego_lane,
+        reactive_lane=r_lane,
+        reactive_target=r_target,
+        meta=meta,
+        collided=state.collided | collision,
+        first_collision=torch.where(new, state.step, state.first_collision),
+        collided_with=torch.where(new, code, state.collided_with),
+        went_offroad=state.went_offroad | off,
+    )
+    return nxt, StepInfo(applied, collision, new, off)
