@@ -185,7 +185,7 @@ class TrainingData:
 
 def _targets(sc: Scenario) -> tuple[torch.Tensor, torch.Tensor]:
     """(scenario row, agent index) of every vehicle observed over the whole window."""
-    vehicle = sc.agent_type <= int(AgentType.MOTORCYCLE)
+    vehicle = AgentType.vehicle_mask(sc.agent_type)
     full = sc.agent_valid.all(-1) & vehicle
     rows, agents = full.nonzero(as_tuple=True)
     return rows, agents

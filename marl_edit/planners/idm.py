@@ -88,8 +88,11 @@ class IDMPlanner:
         )
         index = torch.zeros_like(lane)
         if self.enable_lane_change:
-            decide = (obs.step % idm.decision_period(sc.dt) == 0)[:, None]  # [B, 1]
-            if bool(decide.any()):
+            decide, any_decide = obs.steps_where(idm.decision_period(sc.dt))
+            if any_decide:
+                decide = (
+                    torch.ones_like(lane, dtype=torch.bool) if decide is None else decide[:, None]
+                )
                 target = idm.mobil_decision(
                     geom,
                     sc.lane_left,

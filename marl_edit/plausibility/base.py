@@ -73,10 +73,6 @@ class PlausibilityError(MarlEditError):
     normaliser); the message names the file and the field."""
 
 
-atomic_save = atomic_torch_save
-"""``torch.save`` to ``path`` atomically (:func:`marl_edit.files.atomic_torch_save`); the old
-name, kept for the training code."""
-
 MAX_SEED = 2**64 - 1
 """Largest ``seed`` of :meth:`PlausibilityModel.sample` (``torch.Generator.manual_seed``'s range)."""
 

@@ -27,7 +27,7 @@ from pathlib import Path
 import torch
 
 from marl_edit.errors import MarlEditError
-from marl_edit.files import atomic_text
+from marl_edit.files import atomic_text, check_header
 
 FORMAT = "marl_edit.piecewise_normalizer"
 VERSION = 1
@@ -109,16 +109,7 @@ class PiecewiseNormalizer:
     @classmethod
     def from_dict(cls, d, source: str | None = None) -> PiecewiseNormalizer:
         where = f"{source}: " if source else ""
-        if not isinstance(d, dict):
-            raise NormalizerError(f"{where}normaliser must be an object, got {type(d).__name__}")
-        if d.get("format") != FORMAT:
-            raise NormalizerError(
-                f"{where}field 'format' must be {FORMAT!r}, got {d.get('format')!r}"
-            )
-        if d.get("version") != VERSION:
-            raise NormalizerError(
-                f"{where}field 'version' must be {VERSION}, got {d.get('version')!r}"
-            )
+        check_header(d, FORMAT, VERSION, source or "normaliser", NormalizerError)
         unknown = set(d) - {"format", "version", "fitted_on", "edges", "levels"}
         if unknown:
             raise NormalizerError(f"{where}unknown field(s) {sorted(unknown)}")

@@ -51,7 +51,7 @@ class SimConfig:
 @dataclasses.dataclass(frozen=True)
 class SimState:
     """Everything a step needs, batched over B scenarios. Tensors are never modified in place
-    by :func:`step` except the scratch table ``box_table``."""
+    by :func:`step` except the scratch tables ``box_table`` and ``valid_table``."""
 
     scenario: Scenario
     """The scenarios (static context, sizes, logged trajectories)."""
@@ -103,6 +103,8 @@ class SimState:
     highway-env's obstacles do). Shape: [B, N - 1 + R]."""
     box_table: torch.Tensor
     """Scratch: agents' then regions' boxes, refreshed in place by each step. [B, N + R, 5]."""
+    valid_table: torch.Tensor
+    """Scratch: validity of the rows of ``box_table``, refreshed in place. [B, N + R]."""
 
     @property
     def batch_size(self) -> int:
@@ -197,6 +199,7 @@ def reset(
         ts = torch.tensor(config.target_speeds, dtype=sc.dtype, device=dev)
         meta = C.init_meta_state(state[:, :1, 3], ego_lane[:, None], ts)
     box_table = torch.cat([torch.cat([state[..., :3], sc.agent_size], -1), sc.region_box], 1)
+    valid_table = torch.cat([valid, sc.region_valid], 1)
     zeros = torch.zeros(B, dtype=torch.long, device=dev)
     return SimState(
         scenario=sc,
@@ -223,6 +226,7 @@ def reset(
         logged_valid=logged_valid,
         is_vehicle=is_vehicle,
         box_table=box_table,
+        valid_table=valid_table,
     )
 
 
@@ -290,6 +294,7 @@ def reset_where(
     changes = {
         "scenario": merged,
         "box_table": state.box_table.index_copy(0, rows, fresh.box_table),
+        "valid_table": state.valid_table.index_copy(0, rows, fresh.valid_table),
     }
     for f in dataclasses.fields(SimState):
         name = f.name
@@ -323,7 +328,9 @@ def observe(state: SimState) -> Observation:
             state.is_vehicle,
         )
 
-    return Observation(agents[:, 0], agents, valid, ego_lane, state.step, sc, geom, kinematics)
+    return Observation(
+        agents[:, 0], agents, valid, ego_lane, state.step, sc, geom, kinematics, state.common_step
+    )
 
 
 def _reactive_step(state: SimState, next_state, next_valid):
@@ -340,8 +347,13 @@ def _reactive_step(state: SimState, next_state, next_valid):
         torch.where(mask, state.reactive_speed, agents[..., 3]),
     )
     target = C.follow_road(geom, sc.lane_succ, state.reactive_target, agents[..., :2])
-    decide = (state.step % idm.decision_period(sc.dt)) == 0  # [B]
-    if bool(decide.any()):
+    period = idm.decision_period(sc.dt)
+    if state.common_step is not None:  # aligned batch: decide on the host, no sync
+        decide, any_decide = None, state.common_step % period == 0
+    else:
+        decide = state.step % period == 0  # [B]
+        any_decide = bool(decide.any())
+    if any_decide:
         target = idm.mobil_decision(
             geom,
             sc.lane_left,
@@ -351,7 +363,7 @@ def _reactive_step(state: SimState, next_state, next_valid):
             index,
             view,
             p,
-            mask & decide[:, None],
+            mask if decide is None else mask & decide[:, None],
         )
     acc = idm.idm_step(geom, state.reactive_lane, target, index, view, p)
     steer = C.steering_control(geom, target, agents)
@@ -401,9 +413,9 @@ def step(state: SimState, action: torch.Tensor) -> tuple[SimState, StepInfo]:
     next_valid[:, 0] = True
 
     # Safety checks of the AV after the step: one [B, N + R] box table, refreshed in place.
-    box = state.box_table
+    box, valid_all = state.box_table, state.valid_table
     box[:, :N, :3] = next_state[..., :3]
-    valid_all = torch.cat([next_valid, sc.region_valid], 1)
+    valid_all[:, :N] = next_valid
     overlap = overlap_with(box[:, :1], box[:, 1:], valid_all[:, 1:])[:, 0]
     collision = overlap.any(-1)
     new = collision & ~state.collided

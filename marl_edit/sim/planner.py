@@ -49,6 +49,20 @@ class Observation:
         repr=False, compare=False, default=None
     )
     """Computes :attr:`kinematics` on first use (planners that never read it pay nothing)."""
+    common_step: int | None = None
+    """``step`` as a Python int when every scenario shares it (no partial reset so far), else
+    None: lets a planner make a periodic decision without reading the tensor back."""
+
+    def steps_where(self, period: int) -> tuple[torch.Tensor | None, bool]:
+        """Which scenarios are at a multiple of ``period`` steps: (mask [B] or None, any).
+
+        With a common step the answer needs no host sync: (None, True) when it is such a step
+        (every scenario is), (None, False) when not. Otherwise the mask and ``bool(mask.any())``.
+        """
+        if self.common_step is not None:
+            return None, self.common_step % period == 0
+        mask = self.step % period == 0
+        return mask, bool(mask.any())
 
     @functools.cached_property
     def kinematics(self) -> torch.Tensor:
