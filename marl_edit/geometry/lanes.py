@@ -16,6 +16,7 @@ import dataclasses
 import torch
 
 from marl_edit.geometry.angles import wrap_angle
+from marl_edit.geometry.boxes import box_corners, corner_xy
 
 MAX_PROJECTIONS = 1 << 23
 """Point-segment pairs evaluated at once by the all-lanes queries (bounds their memory)."""
@@ -209,6 +210,67 @@ def on_road(geom: LaneGeometry, xy: torch.Tensor, margin: float = 0.0) -> torch.
         inside = inside & (s <= geom.lane_length[..., None] + margin) & geom.lane_valid[..., None]
         out.append(inside.any(1))
     return torch.cat(out, 1)
+
+
+def _boxes_off_road_straight(
+    geom: LaneGeometry, box: torch.Tensor, margin: float, chunk: int
+) -> torch.Tensor:
+    """:func:`boxes_off_road` where every lane is one straight segment (P = 2, highway worlds).
+
+    Same test as :func:`on_road` (on one segment, s = t and no nearest-segment search is
+    needed), point by point: t = (p - p0) . d, lat = (p - p0) x d, inside lane l iff
+    |lat| <= w_l / 2 + margin and -margin <= t <= length_l + margin. Evaluated lane by lane on
+    chunks of ``chunk`` scenarios, which keeps the working set in cache. box [B, K, 5] -> [B, K].
+    """
+    b = box.shape[0]
+    sx, sy = geom.start[..., 0, 0], geom.start[..., 0, 1]  # [B, L]
+    cx, cy = geom.direction[..., 0, 0], geom.direction[..., 0, 1]
+    inf = torch.full_like(geom.width, -1.0)
+    half = torch.where(geom.lane_valid, geom.width / 2 + margin, inf)  # invalid: contains nothing
+    hi = geom.lane_length + margin
+    off = torch.empty(box.shape[:2], dtype=torch.bool, device=box.device)
+    view = (slice(None), None, None)
+    for lo in range(0, b, chunk):
+        sl = slice(lo, lo + chunk)
+        px, py = corner_xy(box[sl])  # [b, K, 4] each
+        inside = None
+        for j in range(sx.shape[1]):
+            x0, y0 = sx[sl, j][view], sy[sl, j][view]
+            dx, dy = px - x0, py - y0
+            ux, uy = cx[sl, j][view], cy[sl, j][view]
+            t = torch.addcmul(dx * ux, dy, uy)
+            lat = torch.addcmul(dy * ux, dx, uy, value=-1).abs_()
+            hit = (lat <= half[sl, j][view]) & (t >= -margin) & (t <= hi[sl, j][view])
+            inside = hit if inside is None else inside.logical_or_(hit)
+        off[sl] = ~inside.all(-1)
+    return off
+
+
+def boxes_off_road(
+    geom: LaneGeometry, box: torch.Tensor, margin: float = 0.0, max_pairs: int = 1 << 18
+) -> torch.Tensor:
+    """True where a corner of an oriented box is off the drivable area (the union of the lane
+    strips, :func:`on_road`), chunked over the batch so that about ``max_pairs`` point-segment
+    pairs are live at once; straight single-segment maps take a faster path with the same result.
+
+    box [B, ..., 5] (x, y, yaw, length, width) -> bool [B, ...].
+    """
+    b, lead = box.shape[0], box.shape[1:-1]
+    flat = box.reshape(b, -1, 5)
+    k = flat.shape[1]
+    n_lanes, n_seg = geom.valid.shape[1:]
+    step = max(1, max_pairs // max(1, n_lanes * n_seg * k * 4))
+    if n_seg == 1:
+        return _boxes_off_road_straight(geom, flat, margin, step).view(b, *lead)
+    out = []
+    for lo in range(0, b, step):
+        sl = slice(lo, lo + step)
+        sub = dataclasses.replace(
+            geom, **{f.name: getattr(geom, f.name)[sl] for f in dataclasses.fields(geom)}
+        )
+        corners = box_corners(flat[sl]).reshape(-1, k * 4, 2)
+        out.append(~on_road(sub, corners, margin).view(-1, k, 4).all(-1))
+    return torch.cat(out, 0).view(b, *lead)
 
 
 def project_all(geom: LaneGeometry, xy: torch.Tensor):

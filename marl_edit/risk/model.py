@@ -50,7 +50,6 @@ import torch
 from marl_edit.config import ConfigError
 from marl_edit.errors import InputError
 from marl_edit.geometry import lanes as L
-from marl_edit.geometry.boxes import box_corners, corner_xy
 from marl_edit.geometry.broadphase import candidate_windows, swept_bounds
 from marl_edit.risk.anchors import Anchors
 from marl_edit.risk.grid import GridAnchorConfig, grid_anchors, virtual_lane_scenario
@@ -349,62 +348,6 @@ def prefiltered_hits(
     return out
 
 
-def _off_road_straight(
-    geom: L.LaneGeometry, ego: torch.Tensor, margin: float, chunk: int
-) -> torch.Tensor:
-    """:func:`off_road_steps` where every lane is one straight segment (P = 2, highway worlds).
-
-    Same test as :func:`~marl_edit.geometry.lanes.on_road` (on one segment, s = t and no nearest-segment
-    search is needed), point by point: t = (p - p0) . d, lat = (p - p0) x d, inside lane l iff
-    |lat| <= w_l / 2 + margin and -margin <= t <= length_l + margin. Evaluated lane by lane on
-    chunks of ``chunk`` scenarios, which keeps the working set in cache.
-    """
-    b = ego.shape[0]
-    sx, sy = geom.start[..., 0, 0], geom.start[..., 0, 1]  # [B, L]
-    cx, cy = geom.direction[..., 0, 0], geom.direction[..., 0, 1]
-    inf = torch.full_like(geom.width, -1.0)
-    half = torch.where(geom.lane_valid, geom.width / 2 + margin, inf)  # invalid: contains nothing
-    hi = geom.lane_length + margin
-    off = torch.empty(ego.shape[:3], dtype=torch.bool, device=ego.device)
-    for lo in range(0, b, chunk):
-        sl = slice(lo, lo + chunk)
-        px, py = corner_xy(ego[sl])  # [b, M, H, 4] each
-        inside = None
-        for j in range(sx.shape[1]):
-            view = (slice(None), None, None, None)
-            x0, y0 = sx[sl, j][view], sy[sl, j][view]
-            dx, dy = px - x0, py - y0
-            ux, uy = cx[sl, j][view], cy[sl, j][view]
-            t = torch.addcmul(dx * ux, dy, uy)
-            lat = torch.addcmul(dy * ux, dx, uy, value=-1).abs_()
-            hit = (lat <= half[sl, j][view]) & (t >= -margin) & (t <= hi[sl, j][view])
-            inside = hit if inside is None else inside.logical_or_(hit)
-        off[sl] = ~inside.all(-1)
-    return off
-
-
-def off_road_steps(
-    geom: L.LaneGeometry, ego: torch.Tensor, margin: float = 0.0, max_pairs: int = 1 << 18
-) -> torch.Tensor:
-    """True where a corner of an anchor box is off the drivable area (the union of the lane
-    strips, :func:`~marl_edit.geometry.lanes.on_road`), chunked over the batch so that about
-    ``max_pairs`` point-segment pairs are live at once. ego [B, M, H, 5] -> bool [B, M, H]."""
-    b, m, h, _ = ego.shape
-    n_lanes, n_seg = geom.valid.shape[1:]
-    step = max(1, max_pairs // max(1, n_lanes * n_seg * m * h * 4))
-    if n_seg == 1:
-        return _off_road_straight(geom, ego, margin, step)
-    out = []
-    for lo in range(0, b, step):
-        sl = slice(lo, lo + step)
-        sub = dataclasses.replace(
-            geom, **{f.name: getattr(geom, f.name)[sl] for f in dataclasses.fields(geom)}
-        )
-        corners = box_corners(ego[sl]).reshape(-1, m * h * 4, 2)
-        out.append(~L.on_road(sub, corners, margin).view(-1, m, h, 4).all(-1))
-    return torch.cat(out, 0)
-
-
 # --------------------------------------------------------------------------------- the model
 class AnchorRisk:
     """``AnchorRisk(config)(scenario, anchors=None) -> RiskResult``.
@@ -480,7 +423,7 @@ class AnchorRisk:
             agent_step = hits[:, :, :n_other].any(2)  # [B, M, H]
             region_step = hits[:, :, n_other:].any(2)
         if cfg.check_road:
-            road_step = off_road_steps(
+            road_step = L.boxes_off_road(
                 L.LaneGeometry.from_scenario(sc), ego, cfg.road_margin, cfg.max_pairs
             )
         else:

@@ -29,7 +29,7 @@ from marl_edit.scenario.checks import check_scenario
 from marl_edit.sim import controllers as C
 from marl_edit.sim import idm
 from marl_edit.sim.bicycle import bicycle_step
-from marl_edit.sim.collision import box_corners, overlap_with
+from marl_edit.sim.collision import overlap_with
 from marl_edit.sim.observation import KinematicsConfig, kinematics_observation
 from marl_edit.sim.planner import ActionKind, Observation
 
@@ -419,8 +419,7 @@ def step(state: SimState, action: torch.Tensor) -> tuple[SimState, StepInfo]:
     overlap = overlap_with(box[:, :1], box[:, 1:], valid_all[:, 1:])[:, 0]
     collision = overlap.any(-1)
     new = collision & ~state.collided
-    corners = box_corners(box[:, :1])[:, 0]  # [B, 4, 2]
-    off = ~L.on_road(geom, corners).all(-1)
+    off = L.boxes_off_road(geom, box[:, :1])[:, 0]
     hit_index = overlap.long().argmax(-1)
     code = torch.where(hit_index < N - 1, hit_index + 1, -(1 + hit_index - (N - 1)))
     cand = L.lane_candidates(

@@ -14,7 +14,7 @@ from marl_edit.geometry import lanes as L
 from marl_edit.geometry.angles import wrap_angle
 from marl_edit.scenario import AgentType, Scenario
 from marl_edit.sim.bicycle import HALF_LENGTH
-from marl_edit.sim.collision import agent_region_collisions, box_corners, pairwise_overlap
+from marl_edit.sim.collision import agent_region_collisions, pairwise_overlap
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,14 +62,12 @@ def offroad(
     each carry their own copy of the map. Shape: [B, N, T].
     """
     geom = geometry or L.LaneGeometry.from_scenario(scenario)
-    B, N, T = scenario.agent_valid.shape
-    corners = box_corners(scenario.agent_box)  # [B, N, T, 4, 2]
-    inside = L.on_road(geom, corners.reshape(B, N * T * 4, 2), margin).view(B, N, T, 4)
+    off = L.boxes_off_road(geom, scenario.agent_box, margin)  # [B, N, T]
     checked = scenario.agent_valid
     if vehicles_only:
         vehicle = AgentType.vehicle_mask(scenario.agent_type)
         checked = checked & vehicle[..., None]
-    return RuleResult(~inside.all(-1), checked)
+    return RuleResult(off, checked)
 
 
 def kinematic_infeasibility(

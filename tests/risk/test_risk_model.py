@@ -270,8 +270,8 @@ def test_straight_road_fast_path_equals_on_road():
     b, m, h, _ = ego.shape
     for margin in (0.0, 0.5):
         ref = ~L.on_road(geom, box_corners(ego).reshape(b, -1, 2), margin).view(b, m, h, 4).all(-1)
-        assert torch.equal(RM.off_road_steps(geom, ego, margin), ref)
-        assert torch.equal(RM._off_road_straight(geom, ego, margin, chunk=2), ref)
+        assert torch.equal(L.boxes_off_road(geom, ego, margin), ref)
+        assert torch.equal(L.boxes_off_road(geom, ego, margin, max_pairs=2 * 4 * 9 * 51 * 4), ref)
     assert 0 < int(ref.sum()) < ref.numel()
 
 
