@@ -4,7 +4,8 @@ n: 64                   # scenarios
 seed: 0
 horizon: null           # steps of 0.1 s; null = the whole 5 s future
 planner: idm
-reactive: false         # true: other agents drive IDM/MOBIL instead of replaying their logs
+traffic_mode: replay    # replay | idm | replay-idm (logged paths, IDM braking for a leader)
+reactive: false         # true: traffic_mode idm (other agents drive IDM/MOBIL)
 device: cpu
 workers: 2
 cache: true             # reuse recorded scenarios from $MARL_EDIT_CACHE/scenarios

@@ -1,7 +1,8 @@
 """Benchmark: batched closed-loop rollout vs highway-env stepping the same vehicles.
 
 Ours: 256 scenarios x 50 steps x 30 agents, the AV driven by the batched IDM/MOBIL planner,
-(a) the other agents replaying their logs, (b) all agents reactive IDM/MOBIL drivers.
+(a) the other agents replaying their logs, (b) all agents reactive IDM/MOBIL drivers, (c) all
+agents following their logs with IDM braking (replay-idm).
 Baseline: highway-env's own ``Road.act(); Road.step(0.1)`` with 30 IDM/MOBIL vehicles (the same
 work per vehicle as (b)), measured in the same process. Printed per scenario-step.
 
@@ -46,15 +47,15 @@ def time_highway_env(n_vehicles: int, steps: int, scenes: int, seed: int) -> flo
     return statistics.median(per)
 
 
-def time_ours(batch: int, repeats: int, reactive: bool, seed: int) -> float:
+def time_ours(batch: int, repeats: int, traffic: str, seed: int) -> float:
     cfg = TrafficConfig(n_agents=30, future_steps=50)
     base = generate("highway", 8, seed, config=cfg)
     sc = base.index([i % 8 for i in range(batch)])
-    rollout(sc, IDMPlanner(), 50, reactive=reactive)  # warm-up
+    rollout(sc, IDMPlanner(), 50, traffic=traffic)  # warm-up
     per = []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        rollout(sc, IDMPlanner(), 50, reactive=reactive)
+        rollout(sc, IDMPlanner(), 50, traffic=traffic)
         per.append((time.perf_counter() - t0) / (batch * 50))
     return statistics.median(per)
 
@@ -74,9 +75,13 @@ def main() -> None:
     )
     he = time_highway_env(30, 50, scenes=5, seed=args.seed)
     print(f"highway-env, 30 IDM vehicles      : {he * 1e6:9.1f} us per scenario-step")
-    for reactive in (False, True):
-        ours = time_ours(args.batch, args.repeats, reactive, args.seed)
-        label = "reactive IDM traffic" if reactive else "AV IDM + log replay "
+    labels = {
+        "replay": "AV IDM + log replay ",
+        "idm": "reactive IDM traffic",
+        "replay-idm": "replay-IDM traffic  ",
+    }
+    for traffic, label in labels.items():
+        ours = time_ours(args.batch, args.repeats, traffic, args.seed)
         print(
             f"marl-edit, {label}   : {ours * 1e6:9.1f} us per scenario-step   "
             f"ratio {he / ours:7.1f}x"

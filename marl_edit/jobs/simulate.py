@@ -16,6 +16,7 @@ from marl_edit.config import ConfigError
 from marl_edit.config.fields import check_device_name, check_int
 from marl_edit.jobs import checks
 from marl_edit.jobs.choices import World
+from marl_edit.sim.traffic import TrafficMode
 from marl_edit.sources.highway import TrafficConfig
 
 
@@ -24,6 +25,8 @@ class PlannerKind(enum.Enum):
 
     IDM = "idm"
     """Batched IDM/MOBIL (``marl_edit.planners.IDMPlanner``)."""
+    LOG = "log"
+    """Follows the AV's own logged trajectory (``marl_edit.planners.LogFollowingPlanner``)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -40,8 +43,11 @@ class Config:
     """Steps to drive (0.1 s each); None = to the end of the logged window."""
     planner: PlannerKind = PlannerKind.IDM
     """AV planner."""
+    traffic_mode: TrafficMode = TrafficMode.REPLAY
+    """How the other agents move: replay their logs, IDM/MOBIL drivers, or replay-idm (their
+    logged path and schedule, braking by IDM for a leader, the AV included)."""
     reactive: bool = False
-    """Other agents drive with IDM/MOBIL instead of replaying their logs."""
+    """Shorthand for traffic_mode = idm (other agents drive with IDM/MOBIL)."""
     device: str = "cpu"
     """torch device of the rollout: cpu, cuda, cuda:N or mps."""
     workers: int = 2
@@ -54,6 +60,13 @@ class Config:
     """The recorded traffic."""
 
     def __post_init__(self):
+        if self.reactive:
+            if self.traffic_mode not in (TrafficMode.REPLAY, TrafficMode.IDM):
+                raise ConfigError(
+                    "reactive: true is traffic_mode = idm; it contradicts traffic_mode = "
+                    f"{self.traffic_mode.value}"
+                )
+            object.__setattr__(self, "traffic_mode", TrafficMode.IDM)
         check_int("n", self.n, 1)
         check_int("seed", self.seed, 0)
         check_int("workers", self.workers, 1)
@@ -66,10 +79,12 @@ class Config:
 
 
 def _planner(kind: PlannerKind):
-    from marl_edit.planners import IDMPlanner
+    from marl_edit.planners import IDMPlanner, LogFollowingPlanner
 
     if kind is PlannerKind.IDM:
         return IDMPlanner()
+    if kind is PlannerKind.LOG:
+        return LogFollowingPlanner()
     raise ConfigError(f"planner: unknown planner {kind!r}")  # pragma: no cover
 
 
@@ -103,20 +118,23 @@ def run(cfg: Config) -> dict:
             progress=lambda done, total: bar.update(done - bar.n),
         )
     t1 = time.perf_counter()
-    result = rollout(scenarios, _planner(cfg.planner), cfg.horizon, reactive=cfg.reactive)
+    result = rollout(scenarios, _planner(cfg.planner), cfg.horizon, traffic=cfg.traffic_mode)
     t2 = time.perf_counter()
     valid = torch.ones_like(result.collided)
     coll_rate, coll_count = collision_rate(result.collided, valid)
+    fault_rate, fault_count = collision_rate(result.collided_at_fault, valid)
     off_rate, off_count = collision_rate(result.went_offroad, valid)
     return {
         "world": cfg.world.value,
         "scenarios": cfg.n,
         "seed": cfg.seed,
         "planner": cfg.planner.value,
-        "reactive": cfg.reactive,
+        "traffic": cfg.traffic_mode.value,
         "horizon_steps": int(result.ego_action.shape[1]),
         "collision_rate": round(float(coll_rate), 4),
         "collisions": int(coll_count),
+        "at_fault_collision_rate": round(float(fault_rate), 4),
+        "at_fault_collisions": int(fault_count),
         "offroad_rate": round(float(off_rate), 4),
         "offroad": int(off_count),
         "record_s": round(t1 - t0, 2),
@@ -130,8 +148,9 @@ def report(s: dict) -> str:
     return "\n".join(
         [
             f"{s['world']}: {n} scenarios, seed {s['seed']}, planner {s['planner']}"
-            f"{' (reactive traffic)' if s['reactive'] else ''}, {s['horizon_steps']} steps",
-            f"  collision rate {s['collision_rate']:.3f} ({s['collisions']}/{n})",
+            f", {s['traffic']} traffic, {s['horizon_steps']} steps",
+            f"  collision rate {s['collision_rate']:.3f} ({s['collisions']}/{n}), at fault "
+            f"{s['at_fault_collision_rate']:.3f} ({s['at_fault_collisions']}/{n})",
             f"  off-road rate  {s['offroad_rate']:.3f} ({s['offroad']}/{n})",
             f"  recorded in {s['record_s']} s, rolled out in {s['rollout_s']} s",
         ]

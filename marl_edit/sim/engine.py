@@ -30,8 +30,10 @@ from marl_edit.sim import controllers as C
 from marl_edit.sim import idm
 from marl_edit.sim.bicycle import bicycle_step
 from marl_edit.sim.collision import overlap_with
+from marl_edit.sim.contact import classify
 from marl_edit.sim.observation import KinematicsConfig, kinematics_observation
 from marl_edit.sim.planner import ActionKind, Observation
+from marl_edit.sim.traffic import LogPath, TrafficMode, log_path, replay_idm_step
 
 
 @dataclasses.dataclass(frozen=True)
@@ -83,6 +85,15 @@ class SimState:
     """MOBIL target lane of each reactive agent. Shape: [B, N]."""
     reactive_speed: torch.Tensor
     """IDM desired speed: the speed at reset, capped by the lane's limit. Shape: [B, N]."""
+    log_idm: torch.Tensor
+    """Agents that follow their log with IDM braking (``TrafficMode.REPLAY_IDM``). [B, N]."""
+    any_log_idm: bool
+    """``log_idm.any()``, on the host."""
+    log_path_s: torch.Tensor
+    """Arc length along each agent's logged path at each step [m]. Shape: [B, N, T]."""
+    log_s: torch.Tensor
+    """Each agent's arc length along its logged path now [m] (behind ``log_path_s`` at the
+    current step when IDM made it brake). Shape: [B, N]."""
     meta: C.MetaActionState | None
     """Targets of a meta-action planner (``config.action_kind`` META), else None. [B, 1] each."""
     collided: torch.Tensor
@@ -93,6 +104,14 @@ class SimState:
     """Agent index hit first (>= 1), or -(1 + r) for region r, 0 if none. Shape: [B]."""
     went_offroad: torch.Tensor
     """An AV corner has left the drivable area at some step. Shape: [B]."""
+    hit_av: torch.Tensor
+    """The AV's state at its first collision (zeros if none). Shape: [B, 4]."""
+    hit_box: torch.Tensor
+    """The box of the party hit first. Shape: [B, 5]."""
+    hit_static: torch.Tensor
+    """The party hit first is a region or a static object. Shape: [B]."""
+    hit_lane: torch.Tensor
+    """The AV's lane at its first collision. Shape: [B]."""
     logged_state: torch.Tensor
     """Logged states, time-major for cheap per-step reads. Shape: [T, B, N, 4]."""
     logged_valid: torch.Tensor
@@ -101,6 +120,8 @@ class SimState:
     """Rows of the observation's "others" table (agents 1.., then regions) that are vehicles
     (:meth:`AgentType.vehicle_mask`; static objects and regions obey the see-behind filter as
     highway-env's obstacles do). Shape: [B, N - 1 + R]."""
+    static_table: torch.Tensor
+    """Rows of ``box_table`` that are static (a parked object or a region). [B, N + R]."""
     box_table: torch.Tensor
     """Scratch: agents' then regions' boxes, refreshed in place by each step. [B, N + R, 5]."""
     valid_table: torch.Tensor
@@ -155,12 +176,15 @@ def reset(
     scenario: Scenario,
     config: SimConfig = SimConfig(),
     *,
+    traffic: TrafficMode | str = TrafficMode.REPLAY,
     reactive: bool | torch.Tensor = False,
     horizon: int | None = None,
 ) -> SimState:
     """Start every scenario at its ``t_now``.
 
-    ``reactive``: True, or a Bool[B, N] mask, makes those non-AV agents IDM/MOBIL drivers.
+    ``traffic``: how the non-AV agents move (:class:`~marl_edit.sim.traffic.TrafficMode`).
+    ``reactive``: True, or a Bool[B, N] mask, makes those non-AV agents IDM/MOBIL drivers
+    whatever ``traffic`` says (``traffic=IDM`` is ``reactive=True``).
     ``horizon``: steps until a scenario is done (default: to the end of the logged window).
 
     The scenario is checked on entry (:func:`~marl_edit.scenario.checks.check_scenario`, one host
@@ -184,12 +208,21 @@ def reset(
     is_vehicle = torch.cat(
         [AgentType.vehicle_mask(sc.agent_type[:, 1:]), torch.zeros_like(sc.region_valid)], 1
     )
+    try:
+        traffic = TrafficMode(traffic)
+    except ValueError:
+        known = ", ".join(m.value for m in TrafficMode)
+        raise InputError(f"sim.reset: unknown traffic mode {traffic!r}; known: {known}") from None
     if isinstance(reactive, bool):
+        reactive = reactive or traffic is TrafficMode.IDM
         reactive_mask = torch.full((B, N), reactive, dtype=torch.bool, device=dev)
     else:
         reactive_mask = reactive.to(dev).bool().clone()
     reactive_mask[:, 0] = False
+    log_idm = ~reactive_mask & (traffic is TrafficMode.REPLAY_IDM)
+    log_idm[:, 0] = False
     reactive_mask = reactive_mask & valid
+    path_s = log_path(sc.agent_xy, sc.agent_valid).s
     # desired speed: the speed at t_now, capped by the lane's limit (IDMVehicle.acceleration)
     limit = L.gather_lane(sc.lane_speed_limit, lanes_all)
     speed0 = state[..., 3].clamp(min=0)
@@ -199,6 +232,7 @@ def reset(
         ts = torch.tensor(config.target_speeds, dtype=sc.dtype, device=dev)
         meta = C.init_meta_state(state[:, :1, 3], ego_lane[:, None], ts)
     box_table = torch.cat([torch.cat([state[..., :3], sc.agent_size], -1), sc.region_box], 1)
+    static_table = torch.cat([sc.agent_type == int(AgentType.STATIC), sc.region_valid | True], 1)
     valid_table = torch.cat([valid, sc.region_valid], 1)
     zeros = torch.zeros(B, dtype=torch.long, device=dev)
     return SimState(
@@ -217,14 +251,23 @@ def reset(
         reactive_lane=lanes_all,
         reactive_target=lanes_all.clone(),
         reactive_speed=speed0,
+        log_idm=log_idm,
+        any_log_idm=bool(log_idm.any()),
+        log_path_s=path_s,
+        log_s=path_s[:, :, sc.t_now],
         meta=meta,
         collided=torch.zeros(B, dtype=torch.bool, device=dev),
         first_collision=torch.full((B,), -1, dtype=torch.long, device=dev),
         collided_with=zeros.clone(),
         went_offroad=torch.zeros(B, dtype=torch.bool, device=dev),
+        hit_av=torch.zeros_like(state[:, 0]),
+        hit_box=torch.zeros_like(box_table[:, 0]),
+        hit_static=torch.zeros(B, dtype=torch.bool, device=dev),
+        hit_lane=zeros.clone(),
         logged_state=logged_state,
         logged_valid=logged_valid,
         is_vehicle=is_vehicle,
+        static_table=static_table,
         box_table=box_table,
         valid_table=valid_table,
     )
@@ -251,13 +294,15 @@ def reset_where(
     mask: torch.Tensor,
     scenario: Scenario,
     *,
+    traffic: TrafficMode | str = TrafficMode.REPLAY,
     reactive: bool | torch.Tensor = False,
 ) -> SimState:
     """Restart the scenarios where ``mask [B]`` is True from the same rows of ``scenario``;
     the other rows of ``state`` are left exactly as they were.
 
     ``scenario``: a batch of B scenarios shaped like ``state.scenario`` (same N, T, L, P, S, R,
-    t_now, dt); only its rows under ``mask`` are read. ``reactive``: as in :func:`reset`, for the
+    t_now, dt); only its rows under ``mask`` are read. ``traffic``, ``reactive``: as in
+    :func:`reset`, for the
     new rows (a Bool[B, N] mask is read at the same rows).
     """
     mask = mask.to(state.step.device).bool()
@@ -281,7 +326,7 @@ def reset_where(
         return state
     sub = scenario.index(rows)
     sub_reactive = reactive if isinstance(reactive, bool) else reactive.to(rows.device)[rows]
-    fresh = reset(sub, state.config, reactive=sub_reactive, horizon=state.horizon)
+    fresh = reset(sub, state.config, traffic=traffic, reactive=sub_reactive, horizon=state.horizon)
     ids = list(old.scenario_id) if old.scenario_id else []
     if scenario.scenario_id:
         ids = ids or [""] * old.batch_size
@@ -298,11 +343,18 @@ def reset_where(
     }
     for f in dataclasses.fields(SimState):
         name = f.name
-        if name in changes or name in ("config", "horizon", "any_reactive", "common_step"):
+        if name in changes or name in (
+            "config",
+            "horizon",
+            "any_reactive",
+            "any_log_idm",
+            "common_step",
+        ):
             continue
         dim = 1 if name in ("logged_state", "logged_valid") else 0
         changes[name] = _put_rows(getattr(state, name), rows, getattr(fresh, name), dim)
     changes["any_reactive"] = bool(changes["reactive"].any())
+    changes["any_log_idm"] = bool(changes["log_idm"].any())
     changes["common_step"] = 0 if rows.numel() == state.batch_size else None
     return dataclasses.replace(state, **changes)
 
@@ -407,6 +459,26 @@ def step(state: SimState, action: torch.Tensor) -> tuple[SimState, StepInfo]:
     r_lane, r_target = state.reactive_lane, state.reactive_target
     if state.any_reactive:
         next_state, next_valid, r_lane, r_target = _reactive_step(state, next_state, next_valid)
+    log_s = state.log_s
+    if state.any_log_idm:
+        moved, moved_valid, moved_s = replay_idm_step(
+            sc.agent_xy,
+            sc.agent_yaw,
+            sc.agent_speed,
+            sc.agent_valid,
+            LogPath(state.log_path_s),
+            sc.t_now + state.step + 1,
+            agents,
+            state.agent_valid,
+            sc.agent_size,
+            state.log_s,
+            sc.dt,
+            state.config.idm_params,
+        )
+        m = state.log_idm
+        next_state = torch.where(m[..., None], moved, next_state)
+        next_valid = torch.where(m, moved_valid, next_valid)
+        log_s = torch.where(m, moved_s, log_s)
     next_state = next_state.clone()
     next_state[:, 0] = ego_next
     next_valid = next_valid.clone()
@@ -421,6 +493,7 @@ def step(state: SimState, action: torch.Tensor) -> tuple[SimState, StepInfo]:
     new = collision & ~state.collided
     off = L.boxes_off_road(geom, box[:, :1])[:, 0]
     hit_index = overlap.long().argmax(-1)
+    hit_row = hit_index[:, None, None].expand(B, 1, 5)
     code = torch.where(hit_index < N - 1, hit_index + 1, -(1 + hit_index - (N - 1)))
     cand = L.lane_candidates(
         state.ego_lane[:, None], state.ego_lane[:, None], sc.lane_left, sc.lane_right, sc.lane_succ
@@ -440,5 +513,23 @@ def step(state: SimState, action: torch.Tensor) -> tuple[SimState, StepInfo]:
         first_collision=torch.where(new, state.step, state.first_collision),
         collided_with=torch.where(new, code, state.collided_with),
         went_offroad=state.went_offroad | off,
+        log_s=log_s,
+        hit_av=torch.where(new[:, None], ego_next, state.hit_av),
+        hit_box=torch.where(new[:, None], box[:, 1:].gather(1, hit_row).squeeze(1), state.hit_box),
+        hit_static=torch.where(
+            new, state.static_table[:, 1:].gather(1, hit_row[..., 0])[:, 0], state.hit_static
+        ),
+        hit_lane=torch.where(new, ego_lane, state.hit_lane),
     )
     return nxt, StepInfo(applied, collision, new, off)
+
+
+def contacts(state: SimState) -> tuple[torch.Tensor, torch.Tensor]:
+    """Contact type (:class:`~marl_edit.sim.contact.Contact`) and fault of every scenario's first
+    collision (NONE / False where the AV has not collided). Shapes: [B] (long), [B] (bool)."""
+    xy = state.hit_av[:, None, :2]
+    lane = state.hit_lane[:, None]
+    s, _, _ = L.project(state.geometry, lane, xy)
+    heading = L.heading_at(state.geometry, lane, s)[:, 0]
+    size = state.scenario.agent_size[:, 0]
+    return classify(state.hit_av, size, state.hit_box, state.hit_static, heading, state.collided)

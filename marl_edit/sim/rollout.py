@@ -16,6 +16,7 @@ from marl_edit.sim import controllers as C
 from marl_edit.sim import engine, idm
 from marl_edit.sim.observation import KinematicsConfig
 from marl_edit.sim.planner import Planner
+from marl_edit.sim.traffic import TrafficMode
 
 
 @dataclasses.dataclass(frozen=True)
@@ -38,11 +39,20 @@ class Rollout:
     """First step index with a collision, -1 if none. Shape: [B]."""
     collided_with: torch.Tensor
     """Agent index hit first (>= 1), or -(1 + r) for region r, 0 if none. Shape: [B]."""
+    contact: torch.Tensor
+    """The AV's side touched first (:class:`~marl_edit.sim.contact.Contact`). Shape: [B] (long)."""
+    at_fault: torch.Tensor
+    """The AV is at fault for its first collision (:mod:`marl_edit.sim.contact`). Shape: [B]."""
 
     @property
     def collided(self) -> torch.Tensor:
         """Shape: [B]."""
         return self.first_collision >= 0
+
+    @property
+    def collided_at_fault(self) -> torch.Tensor:
+        """Collided, and at fault. Shape: [B]."""
+        return self.collided & self.at_fault
 
     @property
     def went_offroad(self) -> torch.Tensor:
@@ -55,6 +65,7 @@ def rollout(
     planner: Planner,
     horizon: int | None = None,
     *,
+    traffic: TrafficMode | str = TrafficMode.REPLAY,
     reactive: bool | torch.Tensor = False,
     obs_config: KinematicsConfig = KinematicsConfig(),
     idm_params: idm.IDMParams = idm.IDMParams(),
@@ -62,6 +73,7 @@ def rollout(
 ) -> Rollout:
     """Drive ``planner`` for ``horizon`` steps (default: to the end of the logged window).
 
+    ``traffic``: how the other agents move (:class:`~marl_edit.sim.traffic.TrafficMode`);
     ``reactive``: True, or a Bool[B, N] mask, makes those non-AV agents IDM/MOBIL drivers.
 
     The loop runs under ``torch.inference_mode()`` (about 15 % faster on CPU than plain eager);
@@ -70,12 +82,12 @@ def rollout(
     """
     config = engine.SimConfig(planner.action_kind, obs_config, idm_params, target_speeds)
     with torch.inference_mode():
-        out = _rollout(scenario, planner, horizon, reactive, config)
+        out = _rollout(scenario, planner, horizon, traffic, reactive, config)
     return Rollout(**{f.name: getattr(out, f.name).clone() for f in dataclasses.fields(out)})
 
 
-def _rollout(scenario, planner, horizon, reactive, config) -> Rollout:
-    state = engine.reset(scenario, config, reactive=reactive, horizon=horizon)
+def _rollout(scenario, planner, horizon, traffic, reactive, config) -> Rollout:
+    state = engine.reset(scenario, config, traffic=traffic, reactive=reactive, horizon=horizon)
     planner.reset(state.scenario, state.geometry)
     ego, agents, valid = [state.agent_state[:, 0]], [state.agent_state], [state.agent_valid]
     actions, collisions, offroads = [], [], []
@@ -87,6 +99,7 @@ def _rollout(scenario, planner, horizon, reactive, config) -> Rollout:
         actions.append(info.action)
         collisions.append(info.collision)
         offroads.append(info.offroad)
+    contact, at_fault = engine.contacts(state)
     return Rollout(
         ego=torch.stack(ego, 1),
         ego_action=torch.stack(actions, 1),
@@ -96,4 +109,6 @@ def _rollout(scenario, planner, horizon, reactive, config) -> Rollout:
         offroad=torch.stack(offroads, 1),
         first_collision=state.first_collision,
         collided_with=state.collided_with,
+        contact=contact,
+        at_fault=at_fault,
     )
