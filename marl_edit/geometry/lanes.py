@@ -7,17 +7,30 @@ and last point the end segments are extended straight, as highway-env's straight
 
 On curved lanes the polyline is a chord approximation of highway-env's exact arcs; headings are
 piecewise constant per segment.
+
+Drivable area: lane l covers the points whose coordinates on its nearest segment satisfy
+``-left(s) <= lat <= right(s)`` and ``0 <= s <= length``, where (left, right) are the distances
+from the centreline to the lane's boundaries (``Scenario.lane_half_width``: CommonRoad's real
+left/right bounds), linear along each segment. Lanes given only a width get ``width / 2`` on
+both sides: the old centre-line +- width / 2 strip, to the bit (highway-env worlds). An open
+end (``Scenario.lane_open``) extends the range of s by :data:`OPEN_END_RUNOUT`.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import torch
 
 from marl_edit.geometry.angles import wrap_angle
 from marl_edit.geometry.boxes import box_corners, corner_xy
 
+OPEN_END_RUNOUT = 5.0
+"""How far the drivable area runs past an open lane end (``Scenario.lane_open``: the map stops
+there, the road does not) [m], along the end segment with the end's half-widths. 5 m is
+highway-env's ``Vehicle.LENGTH``, the tolerance its ``AbstractLane.on_lane`` allows past every
+lane end; here closed ends keep none."""
 MAX_PROJECTIONS = 1 << 23
 """Point-segment pairs evaluated at once by the all-lanes queries (bounds their memory)."""
 
@@ -37,15 +50,39 @@ class LaneGeometry:
     lane_valid: torch.Tensor  # [B, L] lanes with at least one segment
     packed: torch.Tensor
     """[B, L, Q, 9]: start(2), direction(2), lo, hi, s0, valid, penalty; one gather per query."""
+    extent: torch.Tensor
+    """[B, L, Q, 5]: per segment length, left0, left slope, right0, right slope; the lane's
+    half-widths at t in [0, length] along the segment are left0 + left_slope * t [m] and
+    right0 + right_slope * t (0 slopes on padding)."""
+    reach: torch.Tensor
+    """[B, L, 2]: the range of s the drivable strip covers [m]: (0, lane_length), widened by
+    :data:`OPEN_END_RUNOUT` at open ends."""
 
     @staticmethod
     def from_scenario(sc) -> LaneGeometry:
-        """Segments of ``sc.lane_xy`` / ``sc.lane_valid`` / ``sc.lane_width`` (a Scenario)."""
-        return LaneGeometry.from_lanes(sc.lane_xy, sc.lane_valid, sc.lane_width)
+        """Segments of ``sc.lane_xy`` / ``sc.lane_valid`` / ``sc.lane_width`` and the drivable
+        extent ``sc.lane_half_width`` (a Scenario)."""
+        return LaneGeometry.from_lanes(
+            sc.lane_xy,
+            sc.lane_valid,
+            sc.lane_width,
+            getattr(sc, "lane_half_width", None),
+            getattr(sc, "lane_open", None),
+        )
 
     @staticmethod
-    def from_lanes(xy: torch.Tensor, lane_valid: torch.Tensor, width: torch.Tensor) -> LaneGeometry:
-        """xy [B, L, P, 2] polylines, lane_valid [B, L, P], width [B, L] [m]."""
+    def from_lanes(
+        xy: torch.Tensor,
+        lane_valid: torch.Tensor,
+        width: torch.Tensor,
+        half_width: torch.Tensor | None = None,
+        lane_open: torch.Tensor | None = None,
+    ) -> LaneGeometry:
+        """xy [B, L, P, 2] polylines, lane_valid [B, L, P], width [B, L] [m]; half_width
+        [B, L, P, 2] (left, right) distances to the boundaries [m], default width / 2;
+        lane_open [B, L, 2] (start, end) ends where the map stops, default none."""
+        if half_width is None:
+            half_width = (width * 0.5)[:, :, None, None].expand(*lane_valid.shape, 2)
         seg = xy[:, :, 1:] - xy[:, :, :-1]
         valid = lane_valid[:, :, 1:] & lane_valid[:, :, :-1]
         length = seg.norm(dim=-1)
@@ -64,6 +101,19 @@ class LaneGeometry:
         penalty = torch.where(valid, torch.zeros_like(length), inf)
         cols = [lo, hi, s0, valid.to(xy.dtype), penalty]
         packed = torch.cat([xy[:, :, :-1], direction] + [c[..., None] for c in cols], -1)
+        h0 = half_width[:, :, :-1].to(xy.dtype) * valid[..., None]  # [B, L, Q, 2]
+        h1 = half_width[:, :, 1:].to(xy.dtype) * valid[..., None]
+        slope = (h1 - h0) / torch.where(valid, length, torch.ones_like(length))[..., None]
+        extent = torch.stack(
+            [length, h0[..., 0], slope[..., 0], h0[..., 1], slope[..., 1]], -1
+        )  # slope = (h1 - h0) / length: the half-widths are linear along the segment
+        lane_length = length.sum(-1)
+        reach = torch.stack([torch.zeros_like(lane_length), lane_length], -1)
+        if lane_open is not None:
+            sign = torch.tensor(
+                [-OPEN_END_RUNOUT, OPEN_END_RUNOUT], dtype=xy.dtype, device=xy.device
+            )
+            reach = reach + sign * lane_open.to(xy.dtype)
         return LaneGeometry(
             start=xy[:, :, :-1],
             direction=direction,
@@ -71,11 +121,31 @@ class LaneGeometry:
             s0=s0,
             valid=valid,
             n_valid=n_valid,
-            lane_length=length.sum(-1),
+            lane_length=lane_length,
             width=width,
             lane_valid=valid.any(-1),
             packed=packed,
+            extent=extent,
+            reach=reach,
         )
+
+    @functools.cached_property
+    def uniform(self) -> bool:
+        """True if every lane's extent is its constant ``width / 2`` on both sides, so the
+        drivable-area tests may take the symmetric strip ``|lat| <= width / 2`` (one host sync,
+        computed once per geometry)."""
+        e, half = self.extent, (self.width * 0.5)[..., None]
+        same = (e[..., 1] == half) & (e[..., 3] == half) & (e[..., 2] == 0) & (e[..., 4] == 0)
+        return bool((same | ~self.valid).all())
+
+    def rows(self, sl: slice) -> LaneGeometry:
+        """The geometry of scenarios ``sl`` (batch rows); keeps :attr:`uniform` if known."""
+        sub = dataclasses.replace(
+            self, **{f.name: getattr(self, f.name)[sl] for f in dataclasses.fields(self)}
+        )
+        if "uniform" in self.__dict__ and self.uniform:
+            sub.__dict__["uniform"] = True  # a subset of uniform lanes is uniform
+        return sub
 
 
 _OFFSETS: dict = {}
@@ -194,20 +264,43 @@ def closest_lane(
 
 
 def on_road(geom: LaneGeometry, xy: torch.Tensor, margin: float = 0.0) -> torch.Tensor:
-    """True where a point lies on some lane: |lat| <= width/2 + margin and 0 <= s <= length.
+    """True where a point lies on some lane, within ``margin`` of its boundaries.
 
-    The drivable area is the union of lane strips. xy [B, M, 2] -> [B, M]. Points are taken in
-    chunks so that at most :data:`MAX_PROJECTIONS` point-segment pairs are in memory at once.
+    On lane l, with (s, lat) the point's coordinates on its nearest segment and t in
+    [0, length] the clamped along-segment parameter: -left(t) - margin <= lat <= right(t) +
+    margin and reach_lo - margin <= s <= reach_hi + margin, (left, right)(t) the lane's
+    half-widths (``LaneGeometry.extent``) and reach its range of s (``LaneGeometry.reach``:
+    0 and the lane length, past which open ends run on). The drivable area is the union of the lanes. xy [B, M, 2] ->
+    [B, M]. Points are taken in chunks so that at most :data:`MAX_PROJECTIONS` point-segment
+    pairs are in memory at once.
     """
     B, L = geom.lane_length.shape
     Q = geom.packed.shape[2]
     lanes = torch.arange(L, device=xy.device).expand(B, L)
     chunk = max(1, MAX_PROJECTIONS // max(1, B * L * Q))
+    uniform = geom.uniform
+    g = gather_lane(geom.packed, lanes)[:, :, None]  # [B, L, 1, Q, 9]
+    ext = geom.extent[:, :, None]  # [B, L, 1, Q, 5]
+    ends = geom.lane_valid[..., None]
+    lo_s = geom.reach[..., 0, None] - margin
+    hi = geom.reach[..., 1, None] + margin
     out = []
     for lo in range(0, xy.shape[1], chunk):
-        s, lat = project_many(geom, lanes, xy[:, lo : lo + chunk])  # [B, L, m]
-        inside = (lat.abs() <= geom.width[..., None] / 2 + margin) & (s >= -margin)
-        inside = inside & (s <= geom.lane_length[..., None] + margin) & geom.lane_valid[..., None]
+        if uniform:  # constant symmetric strips: the old |lat| <= width / 2 test, exactly
+            s, lat = project_many(geom, lanes, xy[:, lo : lo + chunk])  # [B, L, m]
+            inside = lat.abs() <= geom.width[..., None] / 2 + margin
+        else:
+            tc, lat, dist2 = _project_segments(g, xy[:, None, lo : lo + chunk])  # [B, L, m, Q]
+            seg = dist2.argmin(-1, keepdim=True)
+            s = (g[..., 6].expand_as(tc).gather(-1, seg) + tc.gather(-1, seg)).squeeze(-1)
+            lat = lat.gather(-1, seg).squeeze(-1)
+            row = ext.expand(*tc.shape, 5).gather(-2, seg[..., None].expand(*seg.shape, 5))
+            row = row.squeeze(-2)  # [B, L, m, 5]: the nearest segment's extent
+            t = torch.minimum(tc.gather(-1, seg).squeeze(-1).clamp(min=0), row[..., 0])
+            left = torch.addcmul(row[..., 1], row[..., 2], t)
+            right = torch.addcmul(row[..., 3], row[..., 4], t)
+            inside = (-lat <= left + margin) & (lat <= right + margin)
+        inside = inside & (s >= lo_s) & (s <= hi) & ends
         out.append(inside.any(1))
     return torch.cat(out, 1)
 
@@ -219,7 +312,7 @@ def _boxes_off_road_straight(
 
     Same test as :func:`on_road` (on one segment, s = t and no nearest-segment search is
     needed), point by point: t = (p - p0) . d, lat = (p - p0) x d, inside lane l iff
-    |lat| <= w_l / 2 + margin and -margin <= t <= length_l + margin. Evaluated lane by lane on
+    |lat| <= w_l / 2 + margin and reach_lo - margin <= t <= reach_hi + margin. Evaluated lane by lane on
     chunks of ``chunk`` scenarios, which keeps the working set in cache. box [B, K, 5] -> [B, K].
     """
     b = box.shape[0]
@@ -227,7 +320,9 @@ def _boxes_off_road_straight(
     cx, cy = geom.direction[..., 0, 0], geom.direction[..., 0, 1]
     inf = torch.full_like(geom.width, -1.0)
     half = torch.where(geom.lane_valid, geom.width / 2 + margin, inf)  # invalid: contains nothing
-    hi = geom.lane_length + margin
+    lo_t, hi = geom.reach[..., 0] - margin, geom.reach[..., 1] + margin
+    if not geom.uniform:
+        return _boxes_off_road_straight_extent(geom, box, margin, chunk)
     off = torch.empty(box.shape[:2], dtype=torch.bool, device=box.device)
     view = (slice(None), None, None)
     for lo in range(0, b, chunk):
@@ -240,7 +335,43 @@ def _boxes_off_road_straight(
             ux, uy = cx[sl, j][view], cy[sl, j][view]
             t = torch.addcmul(dx * ux, dy, uy)
             lat = torch.addcmul(dy * ux, dx, uy, value=-1).abs_()
-            hit = (lat <= half[sl, j][view]) & (t >= -margin) & (t <= hi[sl, j][view])
+            hit = (lat <= half[sl, j][view]) & (t >= lo_t[sl, j][view]) & (t <= hi[sl, j][view])
+            inside = hit if inside is None else inside.logical_or_(hit)
+        off[sl] = ~inside.all(-1)
+    return off
+
+
+def _boxes_off_road_straight_extent(
+    geom: LaneGeometry, box: torch.Tensor, margin: float, chunk: int
+) -> torch.Tensor:
+    """:func:`_boxes_off_road_straight` for lanes with their own (left, right) half-widths:
+    inside lane l iff -left(t) - margin <= lat <= right(t) + margin, t clamped to [0, length]
+    for the half-widths, and reach_lo - margin <= t <= reach_hi + margin. box [B, K, 5] ->
+    [B, K]."""
+    b = box.shape[0]
+    view = (slice(None), None, None)
+    sx, sy = geom.start[..., 0, 0], geom.start[..., 0, 1]  # [B, L]
+    cx, cy = geom.direction[..., 0, 0], geom.direction[..., 0, 1]
+    e = geom.extent[..., 0, :]  # [B, L, 5]
+    never = torch.full_like(geom.width, -torch.inf)
+    l0 = torch.where(geom.lane_valid, e[..., 1] + margin, never)  # invalid: contains nothing
+    r0 = torch.where(geom.lane_valid, e[..., 3] + margin, never)
+    lo_t, hi = geom.reach[..., 0] - margin, geom.reach[..., 1] + margin
+    off = torch.empty(box.shape[:2], dtype=torch.bool, device=box.device)
+    for lo in range(0, b, chunk):
+        sl = slice(lo, lo + chunk)
+        px, py = corner_xy(box[sl])  # [b, K, 4] each
+        inside = None
+        for j in range(sx.shape[1]):
+            dx, dy = px - sx[sl, j][view], py - sy[sl, j][view]
+            ux, uy = cx[sl, j][view], cy[sl, j][view]
+            t = torch.addcmul(dx * ux, dy, uy)
+            lat = torch.addcmul(dy * ux, dx, uy, value=-1)
+            tw = torch.minimum(t.clamp(min=0), e[sl, j, 0][view])
+            left = torch.addcmul(l0[sl, j][view], e[sl, j, 2][view], tw)
+            right = torch.addcmul(r0[sl, j][view], e[sl, j, 4][view], tw)
+            hit = (-lat <= left) & (lat <= right)
+            hit = hit & (t >= lo_t[sl, j][view]) & (t <= hi[sl, j][view])
             inside = hit if inside is None else inside.logical_or_(hit)
         off[sl] = ~inside.all(-1)
     return off
@@ -249,8 +380,8 @@ def _boxes_off_road_straight(
 def boxes_off_road(
     geom: LaneGeometry, box: torch.Tensor, margin: float = 0.0, max_pairs: int = 1 << 18
 ) -> torch.Tensor:
-    """True where a corner of an oriented box is off the drivable area (the union of the lane
-    strips, :func:`on_road`), chunked over the batch so that about ``max_pairs`` point-segment
+    """True where a corner of an oriented box is off the drivable area (the union of the lanes
+    between their real boundaries, :func:`on_road`), chunked over the batch so that about ``max_pairs`` point-segment
     pairs are live at once; straight single-segment maps take a faster path with the same result.
 
     box [B, ..., 5] (x, y, yaw, length, width) -> bool [B, ...].
@@ -262,12 +393,11 @@ def boxes_off_road(
     step = max(1, max_pairs // max(1, n_lanes * n_seg * k * 4))
     if n_seg == 1:
         return _boxes_off_road_straight(geom, flat, margin, step).view(b, *lead)
+    geom.uniform  # noqa: B018 - computed once here, kept by the row slices below
     out = []
     for lo in range(0, b, step):
         sl = slice(lo, lo + step)
-        sub = dataclasses.replace(
-            geom, **{f.name: getattr(geom, f.name)[sl] for f in dataclasses.fields(geom)}
-        )
+        sub = geom.rows(sl)
         corners = box_corners(flat[sl]).reshape(-1, k * 4, 2)
         out.append(~on_road(sub, corners, margin).view(-1, k, 4).all(-1))
     return torch.cat(out, 0).view(b, *lead)

@@ -184,7 +184,8 @@ def as_agent_index(agent_index: int | torch.Tensor, batch: int, device) -> torch
 def mirror_y(scenario: Scenario) -> Scenario:
     """The scenario mirrored about its x axis (y -> -y, yaw -> -yaw); a train-time augmentation.
 
-    Left and right neighbour lanes swap. Region boxes mirror their y and yaw.
+    Left and right neighbour lanes swap, and so do each lane point's left and right extents.
+    Region boxes mirror their y and yaw.
     """
     flip = torch.tensor([1.0, -1.0], dtype=scenario.dtype, device=scenario.device)
     box = scenario.region_box.clone()
@@ -196,6 +197,7 @@ def mirror_y(scenario: Scenario) -> Scenario:
         lane_xy=scenario.lane_xy * flip,
         lane_left=scenario.lane_right,
         lane_right=scenario.lane_left,
+        lane_half_width=scenario.lane_half_width.flip(-1),
         region_box=box,
     )
 

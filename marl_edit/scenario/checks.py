@@ -20,7 +20,8 @@ Value conditions (``B`` scenarios, ``N`` agents, ``L`` lanes, ``R`` regions):
 - ``agent_xy`` / ``agent_yaw`` / ``agent_speed`` finite where ``agent_valid``;
   ``agent_size`` finite and > 0 for agents valid at some step;
 - ``lane_xy`` finite where ``lane_valid``; ``lane_width`` finite and > 0, ``lane_speed_limit``
-  finite, for lanes with a valid point;
+  finite, for lanes with a valid point; ``lane_half_width`` finite and >= 0 where
+  ``lane_valid`` (screened unmasked: padding is 0 from every loader);
 - ``region_box`` finite and its length/width > 0 where ``region_valid``;
 - ``lane_left`` / ``lane_right`` / ``lane_succ`` in [-1, L); ``agent_type`` a known code;
 - on request: the AV (agent 0) valid at ``t_now`` (``av_at_now``), a lane with two valid points
@@ -121,6 +122,7 @@ def _masks(sc: Scenario) -> dict[str, torch.Tensor]:
         "agent_size": exists[..., None].expand_as(sc.agent_size),
         "lane_xy": sc.lane_valid[..., None].expand_as(sc.lane_xy),
         "lane_width": lane,
+        "lane_half_width": sc.lane_valid[..., None].expand_as(sc.lane_half_width),
         "lane_speed_limit": lane,
         "region_box": sc.region_valid[..., None].expand_as(sc.region_box),
     }
@@ -186,6 +188,20 @@ def value_conditions(sc: Scenario, dims: dict[str, int]) -> list[Condition]:
             ),
         )
     )
+    half = sc.lane_half_width
+    point_real = sc.lane_valid[..., None].expand_as(half)
+
+    def half_detail() -> str | None:
+        bad = (half < 0) & point_real
+        if not bool(bad.any()):
+            return None
+        loc = first_index(bad)
+        return (
+            f"field 'lane_half_width' must be >= 0, got {_fmt(half, loc)} at index {loc} "
+            "(a valid lane point)"
+        )
+
+    out.append((half < 0, half_detail))  # unmasked screen; the detail reads the mask
     box = sc.region_box
     out.append(
         where_true(

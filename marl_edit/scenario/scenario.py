@@ -69,6 +69,8 @@ FIELDS: dict[str, tuple[str, tuple[str, ...]]] = {
     "lane_xy": ("float", ("B", "L", "P", "2")),
     "lane_valid": ("bool", ("B", "L", "P")),
     "lane_width": ("float", ("B", "L")),
+    "lane_half_width": ("float", ("B", "L", "P", "2")),
+    "lane_open": ("bool", ("B", "L", "2")),
     "lane_speed_limit": ("float", ("B", "L")),
     "lane_left": ("long", ("B", "L")),
     "lane_right": ("long", ("B", "L")),
@@ -78,6 +80,21 @@ FIELDS: dict[str, tuple[str, tuple[str, ...]]] = {
 }
 FLOAT_FIELDS = tuple(k for k, (kind, _) in FIELDS.items() if kind == "float")
 INDEX_FIELDS = ("lane_left", "lane_right", "lane_succ")  # -1 = none, else a lane index
+LANE_SHAPE_FIELDS = ("lane_xy", "lane_valid", "lane_width")
+"""Replacing all three with new lane counts, and not ``lane_half_width`` / ``lane_open``,
+re-derives those from the new lanes (see :meth:`Scenario.replace`)."""
+DEFAULTED_FIELDS = ("lane_half_width", "lane_open")
+"""Fields a constructor may omit (None): derived from the others in ``__post_init__``."""
+
+
+def default_half_width(lane_width: torch.Tensor, lane_valid: torch.Tensor) -> torch.Tensor:
+    """Constant strips: (left, right) = lane_width / 2 at every real point, 0 at padding.
+
+    lane_width [B, L], lane_valid [B, L, P] -> [B, L, P, 2]. The drivable area of a lane built
+    from this is exactly the old centre-line +- width / 2 strip (highway-env's lanes).
+    """
+    half = (lane_width * 0.5)[:, :, None, None] * lane_valid[..., None]
+    return half.expand(*lane_valid.shape, 2).contiguous()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -101,7 +118,8 @@ class Scenario:
     lane_valid: torch.Tensor
     """True for real polyline points (a prefix of each row). Shape: [B, L, P]."""
     lane_width: torch.Tensor
-    """Lane width [m]. Shape: [B, L]."""
+    """Lane width [m] (one number per lane: what the controllers, IDM/MOBIL and the observation
+    use). Shape: [B, L]."""
     lane_speed_limit: torch.Tensor
     """Speed limit [m/s]; 0 where unknown. Shape: [B, L]."""
     lane_left: torch.Tensor
@@ -120,6 +138,36 @@ class Scenario:
     """Index of "now": steps < t_now are history, steps > t_now are the future."""
     scenario_id: tuple[str, ...] = ()
     """Optional provenance string per scenario (source file, world, seed). Length B or 0."""
+    lane_half_width: torch.Tensor | None = None
+    """The lane's real extent: distance from the centreline to its (left, right) boundary at
+    each polyline point [m], >= 0, 0 at padded points; left = the driver's left (towards
+    -lat, see :mod:`marl_edit.geometry.lanes`). The drivable area
+    (:func:`marl_edit.geometry.lanes.on_road`) interpolates it linearly along each segment.
+    Omitted (None): lane_width / 2 on both sides (:func:`default_half_width`), which is what
+    highway-env worlds and hand-built roads use. Shape: [B, L, P, 2]."""
+
+    lane_open: torch.Tensor | None = None
+    """True where the map goes on beyond a lane's (start, end): the road continues but is not
+    mapped (a recording's edge, a window's cut), unlike a real dead end. The drivable area runs
+    :data:`marl_edit.geometry.lanes.OPEN_END_RUNOUT` metres past an open end. Omitted (None):
+    every end closed, the old drivable area. Shape: [B, L, 2]."""
+
+    def __post_init__(self):
+        if self.lane_half_width is None:
+            lw, lv = self.lane_width, self.lane_valid
+            if isinstance(lw, torch.Tensor) and isinstance(lv, torch.Tensor):
+                ok = lw.dim() == 2 and lv.dim() == 3 and lw.shape == lv.shape[:2]
+                if ok and lw.is_floating_point():
+                    half = default_half_width(lw, lv)
+                else:  # malformed: leave the finding to validate() (it names lane_width)
+                    half = torch.zeros(0, 0, 0, 2)
+                object.__setattr__(self, "lane_half_width", half)
+        if self.lane_open is None:
+            lv = self.lane_valid
+            shape = lv.shape[:2] if isinstance(lv, torch.Tensor) and lv.dim() == 3 else (0, 0)
+            device = lv.device if isinstance(lv, torch.Tensor) else None
+            closed = torch.zeros(*shape, 2, dtype=torch.bool, device=device)
+            object.__setattr__(self, "lane_open", closed)
 
     # ----------------------------------------------------------------------------- sizes
     @property
@@ -228,7 +276,17 @@ class Scenario:
         return {k: getattr(self, k) for k in FIELDS}
 
     def replace(self, **changes) -> Scenario:
-        """A copy with some fields replaced (the original is never mutated)."""
+        """A copy with some fields replaced (the original is never mutated).
+
+        A new lane set (``lane_xy``, ``lane_valid`` and ``lane_width`` all given, with another
+        shape [B, L, P], and no ``lane_half_width`` / ``lane_open``) gets constant strips of its
+        own ``lane_width`` (:func:`default_half_width`) and closed ends: the old extent no
+        longer fits it.
+        """
+        if all(k in changes for k in LANE_SHAPE_FIELDS):
+            new_valid = changes["lane_valid"]
+            if tuple(new_valid.shape) != tuple(self.lane_half_width.shape[:3]):
+                changes = {k: None for k in DEFAULTED_FIELDS} | changes
         return dataclasses.replace(self, **changes)
 
     def to(
@@ -381,6 +439,7 @@ class Scenario:
             "agent_size": self.agent_exists[..., None].expand_as(self.agent_size),
             "lane_xy": self.lane_valid[..., None].expand_as(self.lane_xy),
             "lane_width": self.lane_valid.any(-1),
+            "lane_half_width": self.lane_valid[..., None].expand_as(self.lane_half_width),
             "lane_speed_limit": self.lane_valid.any(-1),
             "region_box": self.region_valid[..., None].expand_as(self.region_box),
         }
@@ -411,6 +470,13 @@ class Scenario:
                 raise ScenarioError(
                     f"{where}field '{name}' must be > 0, got {v[loc].item()} at index {loc}"
                 )
+        half = self.lane_half_width
+        bad = (half < 0) & masks["lane_half_width"]
+        if bad.any():
+            loc = tuple(int(i) for i in bad.nonzero()[0].tolist())
+            raise ScenarioError(
+                f"{where}field 'lane_half_width' must be >= 0, got {half[loc].item()} at index {loc}"
+            )
         rsize = self.region_box[..., 3:]
         bad = (rsize <= 0) & self.region_valid[..., None]
         if bad.any():

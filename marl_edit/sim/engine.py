@@ -427,6 +427,13 @@ def _reactive_step(state: SimState, next_state, next_valid):
     return next_state, next_valid, lane, target
 
 
+def _off_log(state: SimState) -> torch.Tensor:
+    """Agents that do not follow their log: the AV and IDM/MOBIL drivers. Shape: [B, N]."""
+    off = state.reactive.clone()
+    off[:, 0] = True
+    return off
+
+
 def step(state: SimState, action: torch.Tensor) -> tuple[SimState, StepInfo]:
     """Advance every scenario by one ``dt``: the AV by ``action``, the others by replay or IDM.
 
@@ -474,6 +481,7 @@ def step(state: SimState, action: torch.Tensor) -> tuple[SimState, StepInfo]:
             state.log_s,
             sc.dt,
             state.config.idm_params,
+            off_log=_off_log(state),
         )
         m = state.log_idm
         next_state = torch.where(m[..., None], moved, next_state)

@@ -47,7 +47,9 @@ OFFROAD_MARGIN = 0.5
 """Tolerance beyond the lane strips before a box corner counts as off-road [m]. Recorded lane
 widths and vehicle boxes are noisy: on NGSIM US-101 (train file 10_1, every 10th step) 16% of
 logged vehicle steps have a corner outside the strips with no margin, 3% with 0.5 m, 2% with 1 m;
-every box centre is on the road."""
+every box centre is on the road. Those figures are of the old mean-width strips with closed map
+ends; with the lanelets' bounds and open ends, NGSIM US-101 held-out has 0.03 % of vehicle steps
+(0.4 % of vehicles) beyond 0.5 m, Lankershim held-out 0.75 % (5.4 %)."""
 
 
 def offroad(
@@ -56,7 +58,9 @@ def offroad(
     margin: float = OFFROAD_MARGIN,
     vehicles_only: bool = True,
 ) -> RuleResult:
-    """A box corner farther than ``margin`` outside the drivable area (union of lane strips).
+    """A box corner farther than ``margin`` outside the drivable area: the union of the lanes
+    between their real boundaries (``Scenario.lane_half_width``), running on past open map ends
+    (``Scenario.lane_open``); see :func:`marl_edit.geometry.lanes.on_road`.
 
     Cost grows with B x N x T x L x P: run it per recording, not on thousands of windows that
     each carry their own copy of the map. Shape: [B, N, T].

@@ -18,9 +18,13 @@ arc length at step t, speed ``v``)::
     v_idm   = v + dt a_max [1 - (d* / g)^2]                    IDM with v0 = inf, leader gap g
     v'      = max(0, min(v_sched, v_idm)),   s' = S(t + 1) if v_sched <= v_idm else s + v' dt
 
-The leader of n is the nearest valid agent m ahead of n in n's frame (x > 0) whose box overlaps
-n's lane laterally (|y| <= (w_n + w_m) / 2); g = x (centre to centre, as IDM's d* expects),
-dv = v_n - v_m cos(yaw_m - yaw_n). No Python loop runs over agents or scenarios.
+The leader of n is the nearest agent m ahead of n in n's frame (x > 0) whose box overlaps n's
+lane laterally (|y| <= (w_n + w_m) / 2), among the agents that are *off their log*: the AV, IDM
+drivers, and log agents that have fallen behind their schedule. An agent on its log is never a
+leader: its follower's log already keeps the gap that really happened (counting it would make
+every logged platoon closer than IDM's desired gap brake for nothing). g = x (centre to centre,
+as IDM's d* expects), dv = v_n - v_m cos(yaw_m - yaw_n). No Python loop runs over agents or
+scenarios.
 """
 
 from __future__ import annotations
@@ -67,12 +71,16 @@ def log_path(agent_xy: torch.Tensor, agent_valid: torch.Tensor) -> LogPath:
 
 
 def leaders(
-    state: torch.Tensor, valid: torch.Tensor, size: torch.Tensor
+    state: torch.Tensor,
+    valid: torch.Tensor,
+    size: torch.Tensor,
+    candidate: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Nearest agent ahead on each agent's path, in the agent's own frame.
 
-    state [B, N, 4] (x, y, yaw, speed), valid [B, N], size [B, N, 2] -> (gap [B, N] centre to
-    centre [m], closing speed dv [B, N] [m/s], has_leader [B, N]).
+    state [B, N, 4] (x, y, yaw, speed), valid [B, N], size [B, N, 2], candidate [B, N]: the
+    agents that may be a leader (default: all valid) -> (gap [B, N] centre to centre [m],
+    closing speed dv [B, N] [m/s], has_leader [B, N]).
     """
     B, N, _ = state.shape
     rel = to_local(
@@ -82,7 +90,8 @@ def leaders(
     half_w = size[..., 1] / 2
     overlap = y.abs() <= half_w[:, :, None] + half_w[:, None, :]
     eye = torch.eye(N, dtype=torch.bool, device=state.device)
-    ok = (x > 0) & overlap & valid[:, None, :] & valid[:, :, None] & ~eye
+    lead_ok = valid if candidate is None else valid & candidate
+    ok = (x > 0) & overlap & lead_ok[:, None, :] & valid[:, :, None] & ~eye
     gap_all = torch.where(ok, x, torch.full_like(x, torch.inf))
     gap, lead = gap_all.min(-1)
     has = torch.isfinite(gap)
@@ -112,19 +121,26 @@ def replay_idm_step(
     s: torch.Tensor,
     dt: float,
     p: IDMParams = IDMParams(),
+    off_log: torch.Tensor | None = None,
+    t_now: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """One replay-IDM step of every agent (the caller masks which agents use it).
 
     Logged trajectories [B, N, T(, 2)]; ``t_next`` [B] the step being entered; ``state`` [B, N, 4]
     and ``valid`` [B, N] the current states of all agents (the AV included, as a leader);
-    ``s`` [B, N] each agent's arc length now. Returns (next state [B, N, 4], next valid [B, N],
+    ``s`` [B, N] each agent's arc length now; ``off_log`` [B, N]: agents that do not follow a
+    log (the AV, IDM drivers), leaders whatever their position; ``t_now`` [B]: the current step
+    (default ``t_next - 1``), to tell which log agents are behind schedule. Returns (next state [B, N, 4], next valid [B, N],
     next arc length [B, N]). Where the agent is on its log and unconstrained the next state is the
     logged one exactly.
     """
     S_next = _at(path.s, t_next)  # [B, N]
     valid_next = _at(agent_valid, t_next) & (t_next < agent_valid.shape[2])[:, None]
     v = state[..., 3]
-    gap, dv, has = leaders(state, valid, size)
+    S_now = _at(path.s, t_next - 1 if t_now is None else t_now)
+    behind = s < S_now - 1e-3
+    candidate = behind if off_log is None else behind | off_log
+    gap, dv, has = leaders(state, valid, size, candidate)
     ab = -p.comfort_acc_max * p.comfort_acc_min
     d_star = p.distance_wanted + v * p.time_wanted + v * dv / (2 * ab**0.5)
     inter = torch.where(has, (d_star / gap.clamp(min=1e-2)) ** 2, torch.zeros_like(gap))

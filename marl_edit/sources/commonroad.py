@@ -188,6 +188,12 @@ class CommonRoadFile:
     """Shape: [L, P]."""
     lane_width: np.ndarray
     """Shape: [L]."""
+    lane_half_width: np.ndarray
+    """(left, right) distances from the centreline to the lanelet's bounds [m], 0 at padding.
+    Shape: [L, P, 2]."""
+    lane_open: np.ndarray
+    """(start, end) where the map stops but the road goes on: a lanelet end with no
+    predecessor / successor. Shape: [L, 2], bool."""
     lane_speed_limit: np.ndarray
     """[m/s], 0 where unknown. Shape: [L]."""
     lane_left: np.ndarray
@@ -273,6 +279,8 @@ class CommonRoadFile:
             lane_xy=f(self.lane_xy),
             lane_valid=torch.from_numpy(self.lane_valid)[None],
             lane_width=f(self.lane_width),
+            lane_half_width=f(self.lane_half_width),
+            lane_open=torch.from_numpy(np.ascontiguousarray(self.lane_open, dtype=bool))[None],
             lane_speed_limit=f(self.lane_speed_limit),
             lane_left=i64(self.lane_left),
             lane_right=i64(self.lane_right),
@@ -607,6 +615,31 @@ def resample_polyline(points: np.ndarray, count: int) -> np.ndarray:
     return np.stack([np.interp(u, s, points[:, 0]), np.interp(u, s, points[:, 1])], axis=-1)
 
 
+def bound_half_widths(left: np.ndarray, right: np.ndarray) -> np.ndarray:
+    """Half-width of a lanelet at each point pair of its bounds, across the centreline.
+
+    c_i = (left_i + right_i) / 2 (the centreline), u_i = unit tangent of the centreline at
+    point i (the mean of its adjacent segment directions), n_i = u_i rotated a quarter turn;
+    h_i = |(left_i - right_i) . n_i| / 2: the bounds' offset perpendicular to the centreline,
+    the same on both sides since c_i is their midpoint. Frame-independent (a mirror flips n_i
+    and the sign inside the absolute value). Shape: [K, 2] each -> [K].
+    """
+    centre = 0.5 * (left + right)
+    seg = np.diff(centre, axis=0)
+    norm = np.linalg.norm(seg, axis=1, keepdims=True)
+    seg = np.where(norm > 1e-9, seg / np.maximum(norm, 1e-12), 0.0)
+    tangent = np.zeros_like(centre)
+    tangent[:-1] += seg
+    tangent[1:] += seg
+    tn = np.linalg.norm(tangent, axis=1, keepdims=True)
+    across = left - right
+    # A point with no defined tangent (a degenerate lanelet) keeps the plain distance.
+    perp = np.abs(across[:, 0] * -tangent[:, 1] + across[:, 1] * tangent[:, 0])
+    perp = np.where(tn[:, 0] > 1e-9, perp / np.maximum(tn[:, 0], 1e-12), 0.0)
+    plain = np.linalg.norm(across, axis=1)
+    return 0.5 * np.where(tn[:, 0] > 1e-9, perp, plain)
+
+
 def _bound_points(lanelet: ET.Element, bound: str, ctx: str) -> np.ndarray:
     elem = lanelet.find(bound)
     if elem is None:
@@ -638,7 +671,7 @@ def _parse_lanelets(lanelets: Sequence[ET.Element], name: str) -> dict:
             raise CommonRoadError(f"{ctx}: {field} ref '{r}' names no lanelet")
         return index[r.strip()]
 
-    centres, widths, limits, lefts, rights, succs = [], [], [], [], [], []
+    centres, widths, halves, limits, lefts, rights, succs, preds = [], [], [], [], [], [], [], []
     for e, ctx in zip(lanelets, labels, strict=True):
         left = _bound_points(e, "leftBound", ctx)
         right = _bound_points(e, "rightBound", ctx)
@@ -651,9 +684,9 @@ def _parse_lanelets(lanelets: Sequence[ET.Element], name: str) -> dict:
             raise CommonRoadError(f"{ctx}: leftBound and rightBound coincide (width 0)")
         centres.append(centre)
         widths.append(width)
+        halves.append(bound_half_widths(left, right))
         limits.append(_float(e, "speedLimit", ctx) if e.find("speedLimit") is not None else 0.0)
-        for p in e.findall("predecessor"):
-            ref(p, "predecessor", ctx)
+        preds.append([ref(p, "predecessor", ctx) for p in e.findall("predecessor")])
         succs.append([ref(s, "successor", ctx) for s in e.findall("successor")])
         side = []
         for field in ("adjacentLeft", "adjacentRight"):
@@ -678,10 +711,22 @@ def _parse_lanelets(lanelets: Sequence[ET.Element], name: str) -> dict:
     lane_xy = np.zeros((n_lanes, n_pts, 2))
     lane_valid = np.zeros((n_lanes, n_pts), dtype=bool)
     lane_succ = np.full((n_lanes, n_succ), -1, dtype=np.int64)
+    lane_half = np.zeros((n_lanes, n_pts, 2))
     for i, c in enumerate(centres):
         lane_xy[i, : len(c)] = c
         lane_valid[i, : len(c)] = True
+        lane_half[i, : len(c)] = halves[i][:, None]
         lane_succ[i, : len(succs[i])] = succs[i]
+    # An end with no link either way is where the recording's map stops (the road goes on).
+    has_pred = np.ones(n_lanes, dtype=bool)
+    has_succ = np.ones(n_lanes, dtype=bool)
+    has_pred[: len(preds)] = [bool(p) for p in preds]
+    has_succ[: len(succs)] = [bool(s) for s in succs]
+    for ss in succs:
+        has_pred[ss] = True
+    for pp in preds:
+        has_succ[pp] = True
+    lane_open = np.stack([~has_pred, ~has_succ], -1)  # padding: has_* True, so closed
     lane_xy[..., 1] = 0.0 - lane_xy[..., 1]  # CommonRoad y-left -> project y-right
     pad = n_lanes - len(lanelets)
     return {
@@ -689,6 +734,8 @@ def _parse_lanelets(lanelets: Sequence[ET.Element], name: str) -> dict:
         "lane_xy": lane_xy,
         "lane_valid": lane_valid,
         "lane_width": np.array(widths + [0.0] * pad),
+        "lane_half_width": lane_half,
+        "lane_open": lane_open,
         "lane_speed_limit": np.array(limits + [0.0] * pad),
         "lane_left": np.array(lefts + [-1] * pad, dtype=np.int64),
         "lane_right": np.array(rights + [-1] * pad, dtype=np.int64),

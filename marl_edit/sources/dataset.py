@@ -4,8 +4,11 @@ A window is ``history_steps + 1 + future_steps`` steps (default 1 s + now + 5 s 
 recording. Agent-centric samples put every real vehicle that is observed over the whole window at
 index 0 in turn; AV-centric samples keep the recording's agent 0. Each sample is moved to its
 ego's frame at "now" (ego at the origin heading +x), keeps the ``max_agents`` agents closest to
-the ego and the ``max_lanes`` lanes nearest to it, each lane clipped to its points within
-``lane_radius`` (+ one point either side).
+the ego and every lane within reach of it (``WindowConfig.reach_margin``: what the ego can
+drive to within the horizon at its speed; at most ``max_lanes``, the nearest, the index counts
+the rest), each clipped to its segments within reach. Successor and neighbour links between
+kept lanes survive (remapped); a lane end whose continuation was cut off is marked open
+(``Scenario.lane_open``).
 
 On disk a dataset is a folder:
 
@@ -63,7 +66,10 @@ from marl_edit.scenario import Scenario, ScenarioError
 from marl_edit.scenario import io as scenario_io
 
 FORMAT = "marl-edit-dataset"
-VERSION = 1
+VERSION = 3
+"""3: lanes ordered by distance to the ego's logged path for the ``max_lanes`` cap.
+2: windows carry ``lane_half_width`` / ``lane_open`` (the lanes' real extent, open ends),
+keep every lane within reach, and the index ``lanes_dropped``; a version-1 cache is rebuilt."""
 DATASET_FILES = frozenset(
     {"manifest.json", "windows.scn.safetensors", "index.safetensors", "edges.json"}
 )
@@ -72,6 +78,12 @@ HELDOUT_HASHES = Path(__file__).resolve().parents[1] / "assets" / "heldout_sha25
 """SHA-256 of every NGSIM ``heldout/`` file (written by ``python tools/heldout_hashes.py``)."""
 HELDOUT_HASHES_FORMAT = "marl-edit-heldout-sha256"
 HELDOUT_HASHES_VERSION = 1
+
+
+INDEX_FIELDS = ("source", "start", "ego", "origin", "lanes_dropped")
+PATH_STRIDE = 5
+"""Steps between the ego's logged positions that order the lanes for the ``max_lanes`` cap."""
+"""Per-window tensors of ``index.safetensors``."""
 
 
 class Split(enum.Enum):
@@ -111,10 +123,17 @@ class WindowConfig:
     centric: Centric = Centric.AGENT
     max_agents: int = 32
     """Agents kept per sample (ego included), the closest to the ego at now."""
-    max_lanes: int = 32
-    """Lanes kept per sample, the nearest to the ego at now."""
+    max_lanes: int = 64
+    """Cap on the lanes kept per sample: of the lanes within reach (see ``reach_margin``) the
+    nearest to the ego at now; the index records how many a window dropped (``lanes_dropped``)."""
     lane_radius: float = 100.0
-    """Lane points farther than this from the ego at now are clipped [m]."""
+    """Smallest reach [m]: lanes with a point within this of the ego at now are kept, and their
+    points beyond it clipped (the reach grows with the ego's speed, see ``reach_margin``)."""
+    reach_margin: float = 30.0
+    """The reach is max(lane_radius, v_now * future time + reach_margin) [m]: every lane the
+    ego can get to within the horizon at its speed now (path length >= straight distance, so
+    the ball holds every lane reachable along successors and neighbours), plus a margin for
+    speeding up and for the box."""
     normalize: bool = True
     """Move each sample to its ego frame at now."""
     min_speed: float = 0.0
@@ -124,6 +143,7 @@ class WindowConfig:
         for name in ("history_steps", "future_steps", "stride", "max_agents", "max_lanes"):
             check_int(f"WindowConfig.{name}", getattr(self, name), int(name != "history_steps"))
         check_number("WindowConfig.lane_radius", self.lane_radius, low=0.0)
+        check_number("WindowConfig.reach_margin", self.reach_margin, low=0.0, strict=False)
         check_number("WindowConfig.min_speed", self.min_speed, low=0.0, strict=False)
         if not isinstance(self.centric, Centric):
             raise ValueError(f"WindowConfig.centric must be a Centric, got {self.centric!r}")
@@ -141,10 +161,27 @@ def split_of(path: str | os.PathLike) -> Split:
 
 
 # ----------------------------------------------------------------------------- windowing
+def _segment_distance(lane_xy: torch.Tensor, lane_valid: torch.Tensor, xy: torch.Tensor):
+    """Distance from each point to each lane segment (inf on padding; one-point lanes: to the
+    point). d = |p - (a + clamp((p - a) . (b - a) / |b - a|^2, 0, 1) (b - a))|.
+    lane_xy [L, P, 2], lane_valid [L, P], xy [C, 2] -> [C, L, max(P - 1, 1)]."""
+    if lane_xy.shape[1] < 2:
+        d = (lane_xy[None] - xy[:, None, None]).norm(dim=-1)
+        return torch.where(lane_valid[None], d, torch.full_like(d, torch.inf))
+    a, b = lane_xy[:, :-1], lane_xy[:, 1:]  # [L, Q, 2]
+    ab = b - a
+    rel = xy[:, None, None] - a[None]  # [C, L, Q, 2]
+    u = (rel * ab).sum(-1) / (ab * ab).sum(-1).clamp(min=1e-12)
+    d = (rel - u.clamp(0, 1)[..., None] * ab).norm(dim=-1)
+    ok = lane_valid[:, :-1] & lane_valid[:, 1:]
+    return torch.where(ok[None], d, torch.full_like(d, torch.inf))
+
+
 def cut_windows(recording: Scenario, cfg: WindowConfig = WindowConfig()) -> tuple[Scenario, dict]:
     """Cut one recording (B = 1) into samples; returns (windows, index tensors).
 
-    Index: ``start [W]``, ``ego [W]`` (agent row in the recording), ``origin [W, 3]``.
+    Index: ``start [W]``, ``ego [W]`` (agent row in the recording), ``origin [W, 3]``,
+    ``lanes_dropped [W]`` (lanes within reach left out by ``max_lanes``; 0 when none).
     Returns an empty-batch result (``None``, {}) when no window fits.
     """
     if recording.batch_size != 1:
@@ -195,16 +232,36 @@ def cut_windows(recording: Scenario, cfg: WindowConfig = WindowConfig()) -> tupl
     ego_yaw = rec.agent_yaw[0, ego_idx, now]
     origin = torch.cat([ego_now, ego_yaw[:, None]], -1)  # [C, 3]
 
-    # lanes: nearest max_lanes to the ego, each clipped to points within lane_radius
+    # lanes: every lane within reach of the ego (at most max_lanes, the nearest), each clipped
+    # to its points within reach
     lane_xy, lane_valid = rec.lane_xy[0], rec.lane_valid[0]  # [L, P, 2], [L, P]
     L, P = lane_valid.shape
-    dist = (lane_xy[None] - ego_now[:, None, None]).norm(dim=-1)  # [C, L, P]
-    dist = torch.where(lane_valid[None], dist, torch.full_like(dist, torch.inf))
-    near = dist <= cfg.lane_radius  # [C, L, P]
-    lane_key = torch.where(
-        near.any(-1), dist.min(-1).values, torch.full_like(dist[..., 0], torch.inf)
-    )
-    n_lanes = min(cfg.max_lanes, L)
+    v_now = rec.agent_speed[0, ego_idx, now].abs()
+    reach = torch.clamp(v_now * (cfg.future_steps * rec.dt) + cfg.reach_margin, min=cfg.lane_radius)
+    dist = _segment_distance(lane_xy, lane_valid, ego_now)  # [C, L, P - 1]
+    near_seg = dist <= reach[:, None, None]
+    # a point is kept if a segment next to it is within reach (single-point lanes: the point)
+    near = torch.zeros(C, L, P, dtype=torch.bool, device=rec.device)
+    if P > 1:
+        near[..., :-1] |= near_seg
+        near[..., 1:] |= near_seg
+    else:
+        near = dist <= reach[:, None, None]
+    in_reach = near.any(-1)
+    # Order (for the max_lanes cap) by the distance to the ego's logged path from now to the
+    # end of the window, sampled every PATH_STRIDE steps: the lanes it drives on come before the
+    # ones it only passes near now.
+    path_key = dist.min(-1).values  # [C, L]: from the ego now
+    valid_all = rec.agent_valid[0]
+    for k in range(PATH_STRIDE, cfg.future_steps + 1, PATH_STRIDE):
+        tk = (now + k).clamp(max=T - 1)
+        dk = _segment_distance(lane_xy, lane_valid, xy_all[ego_idx, tk]).min(-1).values
+        ok = valid_all[ego_idx, tk][:, None]
+        path_key = torch.where(ok, torch.minimum(path_key, dk), path_key)
+    lane_key = torch.where(in_reach, path_key, torch.full_like(path_key, torch.inf))
+    n_reach = in_reach.sum(-1)  # [C]
+    n_lanes = max(1, min(cfg.max_lanes, int(n_reach.max())))
+    lanes_dropped = (n_reach - n_lanes).clamp(min=0)
     lane_order = lane_key.argsort(-1)[:, :n_lanes]  # [C, Lk]
     lane_ok = torch.isfinite(lane_key.gather(1, lane_order))
     near_k = near.gather(1, lane_order[..., None].expand(-1, -1, P))  # [C, Lk, P]
@@ -212,13 +269,12 @@ def cut_windows(recording: Scenario, cfg: WindowConfig = WindowConfig()) -> tupl
     first = torch.where(near_k, pidx, P).min(-1).values
     last = torch.where(near_k, pidx, -1).max(-1).values
     n_pts = lane_valid.sum(-1)[lane_order]  # [C, Lk]
-    first = (first - 1).clamp(min=0)
-    last = torch.minimum(last + 1, n_pts - 1)
     count = torch.where(lane_ok, last - first + 1, torch.zeros_like(first)).clamp(min=0)
     P2 = max(2, int(count.max()))
     src = (first[..., None] + torch.arange(P2, device=rec.device)).clamp(max=P - 1)  # [C, Lk, P2]
     l_xy = lane_xy[lane_order[..., None], src]  # [C, Lk, P2, 2]
     l_valid = (torch.arange(P2, device=rec.device) < count[..., None]) & lane_ok[..., None]
+    l_half = rec.lane_half_width[0][lane_order[..., None], src] * l_valid[..., None]
     # topology remapped to the kept subset (-1 where the neighbour was dropped)
     remap = torch.full((C, L + 1), -1, dtype=torch.long, device=rec.device)
     kept_new = torch.where(lane_ok, torch.arange(n_lanes, device=rec.device).expand(C, -1), -1)
@@ -232,6 +288,26 @@ def cut_windows(recording: Scenario, cfg: WindowConfig = WindowConfig()) -> tupl
     l_left = torch.where(lane_ok, topo(rec.lane_left[0]), -1)
     l_right = torch.where(lane_ok, topo(rec.lane_right[0]), -1)
     l_succ = torch.where(lane_ok[..., None], topo(rec.lane_succ[0]), -1)
+    # open ends: the window's map stops where the lane goes on (clipped points, or the lanes it
+    # leads to / comes from dropped), or where the recording's map already stopped
+    rec_succ = rec.lane_succ[0]
+    had_pred = torch.zeros(L + 1, dtype=torch.bool, device=rec.device)
+    had_pred[torch.where(rec_succ >= 0, rec_succ, L).reshape(-1)] = True
+    has_pred = torch.zeros(C, n_lanes + 1, dtype=torch.bool, device=rec.device)
+    has_pred.scatter_(1, torch.where(l_succ >= 0, l_succ, n_lanes).reshape(C, -1), True)
+    lost_pred = had_pred[lane_order] & ~has_pred[:, :n_lanes]
+    lost_succ = (rec_succ[lane_order] >= 0).any(-1) & ~(l_succ >= 0).any(-1)
+    rec_open = rec.lane_open[0][lane_order]  # [C, Lk, 2]
+    l_open = (
+        torch.stack(
+            [
+                rec_open[..., 0] | (first > 0) | lost_pred,
+                rec_open[..., 1] | (last < n_pts - 1) | lost_succ,
+            ],
+            -1,
+        )
+        & lane_ok[..., None]
+    )
     l_width = rec.lane_width[0][lane_order] * lane_ok
     l_limit = rec.lane_speed_limit[0][lane_order] * lane_ok
 
@@ -260,6 +336,8 @@ def cut_windows(recording: Scenario, cfg: WindowConfig = WindowConfig()) -> tupl
         lane_xy=l_xy,
         lane_valid=l_valid,
         lane_width=l_width,
+        lane_half_width=l_half,  # rotations and shifts leave distances as they are
+        lane_open=l_open,
         lane_speed_limit=l_limit,
         lane_left=l_left,
         lane_right=l_right,
@@ -273,7 +351,8 @@ def cut_windows(recording: Scenario, cfg: WindowConfig = WindowConfig()) -> tupl
             for a, b in zip(ego_idx.tolist(), t0.tolist(), strict=True)
         ),
     )
-    return windows, {"start": t0, "ego": ego_idx, "origin": origin}
+    index = {"start": t0, "ego": ego_idx, "origin": origin, "lanes_dropped": lanes_dropped}
+    return windows, index
 
 
 # ----------------------------------------------------------------------------- building
@@ -437,6 +516,8 @@ class Dataset:
     ego: torch.Tensor  # [W]
     origin: torch.Tensor  # [W, 3]
     manifest: dict
+    lanes_dropped: torch.Tensor | None = None
+    """[W] lanes within reach that ``max_lanes`` left out of each window."""
 
     @property
     def split(self) -> Split:
@@ -589,13 +670,13 @@ def _write(
 ) -> Dataset:
     """Stack the (windows, index) cuts of each source, write them into a fresh temporary folder
     and move it to ``out``. On any exception the temporary folder is removed."""
-    batches, index = [], {"source": [], "start": [], "ego": [], "origin": []}
+    batches, index = [], {k: [] for k in INDEX_FIELDS}
     for i, (win, idx) in enumerate(cuts):
         if win is None:
             continue
         batches.append(win)
         index["source"].append(torch.full_like(idx["start"], i))
-        for k in ("start", "ego", "origin"):
+        for k in INDEX_FIELDS[1:]:
             index[k].append(idx[k])
     if not batches:
         raise DatasetError(f"{out.given}: no window fits in any source")
@@ -719,11 +800,20 @@ def load(path: str | os.PathLike, *, split: Split | None = None) -> Dataset:
         idx = load_file(str(ipath))
     except Exception as e:  # noqa: BLE001 - safetensors raises its own and OS errors
         raise DatasetError(f"{ipath}: not a readable safetensors file ({e})") from None
-    for k in ("source", "start", "ego", "origin"):
+    for k in INDEX_FIELDS:
         if k not in idx:
             raise DatasetError(f"{ipath}: field '{k}' is missing")
         if idx[k].shape[0] != windows.batch_size:
             raise DatasetError(
                 f"{ipath}: field '{k}' has {idx[k].shape[0]} rows for {windows.batch_size} windows"
             )
-    return Dataset(path, windows, idx["source"], idx["start"], idx["ego"], idx["origin"], manifest)
+    return Dataset(
+        path,
+        windows,
+        idx["source"],
+        idx["start"],
+        idx["ego"],
+        idx["origin"],
+        manifest,
+        idx["lanes_dropped"],
+    )

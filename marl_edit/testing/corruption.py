@@ -21,12 +21,16 @@ MASKED_FLOAT_FIELDS = (
     "agent_size",
     "lane_xy",
     "lane_width",
+    "lane_half_width",
     "lane_speed_limit",
     "region_box",
 )
 """Float fields whose values must be finite where their masks (:func:`real_mask`) are True."""
 POSITIVE_FIELDS = ("agent_size", "lane_width", "region_box")
 """Fields whose real entries must be > 0 (the region box's length and width only)."""
+NON_NEGATIVE_FIELDS = ("lane_half_width",)
+"""Fields whose real entries must be >= 0 (0 is allowed: a lane's boundary may touch its
+centreline where two lanes merge)."""
 INDEX_FIELDS = ("lane_left", "lane_right", "lane_succ")
 """Lane-index fields: -1 or a lane index."""
 
@@ -41,6 +45,7 @@ def real_mask(sc: Scenario, field: str) -> torch.Tensor:
         "agent_size": exists[..., None].expand_as(sc.agent_size),
         "lane_xy": sc.lane_valid[..., None].expand_as(sc.lane_xy),
         "lane_width": sc.lane_valid.any(-1),
+        "lane_half_width": sc.lane_valid[..., None].expand_as(sc.lane_half_width),
         "lane_speed_limit": sc.lane_valid.any(-1),
         "region_box": sc.region_valid[..., None].expand_as(sc.region_box),
     }

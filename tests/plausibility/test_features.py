@@ -84,3 +84,12 @@ def test_mirror_flips_lateral_features():
     torch.testing.assert_close(b.agents[..., :2], a.agents[..., :2] * flip)
     torch.testing.assert_close(b.agents[..., 3], -a.agents[..., 3])
     assert math.isclose(b.origin[0, 2].item(), -0.1)
+
+
+def test_mirror_swaps_the_lanes_left_and_right_extents():
+    sc = make_scenario([AgentSpec(0.0, 4.0, speed=10.0)])
+    half = sc.lane_half_width.clone()
+    half[..., 0] = 1.0  # narrower on the left
+    m = mirror_y(sc.replace(lane_half_width=half))
+    assert torch.equal(m.lane_half_width[..., 1], half[..., 0])
+    assert torch.equal(m.lane_half_width[..., 0], half[..., 1])

@@ -153,7 +153,7 @@ def test_truncated_file(tmp_path):
 
 
 @pytest.mark.parametrize(
-    ("key", "value"), [("format", "something-else"), ("version", "2"), ("format", None)]
+    ("key", "value"), [("format", "something-else"), ("version", "3"), ("format", None)]
 )
 def test_wrong_format_or_version_metadata(tmp_path, key, value):
     tensors, meta = good_parts(make_scene())
@@ -238,3 +238,37 @@ def test_good_hand_written_file_loads(tmp_path):
     tensors, meta = good_parts(scene)
     back = load(write(tmp_path, tensors, meta))
     assert all(torch.equal(getattr(back, k), getattr(scene, k)) for k in FIELDS)
+
+
+def test_version_1_file_loads_with_the_old_drivable_area(tmp_path):
+    """A version-1 file (no lane_half_width / lane_open) still loads: constant strips of its
+    lane_width and closed ends, which is what version 1 meant."""
+    scene = make_scene()
+    tensors, meta = good_parts(scene)
+    for k in ("lane_half_width", "lane_open"):
+        del tensors[k]
+    meta["version"] = "1"
+    got = load(write(tmp_path, tensors, meta))
+    want = (scene.lane_width / 2)[:, :, None, None] * scene.lane_valid[..., None]
+    assert torch.equal(got.lane_half_width, want.expand(-1, -1, -1, 2))
+    assert not got.lane_open.any()
+
+
+def test_version_2_needs_the_extent(tmp_path):
+    tensors, meta = good_parts(make_scene())
+    del tensors["lane_half_width"]
+    expect_load_error(write(tmp_path, tensors, meta), "field 'lane_half_width' is missing")
+
+
+def test_extent_round_trip_and_negative_refused(tmp_path):
+    scene = make_scene()
+    half = scene.lane_half_width.clone()
+    half[0, 0, 1, 0] = 0.7
+    opened = scene.lane_open.clone()
+    opened[1, 0, 1] = True
+    scene = scene.replace(lane_half_width=half, lane_open=opened)
+    got = load(save(scene, tmp_path / "x.scn.safetensors"))
+    assert torch.equal(got.lane_half_width, half) and torch.equal(got.lane_open, opened)
+    half[0, 0, 1, 0] = -0.1
+    with pytest.raises(ScenarioError, match="lane_half_width' must be >= 0"):
+        scene.replace(lane_half_width=half).validate()

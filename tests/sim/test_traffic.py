@@ -148,3 +148,14 @@ def test_the_log_following_planner_reproduces_a_curving_log():
     err = (r.ego[..., :2] - batch.agent_xy[:, 0, t0:]).norm(dim=-1)
     assert err.max() < 0.5, err.max()
     assert not r.collided.any() and not r.went_offroad.any()
+
+
+def test_a_logged_platoon_closer_than_idm_likes_is_not_braked_for_nothing():
+    # two cars 8 m apart at 20 m/s (IDM wants 10 + 1.5 * 20 = 40 m): that is what happened, and
+    # with the AV in another lane nobody is off their log, so replay-IDM is the log exactly
+    agents = [AgentSpec(0.0, 0.0, speed=20.0), AgentSpec(30.0, 4.0, speed=20.0),
+              AgentSpec(38.0, 4.0, speed=20.0)]  # fmt: skip
+    sc = make_scenario(agents, steps=51)
+    a = rollout(sc, IDMPlanner(enable_lane_change=False), traffic="replay")
+    b = rollout(sc, IDMPlanner(enable_lane_change=False), traffic="replay-idm")
+    assert torch.equal(a.agent_state, b.agent_state)

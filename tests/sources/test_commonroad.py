@@ -842,3 +842,46 @@ def test_paths_that_are_not_files(tmp_path):
     with pytest.raises(CommonRoadError, match="no file matches"):
         cr.load_dir(tmp_path / "scene.xml")
     assert issubclass(CommonRoadError, MarlEditError)
+
+
+# ----------------------------------------------------------------------------- real boundaries
+def test_bounds_give_per_point_half_widths_and_open_ends(tmp_path):
+    """A lanelet narrowing from 4 m to 2 m keeps that shape (not its 3 m mean width), and its
+    ends with no link are open (the map stops there)."""
+    body = _lanelet(
+        10,
+        [(0, 2), (10, 2), (20, 1)],
+        [(0, -2), (10, -2), (20, -1)],
+        '<successor ref="11"/>',
+    ) + _lanelet(11, [(20, 1), (30, 1)], [(20, -1), (30, -1)], '<predecessor ref="10"/>')
+    f = cr.parse_file(_write(tmp_path, "narrow.xml", _root("2018b", body)))
+    _close(f.lane_half_width[0, :, 0], [2, 2, 1])
+    _close(f.lane_half_width[0, :, 1], [2, 2, 1])
+    _close(f.lane_half_width[1, :2, 0], [1, 1])
+    assert f.lane_open.tolist() == [[True, False], [False, True]]
+
+
+def test_half_width_is_taken_across_the_centreline():
+    """Bound pairs offset along the lane (skewed) give the perpendicular half-width."""
+    left = np.array([[0.0, 2.0], [10.0, 2.0]])
+    right = np.array([[1.0, -2.0], [11.0, -2.0]])
+    _close(cr.bound_half_widths(left, right), [2.0, 2.0])
+
+
+def test_logged_vehicles_stay_on_the_real_drivable_area():
+    """NGSIM US-101 held-out (evaluation only: a rate is measured, nothing is fitted): with the
+    lanelets' real bounds and open map ends, at most 0.2 % of logged vehicle steps and 5 % of
+    vehicles have a box corner off the road (0.5 m tolerance)."""
+    _need_data()
+    from marl_edit.sim import rules
+
+    files = sorted((DATA / "heldout").glob("USA_US101-*.xml"))[:2]
+    if not files:
+        pytest.skip(f"no USA_US101-*.xml under {DATA / 'heldout'}")
+    vs = cs = va = ca = 0
+    for f in files:
+        r = rules.offroad(cr.load(f, ego="longest"))
+        v = r.violated & r.checked
+        vs, cs = vs + int(v.sum()), cs + int(r.checked.sum())
+        va, ca = va + int(v.any(-1).sum()), ca + int(r.checked.any(-1).sum())
+    assert vs / cs <= 0.002 and va / ca <= 0.05, (vs / cs, va / ca)

@@ -513,3 +513,71 @@ def test_load_refuses_broken_folders(tmp_path):
     (out / "index.safetensors").write_bytes(b"garbage")
     with pytest.raises(D.DatasetError, match="index.safetensors: not a readable safetensors"):
         D.load(out)
+
+
+def _chain_recording(n_lanelets=60, seg=4.0, speed=15.0, steps=61):
+    """One straight road cut into ``n_lanelets`` short lanelets of ``seg`` m, each the single
+    successor of the one before (like NGSIM's 10-25 m lanelets, only shorter), the ego in the
+    middle at ``speed``."""
+    from marl_edit.scenario import Scenario
+
+    xs = torch.arange(n_lanelets, dtype=torch.float64) * seg - n_lanelets * seg / 2
+    lane_xy = torch.stack([torch.stack([xs, xs + seg], -1), torch.zeros(n_lanelets, 2)], -1)
+    succ = torch.arange(1, n_lanelets + 1)
+    succ[-1] = -1
+    road = {
+        "lane_xy": lane_xy[None],
+        "lane_valid": torch.ones(1, n_lanelets, 2, dtype=torch.bool),
+        "lane_width": torch.full((1, n_lanelets), 3.6, dtype=torch.float64),
+        "lane_speed_limit": torch.zeros(1, n_lanelets, dtype=torch.float64),
+        "lane_left": torch.full((1, n_lanelets), -1),
+        "lane_right": torch.full((1, n_lanelets), -1),
+        "lane_succ": succ[None, :, None],
+    }
+    sc = make_scenario([AgentSpec(-10.0, 0.0, speed=speed)], road, steps=steps, t_now=10)
+    assert isinstance(sc, Scenario)
+    return sc.replace(scenario_id=("chain",))
+
+
+def _reachable_length(win, b: int, lane: int) -> float:
+    """Arc length along successors (first successor) from ``lane`` in window ``b``."""
+    total, seen = 0.0, set()
+    while lane >= 0 and lane not in seen:
+        seen.add(lane)
+        total += float(win.lane_length[b, lane])
+        lane = int(win.lane_succ[b, lane, 0])
+    return total
+
+
+def test_window_keeps_every_lane_within_reach_and_its_successor_links():
+    """A successor chain longer than the old 32-nearest-lanelets cut: the window keeps it
+    connected over the whole horizon (v * 5 s = 75 m ahead), and the far ends are open."""
+    rec = _chain_recording()
+    cfg = D.WindowConfig(history_steps=10, future_steps=50, centric=D.Centric.AV)
+    win, idx = D.cut_windows(rec, cfg)
+    assert win.num_lanes > 32 and int(idx["lanes_dropped"].max()) == 0
+    ego_lane = int(
+        (
+            (win.lane_xy[0, :, 0, 0] <= 0) & (win.lane_xy[0, :, 1, 0] > 0) & win.lane_valid[0, :, 0]
+        ).nonzero()[0]
+    )
+    ahead = _reachable_length(win, 0, ego_lane)
+    assert ahead >= 15.0 * 5.0, ahead
+    # with a cap of 32 lanes (the old budget, which by distance to the AV now stopped at about
+    # 16 lanelets x 4 m = 64 m ahead) the cut keeps the lanes along the AV's logged path, so
+    # the road ahead stays connected and the lanes behind it are what is dropped
+    capped = D.WindowConfig(history_steps=10, future_steps=50, centric=D.Centric.AV, max_lanes=32)
+    win32, idx32 = D.cut_windows(rec, capped)
+    lane32 = int(
+        (
+            (win32.lane_xy[0, :, 0, 0] <= 0)
+            & (win32.lane_xy[0, :, 1, 0] > 0)
+            & win32.lane_valid[0, :, 0]
+        ).nonzero()[0]
+    )
+    assert _reachable_length(win32, 0, lane32) >= 15.0 * 5.0
+    assert int(idx32["lanes_dropped"][0]) > 0
+    assert float(win32.lane_xy[0, :, 0, 0][win32.lane_valid[0, :, 0]].min()) > -40.0
+    # the window's map ends where the chain was cut: open there, and successor-less
+    last = (win.lane_succ[0, :, 0] < 0) & win.lane_valid[0, :, 0]
+    assert win.lane_open[0, last, 1].all()
