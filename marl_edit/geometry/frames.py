@@ -38,3 +38,16 @@ def to_local(xy: torch.Tensor, origin: torch.Tensor, yaw: torch.Tensor) -> torch
 def to_world(xy: torch.Tensor, origin: torch.Tensor, yaw: torch.Tensor) -> torch.Tensor:
     """Inverse of :func:`to_local`: origin + R(yaw) xy."""
     return origin + unrotate(xy, torch.cos(yaw), torch.sin(yaw))
+
+
+def pairwise_local(xy: torch.Tensor, yaw: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Every point in every pose's frame: (x, y)[..., n, m] = R(-yaw_n) (xy_m - xy_n).
+
+    xy [..., N, 2], yaw [..., N] -> two tensors [..., N, N]. The same rotation as
+    :func:`to_local`, without materialising the [..., N, N, 2] pair table (cos / sin once per
+    pose, fused multiply-adds): the leader search of replay-IDM traffic runs it every step.
+    """
+    c, s = torch.cos(yaw)[..., None], torch.sin(yaw)[..., None]
+    dx = xy[..., None, :, 0] - xy[..., :, None, 0]
+    dy = xy[..., None, :, 1] - xy[..., :, None, 1]
+    return torch.addcmul(c * dx, s, dy), torch.addcmul(c * dy, s, dx, value=-1)

@@ -34,7 +34,7 @@ import enum
 
 import torch
 
-from marl_edit.geometry import to_local
+from marl_edit.geometry.frames import pairwise_local
 from marl_edit.sim.idm import IDMParams
 
 
@@ -83,10 +83,7 @@ def leaders(
     closing speed dv [B, N] [m/s], has_leader [B, N]).
     """
     B, N, _ = state.shape
-    rel = to_local(
-        state[:, None, :, :2], state[:, :, None, :2], state[:, :, None, 2]
-    )  # [B, N, N, 2]
-    x, y = rel[..., 0], rel[..., 1]
+    x, y = pairwise_local(state[..., :2], state[..., 2])  # m in n's frame: [B, N (n), N (m)]
     half_w = size[..., 1] / 2
     overlap = y.abs() <= half_w[:, :, None] + half_w[:, None, :]
     eye = torch.eye(N, dtype=torch.bool, device=state.device)

@@ -46,3 +46,15 @@ def test_invalid_steps_leave_the_bounds_empty():
     box[..., 3:] = 2.0
     x0, y0, x1, y1 = swept_bounds(box, torch.zeros(1, 1, 4, dtype=torch.bool), 2)
     assert (x0 > x1).all() and (y0 > y1).all()
+
+
+def test_pairwise_local_is_to_local_of_every_pair():
+    from marl_edit.geometry import to_local
+    from marl_edit.geometry.frames import pairwise_local
+
+    g = torch.Generator().manual_seed(1)
+    xy, yaw = 50 * torch.randn(3, 5, 2, generator=g), torch.randn(3, 5, generator=g)
+    x, y = pairwise_local(xy, yaw)
+    ref = to_local(xy[:, None, :, :], xy[:, :, None, :], yaw[:, :, None])
+    assert torch.allclose(x, ref[..., 0], atol=1e-4) and torch.allclose(y, ref[..., 1], atol=1e-4)
+    assert torch.equal(x.diagonal(dim1=1, dim2=2), torch.zeros(3, 5))
