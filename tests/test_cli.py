@@ -170,8 +170,7 @@ def test_dotted_overrides_reach_the_config(capsys):
 def test_device_cuda_is_refused_without_cuda(tmp_path, capsys, monkeypatch):
     import torch
 
-    if torch.cuda.is_available():
-        pytest.skip("CUDA is available here: --device cuda is accepted")
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)  # also on a GPU machine
     monkeypatch.setenv("MARL_EDIT_CACHE", str(tmp_path))
     assert main(["simulate", "--device", "cuda", "--n", "1", "--quiet"]) == 2
     err = _one_line(capsys.readouterr().err)

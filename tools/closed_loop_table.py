@@ -23,6 +23,7 @@ from pathlib import Path
 
 import torch
 
+from marl_edit.errors import MarlEditError
 from marl_edit.planners import IDMPlanner, LogFollowingPlanner
 from marl_edit.scenario import Scenario
 from marl_edit.sim import TrafficMode, rollout
@@ -65,10 +66,13 @@ def main() -> None:
     if root is None:
         raise SystemExit("no NGSIM data: set MARL_EDIT_DATA or pass --data")
     t0 = time.perf_counter()
-    sets = {
-        "agent-centric, ego >= 2 m/s": windows(root, D.Centric.AGENT, 2.0),
-        "AV-centric": windows(root, D.Centric.AV, 0.0),
-    }
+    try:
+        sets = {
+            "agent-centric, ego >= 2 m/s": windows(root, D.Centric.AGENT, 2.0),
+            "AV-centric": windows(root, D.Centric.AV, 0.0),
+        }
+    except MarlEditError as e:
+        raise SystemExit(f"closed_loop_table: {e}") from None
     rows = []
     print(f"{'windows':<28} {'planner':<7} {'traffic':<11} {'n':>5} "
           f"{'collision':>16} {'at fault':>16} {'off road':>16}")  # fmt: skip

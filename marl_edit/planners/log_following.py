@@ -55,7 +55,7 @@ class LogFollowingPlanner:
         xy = xy.gather(2, order[..., None].expand_as(xy))
         width = torch.full(xy.shape[:2], PATH_WIDTH, dtype=xy.dtype, device=xy.device)
         path = L.LaneGeometry.from_lanes(xy, valid.gather(2, order), width)
-        path_s = log_path(scenario.agent_xy, scenario.agent_valid).s[:, 0]
+        path_s = log_path(scenario.agent_xy, scenario.agent_valid)[:, 0]
         speed = scenario.agent_speed[:, 0] * scenario.agent_valid[:, 0]
         if mask is None or self.path is None:
             self.path, self.path_s, self.speed = path, path_s, speed

@@ -33,7 +33,7 @@ from marl_edit.sim.collision import overlap_with
 from marl_edit.sim.contact import classify
 from marl_edit.sim.observation import KinematicsConfig, kinematics_observation
 from marl_edit.sim.planner import ActionKind, Observation
-from marl_edit.sim.traffic import LogPath, TrafficMode, log_path, replay_idm_step
+from marl_edit.sim.traffic import TrafficMode, log_path, replay_idm_step
 
 
 @dataclasses.dataclass(frozen=True)
@@ -96,6 +96,8 @@ class SimState:
     current step when IDM made it brake). Shape: [B, N]."""
     meta: C.MetaActionState | None
     """Targets of a meta-action planner (``config.action_kind`` META), else None. [B, 1] each."""
+    meta_speeds: torch.Tensor | None
+    """``config.target_speeds`` as a tensor (META planners), built once. Shape: [S]."""
     collided: torch.Tensor
     """The AV has collided (and stopped). Shape: [B]."""
     first_collision: torch.Tensor
@@ -222,12 +224,12 @@ def reset(
     log_idm = ~reactive_mask & (traffic is TrafficMode.REPLAY_IDM)
     log_idm[:, 0] = False
     reactive_mask = reactive_mask & valid
-    path_s = log_path(sc.agent_xy, sc.agent_valid).s
+    path_s = log_path(sc.agent_xy, sc.agent_valid)
     # desired speed: the speed at t_now, capped by the lane's limit (IDMVehicle.acceleration)
     limit = L.gather_lane(sc.lane_speed_limit, lanes_all)
     speed0 = state[..., 3].clamp(min=0)
     speed0 = torch.where(limit > 0, torch.minimum(speed0, limit), speed0)
-    meta = None
+    meta = ts = None
     if config.action_kind is ActionKind.META:
         ts = torch.tensor(config.target_speeds, dtype=sc.dtype, device=dev)
         meta = C.init_meta_state(state[:, :1, 3], ego_lane[:, None], ts)
@@ -256,6 +258,7 @@ def reset(
         log_path_s=path_s,
         log_s=path_s[:, :, sc.t_now],
         meta=meta,
+        meta_speeds=ts if meta is not None else None,
         collided=torch.zeros(B, dtype=torch.bool, device=dev),
         first_collision=torch.full((B,), -1, dtype=torch.long, device=dev),
         collided_with=zeros.clone(),
@@ -445,7 +448,7 @@ def step(state: SimState, action: torch.Tensor) -> tuple[SimState, StepInfo]:
     agents = state.agent_state
     meta = state.meta
     if state.config.action_kind is ActionKind.META:
-        ts = torch.tensor(state.config.target_speeds, dtype=sc.dtype, device=sc.device)
+        ts = state.meta_speeds
         meta, acc, steer = C.meta_action_control(
             geom,
             sc.lane_left,
@@ -468,13 +471,13 @@ def step(state: SimState, action: torch.Tensor) -> tuple[SimState, StepInfo]:
         next_state, next_valid, r_lane, r_target = _reactive_step(state, next_state, next_valid)
     log_s = state.log_s
     if state.any_log_idm:
-        moved, moved_valid, moved_s = replay_idm_step(
+        moved, moved_s = replay_idm_step(
             sc.agent_xy,
             sc.agent_yaw,
-            sc.agent_speed,
-            sc.agent_valid,
-            LogPath(state.log_path_s),
+            state.log_path_s,
             sc.t_now + state.step + 1,
+            next_state,
+            next_valid,
             agents,
             state.agent_valid,
             sc.agent_size,
@@ -485,7 +488,6 @@ def step(state: SimState, action: torch.Tensor) -> tuple[SimState, StepInfo]:
         )
         m = state.log_idm
         next_state = torch.where(m[..., None], moved, next_state)
-        next_valid = torch.where(m, moved_valid, next_valid)
         log_s = torch.where(m, moved_s, log_s)
     next_state = next_state.clone()
     next_state[:, 0] = ego_next

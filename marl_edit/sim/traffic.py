@@ -29,7 +29,6 @@ scenarios.
 
 from __future__ import annotations
 
-import dataclasses
 import enum
 
 import torch
@@ -49,25 +48,17 @@ class TrafficMode(enum.Enum):
     """Logged path and schedule, IDM braking for a leader on the path."""
 
 
-@dataclasses.dataclass(frozen=True)
-class LogPath:
-    """The logged paths of every agent as arc lengths, for replay-IDM. Shapes [B, N, T]."""
-
-    s: torch.Tensor
-    """Arc length along the agent's own logged path at each step [m] (flat over invalid steps)."""
-
-
-def log_path(agent_xy: torch.Tensor, agent_valid: torch.Tensor) -> LogPath:
+def log_path(agent_xy: torch.Tensor, agent_valid: torch.Tensor) -> torch.Tensor:
     """S(t) = sum_{k < t} |p(k + 1) - p(k)| over steps whose both ends are valid.
 
     agent_xy [B, N, T, 2], agent_valid [B, N, T]. Computed in float64 and returned in the
-    input's dtype.
+    input's dtype. Shape: [B, N, T] [m] (flat over invalid steps).
     """
     xy = agent_xy.double()
     step = (xy[..., 1:, :] - xy[..., :-1, :]).norm(dim=-1)
     step = torch.where(agent_valid[..., 1:] & agent_valid[..., :-1], step, torch.zeros_like(step))
     s = torch.cat([torch.zeros_like(step[..., :1]), torch.cumsum(step, -1)], -1)
-    return LogPath(s.to(agent_xy.dtype))
+    return s.to(agent_xy.dtype)
 
 
 def leaders(
@@ -108,10 +99,10 @@ def _at(x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
 def replay_idm_step(
     agent_xy: torch.Tensor,
     agent_yaw: torch.Tensor,
-    agent_speed: torch.Tensor,
-    agent_valid: torch.Tensor,
-    path: LogPath,
+    path_s: torch.Tensor,
     t_next: torch.Tensor,
+    logged_next: torch.Tensor,
+    valid_next: torch.Tensor,
     state: torch.Tensor,
     valid: torch.Tensor,
     size: torch.Tensor,
@@ -119,22 +110,21 @@ def replay_idm_step(
     dt: float,
     p: IDMParams = IDMParams(),
     off_log: torch.Tensor | None = None,
-    t_now: torch.Tensor | None = None,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+) -> tuple[torch.Tensor, torch.Tensor]:
     """One replay-IDM step of every agent (the caller masks which agents use it).
 
-    Logged trajectories [B, N, T(, 2)]; ``t_next`` [B] the step being entered; ``state`` [B, N, 4]
-    and ``valid`` [B, N] the current states of all agents (the AV included, as a leader);
-    ``s`` [B, N] each agent's arc length now; ``off_log`` [B, N]: agents that do not follow a
-    log (the AV, IDM drivers), leaders whatever their position; ``t_now`` [B]: the current step
-    (default ``t_next - 1``), to tell which log agents are behind schedule. Returns (next state [B, N, 4], next valid [B, N],
-    next arc length [B, N]). Where the agent is on its log and unconstrained the next state is the
-    logged one exactly.
+    Logged positions [B, N, T, 2] and yaws [B, N, T], ``path_s`` [B, N, T] (:func:`log_path`);
+    ``t_next`` [B] the step being entered and ``logged_next`` [B, N, 4] / ``valid_next`` [B, N]
+    the logged states there (what replay would give); ``state`` [B, N, 4] and ``valid`` [B, N]
+    the current states of all agents (the AV included, as a leader); ``s`` [B, N] each agent's
+    arc length now; ``off_log`` [B, N]: agents that do not follow a log (the AV, IDM drivers),
+    leaders whatever their position. Returns (next state [B, N, 4], next arc length [B, N]);
+    validity is the log's. Where an agent is on its log and unconstrained its next state is
+    ``logged_next`` exactly.
     """
-    S_next = _at(path.s, t_next)  # [B, N]
-    valid_next = _at(agent_valid, t_next) & (t_next < agent_valid.shape[2])[:, None]
+    S_next = _at(path_s, t_next)  # [B, N]
     v = state[..., 3]
-    S_now = _at(path.s, t_next - 1 if t_now is None else t_now)
+    S_now = _at(path_s, t_next - 1)
     behind = s < S_now - 1e-3
     candidate = behind if off_log is None else behind | off_log
     gap, dv, has = leaders(state, valid, size, candidate)
@@ -149,12 +139,12 @@ def replay_idm_step(
     v_new = torch.minimum(v_sched, v_idm).clamp(min=0)
     s_new = torch.where(binding, s + v_new * dt, S_next)
     # Position at arc length s_new along the logged path (only used where binding).
-    T = path.s.shape[-1]
-    k = torch.searchsorted(path.s.contiguous(), s_new[..., None].contiguous(), right=True)[..., 0]
+    T = path_s.shape[-1]
+    k = torch.searchsorted(path_s.contiguous(), s_new[..., None].contiguous(), right=True)[..., 0]
     k = k.clamp(1, T - 1)
     k = torch.minimum(k, t_next.clamp(max=T - 1)[:, None].expand_as(k))
     gather = lambda x, i: x.gather(2, i[..., None]).squeeze(2)  # noqa: E731
-    s0, s1 = gather(path.s, k - 1), gather(path.s, k)
+    s0, s1 = gather(path_s, k - 1), gather(path_s, k)
     frac = ((s_new - s0) / (s1 - s0).clamp(min=1e-6)).clamp(0, 1)
     i0 = (k - 1)[..., None, None].expand(*k.shape, 1, 2)
     p0 = agent_xy.gather(2, i0).squeeze(2)
@@ -165,13 +155,5 @@ def replay_idm_step(
         d.norm(dim=-1) > 1e-3, torch.atan2(d[..., 1], d[..., 0]), gather(agent_yaw, k)
     )
     moved = torch.cat([xy, yaw[..., None], v_new[..., None]], -1)
-    logged = torch.cat(
-        [
-            _at(agent_xy, t_next),
-            _at(agent_yaw, t_next)[..., None],
-            _at(agent_speed, t_next)[..., None],
-        ],
-        -1,
-    )
-    nxt = torch.where(binding[..., None], moved, logged)
-    return nxt, valid_next, torch.where(valid_next, s_new, S_next)
+    nxt = torch.where(binding[..., None], moved, logged_next)
+    return nxt, torch.where(valid_next, s_new, S_next)

@@ -65,6 +65,12 @@ def entries(mask: torch.Tensor) -> torch.Tensor:
     return mask.nonzero()
 
 
+def pick_entry(mask: torch.Tensor, pick: int) -> tuple[int, ...]:
+    """The index of True entry number ``pick`` (modulo their count) of ``mask``."""
+    idx = entries(mask)
+    return tuple(idx[pick % len(idx)].tolist())
+
+
 def with_value(sc: Scenario, field: str, index: tuple[int, ...], value: float | int) -> Scenario:
     """A copy with ``field[index] = value``."""
     v = getattr(sc, field).clone()
@@ -166,6 +172,6 @@ def with_bad_lane_index(sc: Scenario, field: str, pick: int, offset: int) -> Sce
     """``sc`` with entry ``pick`` (modulo the size) of lane-index field ``field`` set out of range:
     ``L + offset`` for ``offset >= 0``, else ``offset - 1`` (below the -1 that means none)."""
     v = getattr(sc, field)
-    loc = tuple(entries(torch.ones_like(v, dtype=torch.bool))[pick % v.numel()].tolist())
+    loc = pick_entry(torch.ones_like(v, dtype=torch.bool), pick)
     bad = sc.num_lanes + offset if offset >= 0 else offset - 1
     return with_value(sc, field, loc, bad)

@@ -190,8 +190,7 @@ def test_shipped_model_checks_too():
     value=NON_FINITE,
 )
 def test_fuzz_non_finite_real_entry_is_named(kind, field, pick, value):
-    idx = C.entries(C.real_mask(BATCH, field))
-    loc = tuple(idx[pick % len(idx)].tolist())
+    loc = C.pick_entry(C.real_mask(BATCH, field), pick)
     sc = C.with_value(BATCH, field, loc, value)
     msg = refused(lambda: model(kind).score(sc, 1), field)
     assert str(loc) in msg
@@ -207,8 +206,7 @@ def test_fuzz_non_finite_real_entry_is_named(kind, field, pick, value):
     agent=st.integers(0, 2),
 )
 def test_fuzz_non_finite_masked_entry_gives_finite_scores(kind, field, pick, value, agent):
-    idx = C.entries(~C.real_mask(BATCH, field))
-    sc = C.with_value(BATCH, field, tuple(idx[pick % len(idx)].tolist()), value)
+    sc = C.with_value(BATCH, field, C.pick_entry(~C.real_mask(BATCH, field), pick), value)
     m = model(kind)
     with torch.no_grad():
         s, r = m.score(sc, agent), m.reward(sc, agent)
@@ -223,8 +221,7 @@ def test_fuzz_non_finite_masked_entry_gives_finite_scores(kind, field, pick, val
     value=st.sampled_from([0.0, -1e-3, -5.0]),
 )
 def test_fuzz_non_positive_size_is_named(field, pick, value):
-    idx = C.entries(C.positive_mask(BATCH, field))
-    sc = C.with_value(BATCH, field, tuple(idx[pick % len(idx)].tolist()), value)
+    sc = C.with_value(BATCH, field, C.pick_entry(C.positive_mask(BATCH, field), pick), value)
     refused(lambda: model().score(sc, 1), field)
 
 
@@ -262,6 +259,5 @@ def test_fuzz_bad_dt_or_t_now_is_named(dt, t_now):
 @FUZZ
 @given(field=st.sampled_from(C.MASKED_FLOAT_FIELDS), pick=st.integers(0, 10**6))
 def test_fuzz_shipped_model_refuses_by_name(field, pick):
-    idx = C.entries(C.real_mask(BATCH, field))
-    sc = C.with_value(BATCH, field, tuple(idx[pick % len(idx)].tolist()), math.nan)
+    sc = C.with_value(BATCH, field, C.pick_entry(C.real_mask(BATCH, field), pick), math.nan)
     refused(lambda: shipped().reward(sc, 1), field)

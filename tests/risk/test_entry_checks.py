@@ -172,8 +172,7 @@ def test_config_errors_are_project_errors():
 @FUZZ
 @given(field=st.sampled_from(C.MASKED_FLOAT_FIELDS), pick=st.integers(0, 10**6), value=NON_FINITE)
 def test_fuzz_non_finite_real_entry_is_named(field, pick, value):
-    idx = C.entries(C.real_mask(BATCH, field))
-    loc = tuple(idx[pick % len(idx)].tolist())
+    loc = C.pick_entry(C.real_mask(BATCH, field), pick)
     msg = refused(C.with_value(BATCH, field, loc, value), field)
     assert str(loc) in msg
 
@@ -181,8 +180,7 @@ def test_fuzz_non_finite_real_entry_is_named(field, pick, value):
 @FUZZ
 @given(field=st.sampled_from(C.MASKED_FLOAT_FIELDS), pick=st.integers(0, 10**6), value=NON_FINITE)
 def test_fuzz_non_finite_masked_entry_gives_finite_risk(field, pick, value):
-    idx = C.entries(~C.real_mask(BATCH, field))
-    loc = tuple(idx[pick % len(idx)].tolist())
+    loc = C.pick_entry(~C.real_mask(BATCH, field), pick)
     res = RISK(C.with_value(BATCH, field, loc, value))
     assert torch.isfinite(res.risk).all() and torch.isfinite(reward(res)).all()
     assert torch.equal(res.safe, CLEAN.safe)
@@ -198,8 +196,9 @@ CLEAN = RISK(BATCH)
     value=st.sampled_from([0.0, -1e-3, -5.0]),
 )
 def test_fuzz_non_positive_size_is_named(field, pick, value):
-    idx = C.entries(C.positive_mask(BATCH, field))
-    refused(C.with_value(BATCH, field, tuple(idx[pick % len(idx)].tolist()), value), field)
+    refused(
+        C.with_value(BATCH, field, C.pick_entry(C.positive_mask(BATCH, field), pick), value), field
+    )
 
 
 @FUZZ

@@ -36,8 +36,7 @@ def test_the_batch_is_valid_and_has_masked_entries():
 @FUZZ
 @given(field=st.sampled_from(C.MASKED_FLOAT_FIELDS), pick=st.integers(0, 10**6), value=NON_FINITE)
 def test_non_finite_real_entry_is_named(field, pick, value):
-    idx = C.entries(C.real_mask(BATCH, field))
-    loc = tuple(idx[pick % len(idx)].tolist())
+    loc = C.pick_entry(C.real_mask(BATCH, field), pick)
     msg = refused(C.with_value(BATCH, field, loc, value), field)
     assert str(loc) in msg
 
@@ -46,8 +45,7 @@ def test_non_finite_real_entry_is_named(field, pick, value):
 @given(field=st.sampled_from(C.MASKED_FLOAT_FIELDS), pick=st.integers(0, 10**6), value=NON_FINITE)
 def test_non_finite_masked_entry_is_refused_too(field, pick, value):
     # validate is strict (masks, not NaNs); the judges accept these (tests/*/test_entry_checks.py)
-    idx = C.entries(~C.real_mask(BATCH, field))
-    loc = tuple(idx[pick % len(idx)].tolist())
+    loc = C.pick_entry(~C.real_mask(BATCH, field), pick)
     msg = refused(C.with_value(BATCH, field, loc, value), field)
     assert "masked" in msg
 
@@ -59,8 +57,9 @@ def test_non_finite_masked_entry_is_refused_too(field, pick, value):
     value=st.sampled_from([0.0, -1e-3, -5.0]),
 )
 def test_non_positive_size_is_named(field, pick, value):
-    idx = C.entries(C.positive_mask(BATCH, field))
-    refused(C.with_value(BATCH, field, tuple(idx[pick % len(idx)].tolist()), value), field)
+    refused(
+        C.with_value(BATCH, field, C.pick_entry(C.positive_mask(BATCH, field), pick), value), field
+    )
 
 
 @FUZZ

@@ -80,7 +80,7 @@ def test_leaders_sees_only_the_car_ahead_in_the_lane():
 def test_log_path_arc_length_skips_invalid_steps():
     xy = torch.tensor([[[[0.0, 0.0], [3.0, 4.0], [99.0, 99.0], [6.0, 8.0]]]])
     valid = torch.tensor([[[True, True, False, True]]])
-    assert log_path(xy, valid).s.tolist() == [[[0.0, 5.0, 5.0, 5.0]]]
+    assert log_path(xy, valid).tolist() == [[[0.0, 5.0, 5.0, 5.0]]]
 
 
 def test_rear_end_of_a_stopped_av_by_a_replayed_car_is_not_its_fault():
