@@ -3,11 +3,20 @@
 A record holds what is needed to redo the edit exactly (operation, agent pointer, the raw
 parameters in [-1, 1] as float32 values, the edit's seed) and what happened (accepted, reason,
 reward terms). :func:`replay` applies the records in order to the base scenario (B = 1) and
-returns the final scenario: bit for bit the one an episode run at B = 1 produced (every random
-draw comes from the record's seed, :mod:`marl_edit.edits.noise`); for an episode run inside a
-larger batch the same except Reconfigure's sampled future, whose network's matrix products round
-differently with the batch size (up to 3e-5 m measured). Float32 parameters survive JSON exactly (a float32 widened to a
-Python float prints and parses back to the same value).
+returns the final scenario: bit for bit the one the episode produced, whatever the batch it ran
+in. Every random draw comes from the record's seed (:mod:`marl_edit.edits.noise`), and every
+step is elementwise over rows except the plausibility model's network (Reconfigure's sampled
+future, the plausibility reward).
+
+Batch invariance: float32 matrix products round differently with the batch size (the kernel's
+blocking changes with B): a Reconfigure future sampled by the float32 CVAE at B = 256 differs
+from the same row at B = 1 by up to 3e-5 m (measured). The environment and :func:`replay`
+therefore run the model in float64, where the batch-size dependence is ~1e-13 m, and cast the
+result to the scenario's float32: identical unless a value lies within ~1e-13 of a float32
+rounding boundary (about 1e-8 per value; 0 of 1,600 values differed in the test). Replay must use
+the episode's plausibility model (the shipped CVAE when ``model`` is None). Float32 parameters
+survive JSON exactly (a float32 widened to a Python float prints and parses back to the same
+value).
 """
 
 from __future__ import annotations

@@ -110,10 +110,11 @@ _DEFAULT_MODELS: dict[str, PlausibilityModel] = {}
 
 
 def default_model(device: torch.device | str = "cpu") -> PlausibilityModel:
-    """The shipped CVAE on ``device``, loaded on first use and kept for the process."""
+    """The shipped CVAE on ``device`` in float64 (see :mod:`marl_edit.edits.log`, "batch
+    invariance"), loaded on first use and kept for the process."""
     key = str(torch.device(device))
     if key not in _DEFAULT_MODELS:
-        _DEFAULT_MODELS[key] = load_default().to(key)
+        _DEFAULT_MODELS[key] = load_default().to(key, torch.float64)  # edits.log: batch invariance
     return _DEFAULT_MODELS[key]
 
 

@@ -76,6 +76,7 @@ from marl_edit.edits.log import EditLog
 from marl_edit.env.config import EnvConfig
 from marl_edit.env.core import EditorCore, scene_observation
 from marl_edit.env.pool import Pool
+from marl_edit.errors import InputError
 from marl_edit.geometry import lanes as L
 from marl_edit.planners import IDMPlanner
 from marl_edit.scenario import Scenario
@@ -222,8 +223,19 @@ class EditPlannerAEC(AECEnv):
 
     # ------------------------------------------------------------------------------ episode
     def reset(self, seed: int | None = None, options: dict | None = None) -> None:
-        """Start a new episode: the core draws a base scenario (re-seeded by ``seed``)."""
-        self.core.reset(seed)
+        """Start a new episode: the core draws a base scenario (re-seeded by ``seed``).
+
+        ``options={"base_index": i, "episode_seed": s}`` starts that episode instead of a drawn
+        one (pool index and episode seed as the core's :class:`StepResult` reports them): the
+        episode of any row of an :class:`~marl_edit.env.vec_env.EditorVecEnv` run, again alone.
+        Other option keys are ignored.
+        """
+        given = {}  # other keys are ignored (PettingZoo's api_test passes its own)
+        if options and ("base_index" in options or "episode_seed" in options):
+            if not ("base_index" in options and "episode_seed" in options):
+                raise InputError("EditPlannerAEC.reset: options need base_index and episode_seed")
+            given = {k: torch.tensor([options[k]]) for k in ("base_index", "episode_seed")}
+        self.core.reset(seed, **given)
         self.agents = list(AGENTS)
         self.rewards = {a: 0.0 for a in self.agents}
         self._cumulative_rewards = {a: 0.0 for a in self.agents}
@@ -363,6 +375,11 @@ class EditPlannerAEC(AECEnv):
         collision = rc.w_col * float(at_fault) if rc.use_collision else 0.0
         terms = {"risk": self._final["risk"], "collision": collision}
         self.rewards[EDITOR] = terms["risk"] + terms["collision"]
+        if self.edit_log is not None and self.edit_log.records:  # the drive's term, as the core's
+            last = self.edit_log.records[-1]
+            rewards = {**last.rewards, "collision": collision}
+            records = (*self.edit_log.records[:-1], dataclasses.replace(last, rewards=rewards))
+            self.edit_log = dataclasses.replace(self.edit_log, records=records)
         self.infos[EDITOR] = self._editor_info(
             {
                 "terms": terms,

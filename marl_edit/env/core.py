@@ -156,7 +156,9 @@ class EditorCore:
         self.risk_config = risk_config
         self.risk = AnchorRisk(risk_config)
         self.pool = pool if pool is not None else load_pool(cfg, self.risk)
-        self.model = load_default(cfg.reward.model).to(self.device)
+        # float64: a row's sample and score then do not depend on the batch it is evaluated in
+        # (float32 matrix products round differently with B; edits.log, "batch invariance")
+        self.model = load_default(cfg.reward.model).to(self.device, torch.float64)
         self.traffic = cfg.traffic_mode
         self.generator = torch.Generator().manual_seed(cfg.seed)
         self.reset()
@@ -174,17 +176,54 @@ class EditorCore:
         )
         return index.to(self.device), seeds.to(self.device)
 
+    def _given(self, index, seeds) -> tuple[torch.Tensor, torch.Tensor]:
+        """Checked (pool indices [B], episode seeds [B]) given to :meth:`reset`."""
+        B = self.num_envs
+        out = []
+        bounds = (
+            ("base_index", index, self.pool.size),
+            ("episode_seed", seeds, 1 << EPISODE_SEED_BITS),
+        )
+        for name, x, hi in bounds:
+            t = torch.as_tensor(x)
+            if t.shape != (B,) or t.is_floating_point() or t.dtype == torch.bool:
+                raise InputError(
+                    f"EditorCore.reset: {name} must be {B} integers, got {tuple(t.shape)} {t.dtype}"
+                )
+            if bool(((t < 0) | (t >= hi)).any()):
+                raise InputError(
+                    f"EditorCore.reset: {name} must lie in [0, {hi}), got {t.tolist()}"
+                )
+            out.append(t.to(device=self.device, dtype=torch.long))
+        return out[0], out[1]
+
     def _base_id(self, index: int) -> str:
         ids = self.pool.scenarios.scenario_id
         return ids[index] if ids else f"{self.pool.spec}#{index}"
 
-    def reset(self, seed: int | None = None) -> dict[str, torch.Tensor]:
+    def reset(
+        self,
+        seed: int | None = None,
+        *,
+        base_index: torch.Tensor | None = None,
+        episode_seed: torch.Tensor | None = None,
+    ) -> dict[str, torch.Tensor]:
         """Start B new episodes (re-seeding the generator if ``seed`` is given); returns
-        :meth:`observation`."""
+        :meth:`observation`.
+
+        ``base_index`` and ``episode_seed`` (both [B] integers, or both None) start given
+        episodes instead of drawing them: pool indices and episode seeds as a
+        :class:`StepResult` reports them (``base_index``, ``seed >> 8``), so any episode of any
+        batch can be run again alone (the generator still moves on as if it had drawn them).
+        """
         if seed is not None:
             self.generator.manual_seed(seed)
         B = self.num_envs
         self.base_index, self.episode_seed = self._draw(B)
+        if (base_index is None) != (episode_seed is None):
+            raise InputError("EditorCore.reset: give both base_index and episode_seed, or neither")
+        if base_index is not None:
+            self.base_index, self.episode_seed = self._given(base_index, episode_seed)
         self.scenario, self.geometry = self.pool.rows(self.base_index)
         self.edit_count = torch.zeros(B, dtype=torch.long, device=self.device)
         self.n_safe_base = self.pool.n_safe[self.base_index]

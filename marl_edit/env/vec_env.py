@@ -119,6 +119,9 @@ class EditorVecEnv(VecEnv):
         self.num_actions = 2 + NUM_PARAMS
         self.max_episode_length = core.cfg.max_edits
         self.device = core.device
+        self.last_result: StepResult | None = None
+        """The core's :class:`~marl_edit.env.core.StepResult` of the last step (every term, the
+        finished rows' final scenarios and edit logs); None before the first step."""
 
     @property
     def episode_length_buf(self) -> torch.Tensor:
@@ -172,6 +175,7 @@ class EditorVecEnv(VecEnv):
             )
         action = from_flat(actions.to(self.device), self.cfg.max_agents)
         res = self.core.step(action)
+        self.last_result = res
         no_cut = torch.zeros_like(res.time_out)  # L_max is a true end (module docstring)
         extras = {"time_outs": no_cut, "log": self.log_of(res, action.meta)}
         return self.get_observations(), res.reward.to(torch.float32), res.done.long(), extras

@@ -320,33 +320,28 @@ def _boxes_off_road_straight(
 
     Same test as :func:`on_road` (on one segment, s = t and no nearest-segment search is
     needed), point by point: t = (p - p0) . d, lat = (p - p0) x d, inside lane l iff
-    |lat| <= w_l / 2 + margin and reach_lo - margin <= t <= reach_hi + margin. Evaluated lane by lane on
-    chunks of ``chunk`` scenarios, which keeps the working set in cache. box [B, K, 5] -> [B, K].
+    |lat| <= w_l / 2 + margin and reach_lo - margin <= t <= reach_hi + margin. Evaluated for
+    every lane at once on chunks of ``chunk`` scenarios (about ``max_pairs`` corner-lane pairs
+    live). box [B, K, 5] -> [B, K].
     """
-    b = box.shape[0]
-    sx, sy = geom.start[..., 0, 0], geom.start[..., 0, 1]  # [B, L]
-    cx, cy = geom.direction[..., 0, 0], geom.direction[..., 0, 1]
-    inf = torch.full_like(geom.width, -1.0)
-    half = torch.where(geom.lane_valid, geom.width / 2 + margin, inf)  # invalid: contains nothing
-    lo_t, hi = geom.reach[..., 0] - margin, geom.reach[..., 1] + margin
     if not geom.uniform:
         return _boxes_off_road_straight_extent(geom, box, margin, chunk)
-    off = torch.empty(box.shape[:2], dtype=torch.bool, device=box.device)
-    view = (slice(None), None, None)
-    for lo in range(0, b, chunk):
+    lane = (slice(None), slice(None), None, None)  # [b, L] -> [b, L, 1, 1]
+    sx, sy = geom.start[..., 0, 0][lane], geom.start[..., 0, 1][lane]
+    ux, uy = geom.direction[..., 0, 0][lane], geom.direction[..., 0, 1][lane]
+    never = torch.full_like(geom.width, -1.0)
+    half = torch.where(geom.lane_valid, geom.width / 2 + margin, never)[lane]  # invalid: nothing
+    lo_t, hi = (geom.reach[..., 0] - margin)[lane], (geom.reach[..., 1] + margin)[lane]
+    out = []
+    for lo in range(0, box.shape[0], chunk):
         sl = slice(lo, lo + chunk)
-        px, py = corner_xy(box[sl])  # [b, K, 4] each
-        inside = None
-        for j in range(sx.shape[1]):
-            x0, y0 = sx[sl, j][view], sy[sl, j][view]
-            dx, dy = px - x0, py - y0
-            ux, uy = cx[sl, j][view], cy[sl, j][view]
-            t = torch.addcmul(dx * ux, dy, uy)
-            lat = torch.addcmul(dy * ux, dx, uy, value=-1).abs_()
-            hit = (lat <= half[sl, j][view]) & (t >= lo_t[sl, j][view]) & (t <= hi[sl, j][view])
-            inside = hit if inside is None else inside.logical_or_(hit)
-        off[sl] = ~inside.all(-1)
-    return off
+        px, py = corner_xy(box[sl][:, None])  # [b, 1, K, 4] each
+        dx, dy = px - sx[sl], py - sy[sl]  # [b, L, K, 4]
+        t = torch.addcmul(dx * ux[sl], dy, uy[sl])
+        lat = torch.addcmul(dy * ux[sl], dx, uy[sl], value=-1).abs_()
+        hit = (lat <= half[sl]) & (t >= lo_t[sl]) & (t <= hi[sl])
+        out.append(~hit.any(1).all(-1))
+    return torch.cat(out, 0)
 
 
 def _boxes_off_road_straight_extent(
@@ -356,33 +351,28 @@ def _boxes_off_road_straight_extent(
     inside lane l iff -left(t) - margin <= lat <= right(t) + margin, t clamped to [0, length]
     for the half-widths, and reach_lo - margin <= t <= reach_hi + margin. box [B, K, 5] ->
     [B, K]."""
-    b = box.shape[0]
-    view = (slice(None), None, None)
-    sx, sy = geom.start[..., 0, 0], geom.start[..., 0, 1]  # [B, L]
-    cx, cy = geom.direction[..., 0, 0], geom.direction[..., 0, 1]
+    lane = (slice(None), slice(None), None, None)  # [b, L] -> [b, L, 1, 1]
+    sx, sy = geom.start[..., 0, 0][lane], geom.start[..., 0, 1][lane]
+    ux, uy = geom.direction[..., 0, 0][lane], geom.direction[..., 0, 1][lane]
     e = geom.extent[..., 0, :]  # [B, L, 5]
     never = torch.full_like(geom.width, -torch.inf)
-    l0 = torch.where(geom.lane_valid, e[..., 1] + margin, never)  # invalid: contains nothing
-    r0 = torch.where(geom.lane_valid, e[..., 3] + margin, never)
-    lo_t, hi = geom.reach[..., 0] - margin, geom.reach[..., 1] + margin
-    off = torch.empty(box.shape[:2], dtype=torch.bool, device=box.device)
-    for lo in range(0, b, chunk):
+    l0 = torch.where(geom.lane_valid, e[..., 1] + margin, never)[lane]  # invalid: nothing
+    r0 = torch.where(geom.lane_valid, e[..., 3] + margin, never)[lane]
+    length, dl, dr = e[..., 0][lane], e[..., 2][lane], e[..., 4][lane]
+    lo_t, hi = (geom.reach[..., 0] - margin)[lane], (geom.reach[..., 1] + margin)[lane]
+    out = []
+    for lo in range(0, box.shape[0], chunk):
         sl = slice(lo, lo + chunk)
-        px, py = corner_xy(box[sl])  # [b, K, 4] each
-        inside = None
-        for j in range(sx.shape[1]):
-            dx, dy = px - sx[sl, j][view], py - sy[sl, j][view]
-            ux, uy = cx[sl, j][view], cy[sl, j][view]
-            t = torch.addcmul(dx * ux, dy, uy)
-            lat = torch.addcmul(dy * ux, dx, uy, value=-1)
-            tw = torch.minimum(t.clamp(min=0), e[sl, j, 0][view])
-            left = torch.addcmul(l0[sl, j][view], e[sl, j, 2][view], tw)
-            right = torch.addcmul(r0[sl, j][view], e[sl, j, 4][view], tw)
-            hit = (-lat <= left) & (lat <= right)
-            hit = hit & (t >= lo_t[sl, j][view]) & (t <= hi[sl, j][view])
-            inside = hit if inside is None else inside.logical_or_(hit)
-        off[sl] = ~inside.all(-1)
-    return off
+        px, py = corner_xy(box[sl][:, None])  # [b, 1, K, 4] each
+        dx, dy = px - sx[sl], py - sy[sl]  # [b, L, K, 4]
+        t = torch.addcmul(dx * ux[sl], dy, uy[sl])
+        lat = torch.addcmul(dy * ux[sl], dx, uy[sl], value=-1)
+        tw = torch.minimum(t.clamp(min=0), length[sl])
+        left = torch.addcmul(l0[sl], dl[sl], tw)
+        right = torch.addcmul(r0[sl], dr[sl], tw)
+        hit = (-lat <= left) & (lat <= right) & (t >= lo_t[sl]) & (t <= hi[sl])
+        out.append(~hit.any(1).all(-1))
+    return torch.cat(out, 0)
 
 
 def beyond_open_end(

@@ -83,16 +83,7 @@ def test_same_seed_same_actions_identical_rewards_terms_scenarios_and_replayable
             base = pool.scenarios.index([int(a.base_index[row])])
             log = a.finished_logs[row]
             again, final = replay(base, log, model=cores[0].model), a.final_scenario.index([k])
-            if any(r.op == Op.RECONFIGURE and r.accepted for r in log.records):
-                # the CVAE's sample of a row is not bit-identical across batch sizes (BLAS)
-                assert all(
-                    torch.allclose(
-                        getattr(again, f).double(), getattr(final, f).double(), atol=1e-3
-                    )
-                    for f in FIELDS
-                )
-            else:
-                assert same_scenario(again, final)
+            assert same_scenario(again, final)  # Reconfigure too: the model runs in float64
     assert torch.equal(cores[0].reset(seed=5)["agent_xy"], cores[1].reset(seed=5)["agent_xy"])
 
 
