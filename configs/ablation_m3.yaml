@@ -1,14 +1,17 @@
-# Ablation M3 (DESIGN.md "ablation M0..M3"): full: risk + plausibility + collision
-# A play config; train / eval jobs take the same env section.
-#   M0: PerturbAgent only, anchor risk reward only (no plausibility, no collision term)
-#   M1: all five operations, anchor risk reward only
-#   M2: M1 + the plausibility reward (CVAE, K-bin normalised)
-#   M3: M2 + the planner's at-fault collision term (the full method)
+# Ablation M3 (issue "paper tables": M0 Perturb only, no risk model; M1 + AddAgent;
+# M2 + Reconfigure; M3 + the anchor risk model). A play config; train / eval jobs take the same
+# env section. Every rung keeps the per-edit plausibility and feasibility rewards and the
+# planner's at-fault collision term (without the risk model the collision is the only final
+# reward). Undrivable is not on the ladder: the full method (configs/play.yaml) is M3 + Undrivable.
+#   M0: PERTURB                       final reward: collision
+#   M1: PERTURB, ADD                  final reward: collision
+#   M2: PERTURB, ADD, RECONFIGURE     final reward: collision
+#   M3: PERTURB, ADD, RECONFIGURE     final reward: risk + collision
 env:
   pool: highway
   max_edits: 6
   edits:
-    enabled: [0, 1, 2, 3, 4]  # PERTURB, ADD, RECONFIGURE, UNDRIVABLE, TERMINATE
+    enabled: [0, 1, 2, 4]      # PERTURB, ADD, RECONFIGURE, TERMINATE
   reward:
     use_plausibility: true
     use_risk: true

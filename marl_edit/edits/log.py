@@ -13,7 +13,7 @@ blocking changes with B): a Reconfigure future sampled by the float32 CVAE at B 
 from the same row at B = 1 by up to 3e-5 m (measured). The environment and :func:`replay`
 therefore run the model in float64, where the batch-size dependence is ~1e-13 m, and cast the
 result to the scenario's float32: identical unless a value lies within ~1e-13 of a float32
-rounding boundary (about 1e-8 per value; 0 of 1,600 values differed in the test). Replay must use
+rounding boundary (about 1e-8 per value; none differed in tests/env/test_views.py). Replay must use
 the episode's plausibility model (the shipped CVAE when ``model`` is None). Float32 parameters
 survive JSON exactly (a float32 widened to a Python float prints and parses back to the same
 value).

@@ -74,11 +74,15 @@ def test_ablations_switch_operations_and_terms():
     def env(m):
         return load_config(CONFIGS / f"ablation_m{m}.yaml", play.Config, []).env
 
-    assert env(0).edits.enabled == (Op.PERTURB, Op.TERMINATE)
-    assert all(env(m).edits.enabled == tuple(Op) for m in (1, 2, 3))
-    assert [env(m).reward.use_plausibility for m in range(4)] == [False, False, True, True]
-    assert [env(m).reward.use_collision for m in range(4)] == [False, False, False, True]
-    assert all(env(m).reward.use_risk for m in range(4))
+    P, A, R, T = Op.PERTURB, Op.ADD, Op.RECONFIGURE, Op.TERMINATE
+    assert [env(m).edits.enabled for m in range(4)] == [
+        (P, T),
+        (P, A, T),
+        (P, A, R, T),
+        (P, A, R, T),
+    ]
+    assert [env(m).reward.use_risk for m in range(4)] == [False, False, False, True]
+    assert all(env(m).reward.use_plausibility and env(m).reward.use_collision for m in range(4))
 
 
 def test_play_is_registered():
