@@ -27,7 +27,14 @@ from pathlib import Path
 
 from marl_edit.config import ConfigError, load_config, parse_override, to_dict
 from marl_edit.errors import MarlEditError
-from marl_edit.jobs import data_build, play, pretrain_anchors, pretrain_plausibility, simulate
+from marl_edit.jobs import (
+    data_build,
+    play,
+    pretrain_anchors,
+    pretrain_plausibility,
+    recordings,
+    simulate,
+)
 
 PROG = "marl-edit"
 OVERRIDE = re.compile(r"[A-Za-z_]\w*(\.[A-Za-z_]\w*)*=")
@@ -72,6 +79,11 @@ JOBS: dict[str, Job] = {
         default_config=pretrain_plausibility.DEFAULT_CONFIG,
     ),
     "play": Job(play.Config, play.run, play.report, default_config=play.DEFAULT_CONFIG),
+    "view": Job(recordings.ViewConfig, recordings.run_view, recordings.report_view),
+    "recordings summarize": Job(
+        recordings.SummarizeConfig, recordings.run_summarize, recordings.report_summarize
+    ),
+    "recordings png": Job(recordings.PngConfig, recordings.run_png, recordings.report_png),
 }
 
 
@@ -115,8 +127,9 @@ def _split(argv: Sequence[str], cls=None) -> _Args:
             tok = ""
         elif tok.startswith("--config="):
             out.config = tok.partition("=")[2]
-        elif tok == "--json":
+        elif tok == "--json":  # takes no value: a key=value after it is an override
             out.json = True
+            tok = ""
         elif not tok.startswith("-") and OVERRIDE.match(tok) and not takes_value:
             out.overrides.append(parse_override(tok))
         else:

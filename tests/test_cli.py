@@ -8,7 +8,7 @@ import sys
 import pytest
 
 from marl_edit.cli import JOBS, main
-from marl_edit.config import ConfigError, load_config
+from marl_edit.config import ConfigError, load_config, parse_override
 from marl_edit.jobs.choices import World
 from marl_edit.jobs.simulate import Config as SimulateConfig
 
@@ -165,6 +165,14 @@ def test_dotted_overrides_reach_the_config(capsys):
     assert main(argv) == 0
     cfg = json.loads(capsys.readouterr().out)
     assert cfg["traffic"]["density"] == [1.0, 2.0] and cfg["n"] == 3 and cfg["seed"] == 0
+
+
+def test_an_override_right_after_json_is_an_override_not_a_value():
+    from marl_edit.cli import _split
+
+    args = _split(["--json", "n=3", "--out", "run=4"])
+    assert args.json and args.overrides == [parse_override("n=3")]
+    assert args.flags == ["--out", "run=4"]  # a flag's value is never an override
 
 
 def test_device_cuda_is_refused_without_cuda(tmp_path, capsys, monkeypatch):

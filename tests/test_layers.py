@@ -26,6 +26,7 @@ LAYERS = (
     ("risk", "plausibility", "metrics", "planners"),
     ("sources",),
     ("edits",),
+    ("record",),
     ("env",),
     ("jobs", "testing"),
     ("cli",),

@@ -148,11 +148,20 @@ def records_of(action: HybridAction, seed: torch.Tensor, result, rewards=None) -
 
 def replay(base: Scenario, log: EditLog, cfg: EditConfig = EditConfig(), *, model=None) -> Scenario:
     """Apply the log's edits in order to ``base`` (B = 1); returns the final scenario."""
+    return replay_steps(base, log, cfg, model=model)[-1]
+
+
+def replay_steps(
+    base: Scenario, log: EditLog, cfg: EditConfig = EditConfig(), *, model=None
+) -> list[Scenario]:
+    """``base`` (B = 1), then the scenario after each record up to the first Terminate (a
+    rejected edit or Terminate leaves it unchanged): ``1 + len(records)`` scenarios at most."""
     if base.batch_size != 1:
         raise InputError(f"replay: the base scenario must have B = 1, got {base.batch_size}")
-    sc = base
+    scenes = [base]
     for r in log.records:
         if r.op == Op.TERMINATE:
+            scenes.append(scenes[-1])
             break
         p = list(r.params)[:NUM_PARAMS] + [0.0] * max(0, NUM_PARAMS - len(r.params))
         action = HybridAction(
@@ -160,5 +169,6 @@ def replay(base: Scenario, log: EditLog, cfg: EditConfig = EditConfig(), *, mode
             torch.tensor([r.agent], dtype=torch.long),
             torch.tensor([p], dtype=torch.float32),
         )
-        sc = apply_edit(sc, action, cfg, seed=torch.tensor([r.seed]), model=model).scenario
-    return sc
+        seed = torch.tensor([r.seed])
+        scenes.append(apply_edit(scenes[-1], action, cfg, seed=seed, model=model).scenario)
+    return scenes

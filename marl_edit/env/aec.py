@@ -63,6 +63,7 @@ A given seed and the same actions give identical observations, rewards and infos
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
@@ -74,14 +75,17 @@ from marl_edit.edits.action import from_dict, gym_space
 from marl_edit.edits.base import Reason
 from marl_edit.edits.log import EditLog
 from marl_edit.env.config import EnvConfig
-from marl_edit.env.core import EditorCore, scene_observation
+from marl_edit.env.core import EDIT_INDEX_BITS, EditorCore, scene_observation
 from marl_edit.env.pool import Pool
+from marl_edit.env.recording import episode_writer
 from marl_edit.errors import InputError
 from marl_edit.geometry import lanes as L
 from marl_edit.planners import IDMPlanner
+from marl_edit.record.policy import RecordingPolicy
 from marl_edit.scenario import Scenario
 from marl_edit.sim import engine
 from marl_edit.sim.planner import ActionKind, Observation, Planner
+from marl_edit.sim.rollout import Rollout
 
 EDITOR = "editor"
 PLANNER = "planner"
@@ -178,6 +182,8 @@ class EditPlannerAEC(AECEnv):
         *,
         pool: Pool | None = None,
         drive_reward: DriveReward = DriveReward(),
+        record: RecordingPolicy = RecordingPolicy(),
+        record_dir: str | Path | None = None,
     ):
         super().__init__()
         cfg = config if config is not None else EnvConfig()
@@ -212,6 +218,19 @@ class EditPlannerAEC(AECEnv):
         }
         self.drive_id = 0
         """Counts drives started since construction (a policy resets its planner on a change)."""
+        self.recorder = episode_writer(
+            self.core,
+            record,
+            record_dir,
+            job="aec",
+            planner=type(planner).__name__ if planner is not None else "external",
+        )
+        """Writes the episodes that ``record`` keeps (:mod:`marl_edit.env.recording`) into
+        ``record_dir`` (default ``recordings/aec/<timestamp>/``); None if OFF."""
+        self.episodes_finished = 0
+        """Episodes whose drive ended since construction (the recordings' episode numbers)."""
+        self.last_recording: Path | None = None
+        """The file of the last episode recorded."""
         self.reset()
 
     # ------------------------------------------------------------------------------ spaces
@@ -336,6 +355,11 @@ class EditPlannerAEC(AECEnv):
         self.infos[EDITOR] = self._editor_info(info)
         with torch.no_grad():
             self.sim_state = engine.reset(final, self.sim_config, traffic=self.config.traffic_mode)
+        self._base_index = int(out.base_index[0])
+        self._episode_seed = int(out.seed[0]) >> EDIT_INDEX_BITS
+        self._trace = {"state": [self.sim_state.agent_state], "valid": [self.sim_state.agent_valid]}
+        for k in ("action", "collision", "offroad", "off_map"):
+            self._trace[k] = []
         self.drive_id += 1
         self._planner_obs = None
         self.phase = "drive"
@@ -356,6 +380,16 @@ class EditPlannerAEC(AECEnv):
             )
         self.sim_state = state
         self._planner_obs = None
+        tr = self._trace
+        tr["state"].append(state.agent_state)
+        tr["valid"].append(state.agent_valid)
+        for k, v in (
+            ("action", info.action),
+            ("collision", info.collision),
+            ("offroad", info.offroad),
+            ("off_map", info.off_map),
+        ):
+            tr[k].append(v)
         self.rewards[PLANNER] = float(r[0])
         step = int(state.step[0])
         self.infos[PLANNER] = {
@@ -394,6 +428,45 @@ class EditPlannerAEC(AECEnv):
         self.truncations = {EDITOR: False, PLANNER: not collided}
         self.phase = "done"
         self.agent_selection = EDITOR
+        if self.recorder is not None and self.edit_log is not None:
+            base = self.core.pool.scenarios.index([self._base_index])
+            self.last_recording = self.recorder.finished(
+                self.episodes_finished,
+                base,
+                self.edit_log,
+                base_index=self._base_index,
+                final=self.final_scenario,
+                drive=self.drive_rollout(),
+                meta={"seed": str(self._episode_seed)},
+            )
+        self.episodes_finished += 1
+
+    def drive_rollout(self) -> Rollout:
+        """The drive so far as a :class:`~marl_edit.sim.rollout.Rollout` (B = 1, H = the steps
+        driven): what :func:`~marl_edit.sim.rollout.rollout` returns for a drive of that length."""
+        if self.sim_state is None:
+            raise RuntimeError("EditPlannerAEC.drive_rollout: no drive has started")
+        tr, state = self._trace, self.sim_state
+        contact, at_fault = engine.contacts(state)
+        states = torch.stack(tr["state"], 2)
+        empty = torch.zeros(1, 0, dtype=torch.bool)
+
+        def steps(k, like):
+            return torch.stack(tr[k], 1) if tr[k] else like
+
+        return Rollout(
+            ego=states[:, 0],
+            ego_action=steps("action", torch.zeros(1, 0, 2)),
+            agent_state=states,
+            agent_valid=torch.stack(tr["valid"], 2),
+            collision=steps("collision", empty),
+            offroad=steps("offroad", empty),
+            off_map=steps("off_map", empty),
+            first_collision=state.first_collision,
+            collided_with=state.collided_with,
+            contact=contact,
+            at_fault=at_fault,
+        )
 
     def close(self) -> None:
         pass
@@ -425,9 +498,14 @@ class PlannerPolicy:
 
 
 def aec_env(
-    config: EnvConfig | None = None, planner: Planner | None = None, *, pool: Pool | None = None
+    config: EnvConfig | None = None,
+    planner: Planner | None = None,
+    *,
+    pool: Pool | None = None,
+    record: RecordingPolicy = RecordingPolicy(),
+    record_dir: str | Path | None = None,
 ) -> EditPlannerAEC:
     """The PettingZoo AEC env of ``config`` (B = 1 whatever ``num_envs`` says); ``planner`` is
     the env's frozen planner (:meth:`EditPlannerAEC.frozen_policy`); ``pool`` a loaded pool to
-    share."""
-    return EditPlannerAEC(config, planner, pool=pool)
+    share; ``record`` / ``record_dir`` which episodes are written as recordings, and where."""
+    return EditPlannerAEC(config, planner, pool=pool, record=record, record_dir=record_dir)

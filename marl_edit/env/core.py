@@ -50,7 +50,7 @@ from marl_edit.risk import AnchorRisk, RiskConfig
 from marl_edit.risk import reward as risk_reward
 from marl_edit.scenario import Scenario
 from marl_edit.sim.planner import Planner
-from marl_edit.sim.rollout import rollout
+from marl_edit.sim.rollout import Rollout, rollout
 
 EPISODE_SEED_BITS = 54
 """Episode seeds are drawn in [0, 2^54): with 8 bits of edit index an edit seed fits int64."""
@@ -102,6 +102,9 @@ class StepResult:
     """Indices of the rows that finished (long [K], ascending)."""
     final_scenario: Scenario | None
     """The finished rows' final scenarios ([K]), None if K = 0."""
+    final_rollout: Rollout | None
+    """The planner's closed-loop drive of each final scenario ([K]; None if K = 0 or
+    ``use_collision`` is off)."""
     finished_logs: dict[int, EditLog]
     """Row -> edit log of its finished episode (empty unless ``keep_logs``)."""
 
@@ -310,7 +313,7 @@ class EditorCore:
         n_safe = torch.full((B,), -1, dtype=torch.long, device=dev)
         collided = torch.zeros(B, dtype=torch.bool, device=dev)
         at_fault = torch.zeros_like(collided)
-        final = None
+        final = drive = None
         if finished.numel():
             final = sc.index(finished)
             if rc.use_risk:
@@ -321,7 +324,7 @@ class EditorCore:
                     (finished,), rc.w_risk * risk_reward(result, self.risk_config).float()
                 )
             if rc.use_collision:
-                out = rollout(final, self.planner, traffic=self.traffic)
+                out = drive = rollout(final, self.planner, traffic=self.traffic)
                 collided[finished] = out.collided
                 at_fault[finished] = out.collided_at_fault
                 terms["collision"] = rc.w_col * at_fault.float()
@@ -344,6 +347,7 @@ class EditorCore:
             collided_at_fault=at_fault,
             finished=finished,
             final_scenario=final,
+            final_rollout=drive,
             finished_logs=self._log(action, seed, res, terms, finished),
         )
         self.scenario = sc

@@ -50,6 +50,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+from pathlib import Path
 
 import torch
 from rsl_rl.env import VecEnv
@@ -57,11 +58,15 @@ from tensordict import TensorDict
 
 from marl_edit.config import ConfigError
 from marl_edit.config.fields import check_int
+from marl_edit.edits.log import EditLog
 from marl_edit.env.aec import DRIVE_TERMS, MAX_ACCEL, MAX_STEER, DriveReward, drive_reward
 from marl_edit.env.aec import forward_speed as av_forward_speed
 from marl_edit.env.config import EnvConfig
 from marl_edit.env.pool import Pool, load_pool
+from marl_edit.env.recording import DriveTraces, timestamp
 from marl_edit.errors import InputError
+from marl_edit.record.episode import EpisodeWriter, config_hash
+from marl_edit.record.policy import RecordingPolicy, RecordMode, default_folder
 from marl_edit.scenario import Scenario
 from marl_edit.sim import engine
 from marl_edit.sim.planner import ActionKind, Observation
@@ -226,6 +231,8 @@ class PlannerVecEnv(VecEnv):
         *,
         pool: Pool | None = None,
         buffer: ScenarioBuffer | None = None,
+        record: RecordingPolicy = RecordingPolicy(),
+        record_dir: str | Path | None = None,
     ):
         cfg = cfg if cfg is not None else PlannerEnvConfig()
         if not isinstance(cfg, PlannerEnvConfig):
@@ -252,6 +259,28 @@ class PlannerVecEnv(VecEnv):
         self.max_episode_length = cfg.horizon if cfg.horizon is not None else window
         self._low = torch.tensor([-MAX_ACCEL, -MAX_STEER], device=self.device)
         self._high = torch.tensor([MAX_ACCEL, MAX_STEER], device=self.device)
+        if not isinstance(record, RecordingPolicy):
+            raise InputError(f"PlannerVecEnv: record must be a RecordingPolicy, got {record!r}")
+        self.recorder = None
+        """Writes the finished drives that ``record`` keeps into ``record_dir`` (default
+        ``recordings/planner-vec-env/<timestamp>/``; a drive is a recording with no edits);
+        None if OFF."""
+        if record.mode is not RecordMode.OFF:
+            folder = (
+                record_dir
+                if record_dir is not None
+                else default_folder("planner-vec-env", timestamp())
+            )
+            meta = {
+                "source": "planner buffer",
+                "config_hash": config_hash(cfg),
+                "planner": "trained policy",
+                "job": "planner-vec-env",
+                "traffic": self.traffic.value,
+            }
+            self.recorder = EpisodeWriter(record, folder, meta=meta, edit_config=cfg.env.edits)
+        self.episodes_finished = 0
+        """Drives finished since construction (the recordings' episode numbers)."""
         self.reset(cfg.env.seed)
 
     # ------------------------------------------------------------------------------ episodes
@@ -273,6 +302,7 @@ class PlannerVecEnv(VecEnv):
                 self.num_envs, dtype=torch.long, device=self.device
             )
             self.reset_mask = torch.ones(self.num_envs, dtype=torch.bool, device=self.device)
+            self._traces = DriveTraces(self.state) if self.recorder is not None else None
         self._obs = None
         return self.get_observations()
 
@@ -318,19 +348,40 @@ class PlannerVecEnv(VecEnv):
             done = terminal | time_out
             log = self._log(state, r, terms, done, time_out, length)
             self.reset_mask = done
+            if self._traces is not None:
+                self._traces.append(state, info)
             if bool(done.any()):
+                finished = done.nonzero()[:, 0].tolist()
+                if self._traces is not None:
+                    self._record(state, finished)
+                self.episodes_finished += len(finished)
                 draw = torch.zeros(self.num_envs, dtype=torch.long)
                 rows = done.cpu()
                 draw[rows] = self.buffer.draw(self.generator, int(rows.sum()))
                 state = engine.reset_where(
                     state, done, self.buffer.rows(draw), traffic=self.traffic
                 )
+                if self._traces is not None:
+                    self._traces.restarted(finished, state)
             self.state = state
             self.episode_length_buf = torch.where(done, 0, length)
             self._obs = None
             obs = self.get_observations()
             extras = {"time_outs": _out(time_out), "log": {k: _out(v) for k, v in log.items()}}
             return obs, _out(r.to(torch.float32)), _out(done.long()), extras
+
+    def _record(self, state, finished: list[int]) -> None:
+        """Hand the drives of rows ``finished`` (ended this step, ``state`` before the reset)
+        to the recorder, as episodes without edits."""
+        contact, at_fault = engine.contacts(state)
+        for k, b in enumerate(finished):
+            base = state.scenario.index([b])
+            ids = base.scenario_id
+            log = EditLog(ids[0] if ids else f"buffer-row-{b}")
+            drive = self._traces.rollout(b, state, contact, at_fault)
+            self.recorder.finished(
+                self.episodes_finished + k, base, log, drive=drive, meta={"row": str(b)}
+            )
 
     def _log(self, state, r, terms, done, time_out, length) -> dict[str, torch.Tensor]:
         """The ``extras["log"]`` scalars of one step (module docstring), before the reset."""

@@ -47,6 +47,8 @@ of an iteration and skips steps where a key is absent):
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import torch
 from rsl_rl.env import VecEnv
 from tensordict import TensorDict
@@ -54,9 +56,12 @@ from tensordict import TensorDict
 from marl_edit.edits.action import NUM_OPS, NUM_PARAMS, from_flat
 from marl_edit.edits.base import Op
 from marl_edit.env.config import EnvConfig
-from marl_edit.env.core import TERMS, EditorCore, StepResult
+from marl_edit.env.core import EDIT_INDEX_BITS, TERMS, EditorCore, StepResult
 from marl_edit.env.pool import Pool
+from marl_edit.env.recording import episode_writer
 from marl_edit.errors import InputError
+from marl_edit.record.episode import rollout_row
+from marl_edit.record.policy import RecordingPolicy
 from marl_edit.sim.planner import Planner
 
 POLICY_KEYS = (
@@ -104,6 +109,8 @@ class EditorVecEnv(VecEnv):
         *,
         core: EditorCore | None = None,
         pool: Pool | None = None,
+        record: RecordingPolicy = RecordingPolicy(),
+        record_dir: str | Path | None = None,
     ):
         if core is None:
             if cfg is None or planner is None:
@@ -119,6 +126,11 @@ class EditorVecEnv(VecEnv):
         self.num_actions = 2 + NUM_PARAMS
         self.max_episode_length = core.cfg.max_edits
         self.device = core.device
+        self.recorder = episode_writer(core, record, record_dir, job="editor-vec-env")
+        """Writes the finished episodes that ``record`` keeps (:mod:`marl_edit.env.recording`)
+        into ``record_dir`` (default ``recordings/editor-vec-env/<timestamp>/``); None if OFF."""
+        self.episodes_finished = 0
+        """Episodes finished since construction (the recordings' episode numbers)."""
         self.last_result: StepResult | None = None
         """The core's :class:`~marl_edit.env.core.StepResult` of the last step (every term, the
         finished rows' final scenarios and edit logs); None before the first step."""
@@ -176,9 +188,29 @@ class EditorVecEnv(VecEnv):
         action = from_flat(actions.to(self.device), self.cfg.max_agents)
         res = self.core.step(action)
         self.last_result = res
+        self._record(res)
         no_cut = torch.zeros_like(res.time_out)  # L_max is a true end (module docstring)
         extras = {"time_outs": no_cut, "log": self.log_of(res, action.meta)}
         return self.get_observations(), res.reward.to(torch.float32), res.done.long(), extras
+
+    def _record(self, res: StepResult) -> None:
+        """Hand each finished episode to the recorder (in row order), count them."""
+        rows = res.finished.tolist()
+        if self.recorder is not None:
+            pool = self.core.pool
+            for k, b in enumerate(rows):
+                index = int(res.base_index[b])
+                drive = None if res.final_rollout is None else rollout_row(res.final_rollout, k)
+                self.recorder.finished(
+                    self.episodes_finished + k,
+                    pool.scenarios.index([index]),
+                    res.finished_logs[b],
+                    base_index=index,
+                    final=res.final_scenario.index([k]),
+                    drive=drive,
+                    meta={"seed": str(int(res.seed[b]) >> EDIT_INDEX_BITS), "row": str(b)},
+                )
+        self.episodes_finished += len(rows)
 
     def log_of(self, res: StepResult, meta: torch.Tensor) -> dict[str, torch.Tensor]:
         """The ``extras["log"]`` scalars of one step (module docstring); ``meta`` [B] is the

@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import dataclasses
 import enum
+
+from marl_edit.config import ConfigError
+from marl_edit.record.policy import RecordingPolicy, RecordMode
 
 
 class World(enum.Enum):
@@ -43,3 +47,25 @@ class PlannerKind(enum.Enum):
         from marl_edit.planners import IDMPlanner, LogFollowingPlanner
 
         return IDMPlanner() if self is PlannerKind.IDM else LogFollowingPlanner()
+
+
+@dataclasses.dataclass(frozen=True)
+class RecordConfig:
+    """Which episodes a job writes as Rerun ``.rrd`` recordings, and where."""
+
+    mode: RecordMode = RecordMode.OFF
+    """off | every | every-k | collisions (only episodes whose drive collided)."""
+    k: int = 1
+    """every-k: record episodes 0, k, 2k, ..."""
+    dir: str | None = None
+    """Output folder; None = ``recordings/<job>/<timestamp>/``."""
+
+    def __post_init__(self):
+        if not isinstance(self.k, int) or isinstance(self.k, bool) or self.k < 1:
+            raise ConfigError(f"record.k must be an integer >= 1, got {self.k!r}")
+        if self.dir is not None and not str(self.dir).strip():
+            raise ConfigError("record.dir must be a folder path or null, got an empty string")
+
+    @property
+    def policy(self) -> RecordingPolicy:
+        return RecordingPolicy(self.mode, self.k)

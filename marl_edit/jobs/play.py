@@ -28,7 +28,8 @@ from marl_edit.config import ConfigError
 from marl_edit.config.fields import check_in_range, check_int
 from marl_edit.env.config import EnvConfig, PoolSpec
 from marl_edit.jobs import checks
-from marl_edit.jobs.choices import PlannerKind
+from marl_edit.jobs.choices import PlannerKind, RecordConfig
+from marl_edit.record.policy import RecordMode
 
 DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "play.yaml"
 """The YAML file ``marl-edit play`` reads when ``--config`` is not given (if it exists)."""
@@ -77,6 +78,11 @@ class Config:
     """The random editor."""
     env: EnvConfig = EnvConfig()
     """The editing environment (num_envs is ignored: the AEC env has B = 1)."""
+    record: str | None = None
+    """Write every episode (or those of ``recording.mode``) as a Rerun .rrd into this folder."""
+    recording: RecordConfig = RecordConfig()
+    """Which episodes are recorded and where (``--record DIR`` sets the folder, and mode
+    ``every`` if the mode is off)."""
 
     def __post_init__(self):
         check_int("episodes", self.episodes, 1)
@@ -88,6 +94,13 @@ class Config:
                 msg = str(e).replace("EnvConfig.pool is ", "").replace("EnvConfig.pool ", "")
                 raise ConfigError(f"scenarios: {msg}") from None
             object.__setattr__(self, "env", dataclasses.replace(self.env, pool=self.scenarios))
+        if self.record is not None:
+            if not str(self.record).strip():
+                raise ConfigError("record: give a folder, got an empty string")
+            mode = self.recording.mode
+            mode = RecordMode.EVERY if mode is RecordMode.OFF else mode
+            rec = dataclasses.replace(self.recording, mode=mode, dir=str(self.record))
+            object.__setattr__(self, "recording", rec)
 
 
 class RandomEditor:
@@ -194,16 +207,22 @@ def run(cfg: Config) -> dict:
     from tqdm import tqdm
 
     from marl_edit.edits.action import NUM_PARAMS
-    from marl_edit.env import PlannerPolicy, aec_env
+    from marl_edit.env import EditPlannerAEC, PlannerPolicy
 
     checks.require_device(cfg.env.device)
     torch.manual_seed(cfg.seed)
-    env = aec_env(cfg.env, cfg.planner.make())
+    rec = cfg.recording
+    if rec.dir is not None:
+        checks.writable("record", Path(rec.dir), folder=True)
+    env = EditPlannerAEC(cfg.env, cfg.planner.make(), record=rec.policy, record_dir=rec.dir)
     policy = PlannerPolicy(env.planner, env)
     editor = RandomEditor(cfg.random, env.num_slots, NUM_PARAMS, cfg.seed)
     records = []
     for i in tqdm(range(cfg.episodes), desc="play", unit="ep", file=sys.stderr, disable=cfg.quiet):
         records.append(_episode(env, policy, editor, cfg.seed if i == 0 else None))
+        if env.recorder is not None and env.last_recording is not None:
+            records[-1]["recording"] = str(env.last_recording)
+            env.last_recording = None
     valid = [r for r in records if not r["invalid"]]
     n_valid = max(len(valid), 1)
     return {
@@ -225,6 +244,8 @@ def run(cfg: Config) -> dict:
         "collision_rate": round(sum(bool(r["collided"]) for r in valid) / n_valid, 6),
         "at_fault_rate": round(sum(bool(r["at_fault"]) for r in valid) / n_valid, 6),
         "invalid_episodes": len(records) - len(valid),
+        "recordings": [str(p) for p in env.recorder.written] if env.recorder is not None else [],
+        "recordings_dir": str(env.recorder.folder) if env.recorder is not None else None,
         "per_episode": records,
     }
 
@@ -270,4 +291,6 @@ def report(s: dict) -> str:
         f"  mean n_safe {num(s['mean_n_safe_before'])} -> {num(s['mean_n_safe_after'])}; "
         f"collision rate {s['collision_rate']:.3f}, at fault {s['at_fault_rate']:.3f}",
     ]
+    if s.get("recordings_dir"):
+        lines.append(f"  recordings: {len(s['recordings'])} files in {s['recordings_dir']}")
     return "\n".join(lines)
