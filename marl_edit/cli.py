@@ -310,10 +310,14 @@ def _dispatch(argv: list[str]) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Run ``marl-edit``; returns the exit code (0 ok, 2 an expected failure)."""
+    """Run ``marl-edit``; returns the exit code (0 ok, 2 an expected failure, 130 interrupted
+    by Ctrl-C: what a job finished and saved before it stays, its file in progress is removed)."""
     argv = list(sys.argv[1:] if argv is None else argv)
     try:
         return _dispatch(argv)
+    except KeyboardInterrupt:
+        _error("interrupted (Ctrl-C); finished outputs are kept")
+        return 130
     except SystemExit as e:  # tyro's --help (0) and its own error boxes (2)
         return e.code if isinstance(e.code, int) else (0 if e.code is None else 2)
     except ConfigError as e:

@@ -270,6 +270,7 @@ class EditPlannerAEC(AECEnv):
         """Its edit log (with ``keep_logs``)."""
         self._final: dict[str, Any] = {}
         self._editor_obs = self._to_numpy(self.core.observation())
+        self._scenes = [self.core.scenario]
         shape = self._observation_spaces[PLANNER]["kinematics"].shape
         self._planner_obs: np.ndarray | None = np.zeros(shape, dtype=np.float32)
         self.infos = {EDITOR: self._editor_info({}), PLANNER: {}}
@@ -322,6 +323,8 @@ class EditPlannerAEC(AECEnv):
             action = {}
         out = self.core.step(from_dict(action, self.num_slots))
         self.edit_count += 1
+        if self.recorder is not None:  # the scenes a recording shows (no replay needed)
+            self._scenes.append(out.final_scenario if bool(out.done[0]) else self.core.scenario)
         terms = {k: float(out.terms[k][0]) for k in EDIT_TERMS}
         self.rewards[EDITOR] = float(sum(terms.values()))
         info = {
@@ -438,6 +441,7 @@ class EditPlannerAEC(AECEnv):
                 final=self.final_scenario,
                 drive=self.drive_rollout(),
                 meta={"seed": str(self._episode_seed)},
+                scenes=self._scenes,
             )
         self.episodes_finished += 1
 

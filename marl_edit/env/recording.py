@@ -41,9 +41,9 @@ def episode_writer(
     out = Path(folder) if folder is not None else default_folder(job, timestamp())
     anchors = core.pool.anchors
 
-    def risk(scenario, base_index: int):
-        index = torch.tensor([base_index], device=core.device)
-        return core.risk(scenario, anchors.index(index))
+    def risk(scenarios, base_index: int):
+        index = torch.full((scenarios.batch_size,), base_index, device=core.device)
+        return core.risk(scenarios, anchors.index(index))
 
     meta = {
         "source": str(core.pool.spec),

@@ -80,30 +80,56 @@ def write_episode(
     risk: Callable[[Scenario], RiskResult] | None = None,
     final: Scenario | None = None,
     drive: Rollout | None = None,
+    scenes: list[Scenario] | None = None,
 ) -> Path:
     """Write one episode to ``path`` (module docstring): the base on edit_step 0, each edit's
     scene (the log replayed on ``base`` with ``edit_config`` and ``model``, the episode's
-    plausibility model) with its anchors (``risk`` of the scene, if given), the drive.
+    plausibility model) with its anchors (``risk`` of the scenes, one batched call over all of
+    them, if given), the drive.
 
     ``final``: the episode's final scenario; the last replayed scene must equal it bit for bit,
     else :class:`~marl_edit.errors.InputError` (the log does not belong to this base / config).
+    ``scenes``: the base and the scene after each edit, as the episode kept them (B = 1 each);
+    given, they are used instead of a replay.
     """
     if base.batch_size != 1:
         raise InputError(f"recording {path}: the base scenario must have B = 1")
-    scenes = replay_steps(base, log, edit_config, model=model)
+    if scenes is None:
+        scenes = replay_steps(base, log, edit_config, model=model)
+    elif len(scenes) < 1 or len(scenes) > len(log.records) + 1:
+        raise InputError(
+            f"recording {path}: {len(scenes)} scenes for {len(log.records)} edits "
+            "(the base and one per edit)"
+        )
     if final is not None and not _same(scenes[-1], final):
         raise InputError(
             f"recording {path}: the edit log of {log.base_id!r} does not replay to the episode's "
             "final scenario (another base, edit config or plausibility model?)"
         )
+    verdicts = [None] * len(scenes)
+    if risk is not None:
+        batch = risk(Scenario.stack(scenes))
+        verdicts = [risk_row(batch, k) for k in range(len(scenes))]
     with EpisodeRecorder(path, meta=meta) as rec:
-        rec.base(scenes[0], risk=risk(scenes[0]) if risk is not None else None)
+        rec.base(scenes[0], risk=verdicts[0])
         for k, record in enumerate(log.records[: len(scenes) - 1]):
-            sc = scenes[k + 1]
-            rec.edit(k, sc, record, risk=risk(sc) if risk is not None else None)
+            rec.edit(k, scenes[k + 1], record, risk=verdicts[k + 1])
         if drive is not None:
             rec.drive(drive, scenes[-1])
     return Path(path)
+
+
+def risk_row(result: RiskResult, k: int) -> RiskResult:
+    """Row ``k`` of a batched :class:`~marl_edit.risk.model.RiskResult` (B = 1)."""
+    out = {}
+    for f in dataclasses.fields(result):
+        v = getattr(result, f.name)
+        if isinstance(v, torch.Tensor):
+            v = v[k : k + 1]
+        elif f.name == "anchors":
+            v = v.index([k])
+        out[f.name] = v
+    return RiskResult(**out)
 
 
 class EpisodeWriter:
@@ -111,8 +137,8 @@ class EpisodeWriter:
 
     ``meta``: metadata of every file (source, planner, config hash, ...); ``edit_config`` /
     ``model``: the episodes' edit config and plausibility model (for the replay);
-    ``risk(scenario, base_index)``: the anchors' verdict on a scene of an episode of that base
-    (None: no anchors drawn).
+    ``risk(scenarios, base_index)``: the anchors' verdict on scenes (a batch) of an episode of
+    that base (None: no anchors drawn).
     """
 
     def __init__(
@@ -146,9 +172,11 @@ class EpisodeWriter:
         final: Scenario | None = None,
         drive: Rollout | None = None,
         meta: Mapping[str, str] | None = None,
+        scenes: list[Scenario] | None = None,
     ) -> Path | None:
         """Episode ``episode`` (0-based, counted by the caller) ended: write it if the policy
-        keeps it (decided now, knowing whether the drive collided). Returns the file or None."""
+        keeps it (decided now, knowing whether the drive collided). Returns the file or None.
+        ``scenes``: the episode's scenes if it kept them (else the log is replayed)."""
         collided = None if drive is None else bool(drive.collided[0])
         if not self.policy.should_record(episode, collided):
             return None
@@ -172,6 +200,7 @@ class EpisodeWriter:
             risk=risk,
             final=final,
             drive=drive,
+            scenes=scenes,
         )
         self.written.append(path)
         return path

@@ -139,15 +139,16 @@ def read_rows(path: str | os.PathLike) -> dict[str, list[Row]]:
 
 
 def _last(rows: list[Row], key: str):
-    """The last row that holds ``key`` on the last edit_step any row of ``rows`` has, else None."""
+    """The last row without a sim_time on the last edit_step any row of ``rows`` has (what the
+    viewer shows at that edit_step), if it holds ``key``; else None."""
     if not rows:
         return None
     top = max(r.times.get("edit_step", -1) for r in rows)
     last = None
-    for r in rows:
+    for r in rows:  # what the viewer shows at that edit_step: its last row without a sim_time
         if r.times.get("edit_step", -1) == top and "sim_time" not in r.times:
             last = r
-    if last is None or key not in last.data:  # cleared, or only per-sim_time rows
+    if last is None or key not in last.data:  # cleared
         return None
     return last
 

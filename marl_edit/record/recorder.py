@@ -23,7 +23,8 @@ Entities (colours in :mod:`marl_edit.record.palette`; boxes are closed 5-point L
 - ``world/agents/<slot>``: the agent's box per (edit_step, sim_time) over its logged window, then
   once more at t_now (logged last, so the edit_step view shows "now"); colour = original /
   perturbed / added / reconfigured; after :meth:`EpisodeRecorder.drive`, the agent the AV hit is
-  re-logged magenta and thick; ``world/agents/<slot>/path``: its future centre path;
+  re-logged magenta and thick; ``world/paths``: every agent's future centre path (one
+  entity: each entity costs a chunk of ~3 kB, one per agent would double the file);
 - ``world/av``: the AV box (green with a safe anchor left, red without), its logged track per
   sim_time; ``world/av/anchors/<m>``: each existing anchor path, green safe / red unsafe;
 - ``world/av/rollout``: the path the planner drove; ``world/av/rollout/box``: the AV box per
@@ -72,6 +73,9 @@ TIMELINES = ("edit_step", "sim_time")
 NAMESPACE = uuid.UUID("6f1c3a52-7d4e-4b8e-9a61-0c2f5b7e9d13")
 """UUID5 namespace of recording ids (the id is derived from the metadata)."""
 PART = ".part"
+PATH_STRIDE = 5
+"""Future paths are drawn through every 5th step (0.5 s at 10 Hz) and the last: a fifth of
+the points, the same picture (the boxes per sim_time keep every step)."""
 OP_KIND = {int(Op.PERTURB): "perturbed", int(Op.ADD): "added", int(Op.RECONFIGURE): "reconfigured"}
 
 
@@ -158,6 +162,10 @@ class EpisodeRecorder:
         self._step = 0
         self._kind: dict[int, str] = {}
         self._seen: set[int] = set()
+        self._logged: dict[int, tuple] = {}
+        """Slot -> (colour, tensors) as last logged (:meth:`_unchanged`)."""
+        self._anchor_logged: dict[int, tuple | None] = {}
+        """Anchor -> colour as last logged (None: cleared)."""
         self._dt = 0.1
         self._t_now = 0
         self._log(
@@ -191,8 +199,22 @@ class EpisodeRecorder:
             )
         return scenario
 
-    def _strips(self, entity: str, times: np.ndarray, strips: np.ndarray, color, radius) -> None:
-        """One closed strip per sim_time row at the current edit_step (one columnar send)."""
+    def _now(self, entity: str, outline: np.ndarray | None, color) -> None:
+        """The box at t_now on the edit_step alone (None: not on the road then, cleared): what
+        the edit_step timeline shows. Rerun sorts a chunk's rows by time, so the per-sim_time
+        rows at that edit_step end with the window's last step; this row comes after them."""
+        import rerun as rr
+
+        step = self._step
+        if outline is None:
+            self._log(step, None, entity, rr.Clear(recursive=False))
+            return
+        strip = rr.LineStrips2D([outline], colors=[C.pack(color)], radii=[C.RADIUS])
+        self._log(step, None, entity, strip)
+
+    def _strips(self, entity: str, times: np.ndarray, strips: np.ndarray, color) -> None:
+        """One closed strip per sim_time row at the current edit_step (one columnar send, one
+        chunk)."""
         import rerun as rr
 
         n = len(times)
@@ -205,10 +227,9 @@ class EpisodeRecorder:
                 rr.TimeColumn("sim_time", duration=np.round(times, 9)),
             ],
             columns=rr.LineStrips2D.columns(
-                strips=[s for s in strips.astype(np.float32)],
+                strips=np.ascontiguousarray(strips, dtype=np.float32),  # rerun's numpy fast path
                 colors=np.full(n, C.pack(color), dtype=np.uint32),
-                radii=[radius] * n,
-            ),
+            ),  # no per-row radii: the viewer's default line width (8 bytes a row less)
         )
 
     # ------------------------------------------------------------------------- scene
@@ -222,57 +243,90 @@ class EpisodeRecorder:
             for b, v in zip(sc.region_box[0].double(), sc.region_valid[0].tolist(), strict=True)
             if v
         ]
-        self._log(
-            step,
-            None,
-            "world/regions",
-            rr.LineStrips2D(boxes, colors=[C.pack(C.REGION)], radii=[C.RADIUS]),
-        )
+        if not self._unchanged(-2, (sc.region_box[0], sc.region_valid[0])):
+            self._log(
+                step,
+                None,
+                "world/regions",
+                rr.LineStrips2D(boxes, colors=[C.pack(C.REGION)], radii=[C.RADIUS]),
+            )
         valid = sc.agent_valid[0]
         T = valid.shape[-1]
         times = np.arange(T) * dt
+        outlines = _boxes(
+            sc.agent_xy[0], sc.agent_yaw[0], sc.agent_size[0][:, None]
+        )  # [N, T, 5, 2]
         for n in range(1, sc.num_agents):
             entity = f"world/agents/{n}"
             if not bool(valid[n].any()):
                 if n in self._seen:
                     self._log(step, None, entity, rr.Clear(recursive=True))
                     self._seen.discard(n)
+                    self._logged.pop(n, None)
                 continue
             self._seen.add(n)
             color = C.KIND_COLORS[self._kind.get(n, "original")]
-            outline = _boxes(
-                sc.agent_xy[0, n], sc.agent_yaw[0, n], sc.agent_size[0, n]
-            )  # [T, 5, 2]
+            key = (color, sc.agent_xy[0, n], sc.agent_yaw[0, n], valid[n], sc.agent_size[0, n])
+            if self._unchanged(n, key):  # still shown from an earlier edit_step (latest-at)
+                continue
+            outline = outlines[n]  # [T, 5, 2]
             v = valid[n].numpy()
-            self._strips(entity, times[v], outline[v], color, C.RADIUS)
-            if v[t_now]:
-                now = rr.LineStrips2D([outline[t_now]], colors=[C.pack(color)], radii=[C.RADIUS])
-            else:
-                now = rr.Clear(recursive=False)
-            self._log(step, None, entity, now)
-            fut = sc.agent_xy[0, n, t_now:][valid[n, t_now:]].double().numpy()
-            self._log(
-                step,
-                None,
-                entity + "/path",
-                rr.LineStrips2D(
-                    [fut] if len(fut) > 1 else [], colors=[C.pack(color)], radii=[C.RADIUS / 2]
-                ),
-            )
+            self._strips(entity, times[v], outline[v], color)
+            self._now(entity, outline[t_now] if v[t_now] else None, color)
+        self._paths(sc)
         # the AV
-        av = _boxes(sc.agent_xy[0, 0], sc.agent_yaw[0, 0], sc.agent_size[0, 0])
         ok = risk is None or bool(risk.n_safe[0] > 0)
         color = C.SAFE if ok else C.UNSAFE
-        v0 = valid[0].numpy()
-        self._strips("world/av", times[v0], av[v0], color, C.RADIUS)
-        self._log(
-            step,
-            None,
-            "world/av",
-            rr.LineStrips2D([av[t_now]], colors=[C.pack(color)], radii=[C.RADIUS]),
-        )
+        key = (color, sc.agent_xy[0, 0], sc.agent_yaw[0, 0], valid[0], sc.agent_size[0, 0])
+        if not self._unchanged(0, key):
+            av = outlines[0]
+            v0 = valid[0].numpy()
+            self._strips("world/av", times[v0], av[v0], color)
+            self._now("world/av", av[t_now] if v0[t_now] else None, color)
         if risk is not None:
             self._anchors(risk)
+
+    def _paths(self, sc: Scenario) -> None:
+        """``world/paths``: every agent's future centre path from t_now (every
+        :data:`PATH_STRIDE`-th step and the last), one strip per agent in its colour (one
+        entity, so one chunk per edit_step; logged when a path changed)."""
+        import rerun as rr
+
+        t_now, valid = int(sc.t_now), sc.agent_valid[0]
+        strips, colors, slots = [], [], []
+        for n in range(1, sc.num_agents):
+            fut = sc.agent_xy[0, n, t_now:][valid[n, t_now:]].double().numpy()
+            fut = (
+                fut[np.r_[np.arange(0, len(fut) - 1, PATH_STRIDE), len(fut) - 1]]
+                if len(fut)
+                else fut
+            )
+            if len(fut) > 1:
+                strips.append(fut)
+                colors.append(C.pack(C.KIND_COLORS[self._kind.get(n, "original")]))
+                slots.append(n)
+        key = (tuple(colors), tuple(slots), sc.agent_xy[0], valid)
+        if self._unchanged(-1, key):
+            return
+        self._log(
+            self._step,
+            None,
+            "world/paths",
+            rr.LineStrips2D(strips, colors=np.array(colors, dtype=np.uint32), radii=[C.RADIUS / 2]),
+        )
+
+    def _unchanged(self, slot: int, key: tuple) -> bool:
+        """Whether ``slot`` was last logged with this (colour, tensors...) ``key``; remembers
+        ``key`` otherwise. Unchanged agents are not logged again: the viewer's latest-at query
+        shows their earlier edit_step, and the file stays small."""
+        last = self._logged.get(slot)
+        same = last is not None and all(
+            torch.equal(a, b) if isinstance(a, torch.Tensor) else a == b
+            for a, b in zip(last, key, strict=True)
+        )
+        if not same:
+            self._logged[slot] = key
+        return same
 
     def _anchors(self, risk: RiskResult) -> None:
         import rerun as rr
@@ -280,10 +334,14 @@ class EpisodeRecorder:
         a = risk.anchors
         for m in range(risk.safe.shape[1]):
             entity = f"world/av/anchors/{m}"
-            if not bool(risk.exists[0, m]):
+            exists = bool(risk.exists[0, m])
+            color = (C.SAFE if bool(risk.safe[0, m]) else C.UNSAFE) if exists else None
+            if self._anchor_logged.get(m, "unset") == color:  # unchanged since the last edit_step
+                continue
+            self._anchor_logged[m] = color
+            if not exists:
                 self._log(self._step, None, entity, rr.Clear(recursive=False))
                 continue
-            color = C.SAFE if bool(risk.safe[0, m]) else C.UNSAFE
             path = a.state[0, m, :, :2].double().numpy()
             self._log(
                 self._step,
@@ -369,7 +427,7 @@ class EpisodeRecorder:
         )
         boxes = _boxes(ego[:, :2], ego[:, 2], sc.agent_size[0, 0])
         times = (t_now + np.arange(len(boxes))) * dt
-        self._strips("world/av/rollout/box", times, boxes, C.DRIVEN, C.RADIUS)
+        self._strips("world/av/rollout/box", times, boxes, C.DRIVEN)
         hit = int(rollout.collided_with[0])
         first = int(rollout.first_collision[0])
         if hit >= 1:

@@ -203,3 +203,40 @@ def test_planner_vec_env_records_collided_drives_as_episodes_without_edits(pool,
     recs = [read_recording(f) for f in sorted((tmp_path / "all").glob("*.rrd"))]
     assert len(recs) == every.episodes_finished >= 4
     assert all(len(r.driven) == 21 for r in recs if not r.outcome.collided)  # start + 20 steps
+
+
+def test_ctrl_c_during_a_recorded_play_leaves_every_finished_file_readable(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "rec"
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    cmd = [sys.executable, "-m", "marl_edit.cli", "play", "--episodes", "500", "--quiet"]
+    proc = subprocess.Popen(
+        [*cmd, "--record", str(out), "env.pool_size=8"],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        deadline = time.monotonic() + 240
+        while len(list(out.glob("*.rrd"))) < 3 and time.monotonic() < deadline:
+            assert proc.poll() is None, proc.communicate()
+            time.sleep(0.2)
+        assert len(list(out.glob("*.rrd"))) >= 3, "no recordings appeared"
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err
+    assert "interrupted" in err and "Traceback" not in err
+    files = sorted(out.glob("*.rrd"))
+    assert not list(out.glob("*.part"))  # the file being written was removed, not left half
+    for f in files:
+        rec = read_recording(f)  # every finished episode's file is whole
+        assert rec.outcome is not None and rec.edits

@@ -9,6 +9,7 @@ from rerun.chunk import RrdReader
 from marl_edit.edits.base import Op, Reason
 from marl_edit.env.core import TERMS
 from marl_edit.errors import InputError
+from marl_edit.geometry.boxes import box_corners
 from marl_edit.record import (
     EpisodeRecorder,
     RecordingPolicy,
@@ -40,7 +41,7 @@ def test_entities_edits_rewards_and_anchors_read_back(folder, episodes):
         "world/av/rollout",
         "world/av/rollout/box",
         "world/agents/2",
-        "world/agents/2/path",
+        "world/paths",
         "world/av/anchors/0",
         "reward/total",
         "risk/n_safe",
@@ -81,9 +82,14 @@ def test_entities_edits_rewards_and_anchors_read_back(folder, episodes):
     assert rec.box_colors[1] == C.KIND_COLORS["original"]
     assert len(rec.regions) == int(sc.region_valid.sum()) == 1
     assert len(rec.lanes) == int((sc.lane_valid.sum(-1) >= 2).sum())
-    np.testing.assert_allclose(
-        rec.boxes[2][:4].mean(0), sc.agent_xy[0, 2, sc.t_now].double().numpy(), atol=1e-4
-    )
+    # every box read back (the edit_step view: t_now) has the scenario's corners within 1e-4 m
+    t = sc.t_now
+    shown = [n for n in range(sc.num_agents) if bool(sc.agent_valid[0, n, t])]
+    assert sorted(rec.boxes) == shown
+    corners = box_corners(sc.agent_box[0, :, t].double()).numpy()  # [N, 4, 2]
+    for n in shown:
+        np.testing.assert_allclose(rec.boxes[n][:4], corners[n], atol=1e-4)
+        np.testing.assert_allclose(rec.boxes[n][4], corners[n][0], atol=1e-4)  # closed
     # the drive
     assert rec.outcome.collided is False and rec.outcome.label == "safe"
     np.testing.assert_allclose(rec.driven, ep.drive.ego[0, :, :2].double().numpy(), atol=1e-5)
