@@ -25,6 +25,7 @@ LAYERS = (
     ("sim",),
     ("risk", "plausibility", "metrics", "planners"),
     ("sources",),
+    ("models",),
     ("edits",),
     ("record",),
     ("env",),
