@@ -206,14 +206,19 @@ def read_recording(path: str | os.PathLike) -> Recording:
 
     rewards = {e.split("/", 1)[1]: scalars(e) for e in rows if e.startswith("reward/")}
     boxes, box_colors, anchors, anchor_colors = {}, {}, {}, {}
+    now = _last(rows.get("world/now", []), "LineStrips2D:strips")  # the last edit_step's boxes
+    if now is not None:
+        slots = now.data.get("LineStrips2D:class_ids") or []
+        colors = now.data.get("LineStrips2D:colors") or []
+        for i, (slot, strip) in enumerate(zip(slots, _strips(now), strict=True)):
+            boxes[int(slot)] = strip
+            box_colors[int(slot)] = C.unpack(int(colors[min(i, len(colors) - 1)]))
+    av = _last(rows.get("world/av", []), "LineStrips2D:strips")
+    if av is not None and _strips(av):
+        boxes[0], box_colors[0] = _strips(av)[0], _color(av)
     for entity, rs in rows.items():
         parts = entity.split("/")
-        if entity == "world/av" or (len(parts) == 3 and parts[:2] == ["world", "agents"]):
-            slot = 0 if entity == "world/av" else int(parts[2])
-            row = _last(rs, "LineStrips2D:strips")
-            if row is not None and _strips(row):
-                boxes[slot], box_colors[slot] = _strips(row)[0], _color(row)
-        elif len(parts) == 4 and parts[:3] == ["world", "av", "anchors"]:
+        if len(parts) == 4 and parts[:3] == ["world", "av", "anchors"]:
             row = _last(rs, "LineStrips2D:strips")
             if row is not None and _strips(row):
                 anchors[int(parts[3])], anchor_colors[int(parts[3])] = _strips(row)[0], _color(row)

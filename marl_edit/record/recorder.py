@@ -20,13 +20,14 @@ Entities (colours in :mod:`marl_edit.record.palette`; boxes are closed 5-point L
 - ``meta`` (static TextDocument, JSON): the caller's metadata + ``version`` (the package's);
 - ``world/lanes`` (static), ``world/regions`` (per edit_step): lane centrelines, undrivable
   regions as closed polygons;
-- ``world/agents/<slot>``: the agent's box per (edit_step, sim_time) over its logged window, then
-  once more at t_now (logged last, so the edit_step view shows "now"); colour = original /
-  perturbed / added / reconfigured; after :meth:`EpisodeRecorder.drive`, the agent the AV hit is
-  re-logged magenta and thick; ``world/paths``: every agent's future centre path (one
+- ``world/agents/<slot>``: the agent's box per sim_time over its logged window (on sim_time
+  alone, re-logged only when an edit changed it: the sim_time view shows the final scene);
+  colour = original / perturbed / added / reconfigured, magenta for the agent the AV hit;
+- ``world/now``: every agent's box at t_now per edit_step (``class_ids`` = slots), the hit
+  agent magenta and thick; ``world/paths``: every agent's future centre path (one
   entity: each entity costs a chunk of ~3 kB, one per agent would double the file);
-- ``world/av``: the AV box (green with a safe anchor left, red without), its logged track per
-  sim_time; ``world/av/anchors/<m>``: each existing anchor path, green safe / red unsafe;
+- ``world/av``: the AV box at t_now per edit_step (green with a safe anchor left, red
+  without), its logged track per sim_time; ``world/av/anchors/<m>``: each existing anchor path, green safe / red unsafe;
 - ``world/av/rollout``: the path the planner drove; ``world/av/rollout/box``: the AV box per
   sim_time of the drive; ``world/av/rollout/hit``: the hit agent's box at the collision;
 - ``edits``: one TextLog per edit (level INFO accepted, WARN rejected);
@@ -161,7 +162,8 @@ class EpisodeRecorder:
         self._open = True
         self._step = 0
         self._kind: dict[int, str] = {}
-        self._seen: set[int] = set()
+        self._shown: dict[int, np.ndarray] = {}
+        """Slot -> the sim_time steps its logged track covers (to clear what an edit removed)."""
         self._logged: dict[int, tuple] = {}
         """Slot -> (colour, tensors) as last logged (:meth:`_unchanged`)."""
         self._anchor_logged: dict[int, tuple | None] = {}
@@ -213,8 +215,10 @@ class EpisodeRecorder:
         self._log(step, None, entity, strip)
 
     def _strips(self, entity: str, times: np.ndarray, strips: np.ndarray, color) -> None:
-        """One closed strip per sim_time row at the current edit_step (one columnar send, one
-        chunk)."""
+        """One closed strip per sim_time row, on sim_time alone (one columnar send, one chunk).
+        A later send of the same entity shadows the earlier one at every time it covers (the
+        viewer's latest-at breaks ties by row order): the sim_time view shows the tracks as
+        the last edit left them."""
         import rerun as rr
 
         n = len(times)
@@ -222,10 +226,7 @@ class EpisodeRecorder:
             return
         self._rec.send_columns(
             entity,
-            indexes=[
-                rr.TimeColumn("edit_step", sequence=[self._step] * n),
-                rr.TimeColumn("sim_time", duration=np.round(times, 9)),
-            ],
+            indexes=[rr.TimeColumn("sim_time", duration=np.round(times, 9))],
             columns=rr.LineStrips2D.columns(
                 strips=np.ascontiguousarray(strips, dtype=np.float32),  # rerun's numpy fast path
                 colors=np.full(n, C.pack(color), dtype=np.uint32),
@@ -257,34 +258,60 @@ class EpisodeRecorder:
             sc.agent_xy[0], sc.agent_yaw[0], sc.agent_size[0][:, None]
         )  # [N, T, 5, 2]
         for n in range(1, sc.num_agents):
-            entity = f"world/agents/{n}"
-            if not bool(valid[n].any()):
-                if n in self._seen:
-                    self._log(step, None, entity, rr.Clear(recursive=True))
-                    self._seen.discard(n)
-                    self._logged.pop(n, None)
-                continue
-            self._seen.add(n)
             color = C.KIND_COLORS[self._kind.get(n, "original")]
             key = (color, sc.agent_xy[0, n], sc.agent_yaw[0, n], valid[n], sc.agent_size[0, n])
-            if self._unchanged(n, key):  # still shown from an earlier edit_step (latest-at)
+            if self._unchanged(n, key):  # its sim_time track is the one logged before
                 continue
-            outline = outlines[n]  # [T, 5, 2]
             v = valid[n].numpy()
-            self._strips(entity, times[v], outline[v], color)
-            self._now(entity, outline[t_now] if v[t_now] else None, color)
+            entity = f"world/agents/{n}"
+            gone = self._shown.get(n, np.zeros_like(v)) & ~v  # steps an edit emptied
+            for t in np.flatnonzero(gone):
+                self._log(None, times[t], entity, rr.Clear(recursive=False))
+            self._strips(entity, times[v], outlines[n][v], color)
+            self._shown[n] = v
+        self._now(sc, outlines)
         self._paths(sc)
-        # the AV
+        # the AV: its track on sim_time, its box at t_now per edit_step (green / red)
         ok = risk is None or bool(risk.n_safe[0] > 0)
         color = C.SAFE if ok else C.UNSAFE
         key = (color, sc.agent_xy[0, 0], sc.agent_yaw[0, 0], valid[0], sc.agent_size[0, 0])
         if not self._unchanged(0, key):
-            av = outlines[0]
             v0 = valid[0].numpy()
-            self._strips("world/av", times[v0], av[v0], color)
-            self._now("world/av", av[t_now] if v0[t_now] else None, color)
+            self._strips("world/av", times[v0], outlines[0][v0], color)
+        if bool(valid[0, t_now]):
+            now = rr.LineStrips2D([outlines[0][t_now]], colors=[C.pack(color)], radii=[C.RADIUS])
+        else:
+            now = rr.Clear(recursive=False)
+        self._log(step, None, "world/av", now)
         if risk is not None:
             self._anchors(risk)
+
+    def _now(self, sc: Scenario, outlines: np.ndarray, hit: int = 0) -> None:
+        """``world/now``: every agent's box at t_now on the edit_step alone (what the edit_step
+        timeline shows), one strip per agent in its colour (``hit``: that slot magenta and
+        thick), ``class_ids`` = the slots. One entity, so one chunk per edit_step: a box per
+        agent entity would cost a chunk (~1.2 kB) each."""
+        import rerun as rr
+
+        t_now = int(sc.t_now)
+        slots = [n for n in range(1, sc.num_agents) if bool(sc.agent_valid[0, n, t_now])]
+        colors = [
+            C.pack(C.HIT if n == hit else C.KIND_COLORS[self._kind.get(n, "original")])
+            for n in slots
+        ]
+        radii = [C.HIT_RADIUS if n == hit else C.RADIUS for n in slots]
+        strips = outlines[slots, t_now] if slots else np.zeros((0, 5, 2))
+        self._log(
+            self._step,
+            None,
+            "world/now",
+            rr.LineStrips2D(
+                strips.astype(np.float32),
+                colors=np.array(colors, dtype=np.uint32),
+                radii=np.array(radii, dtype=np.float32),
+                class_ids=np.array(slots, dtype=np.uint16),
+            ),
+        )
 
     def _paths(self, sc: Scenario) -> None:
         """``world/paths``: every agent's future centre path from t_now (every
@@ -293,21 +320,17 @@ class EpisodeRecorder:
         import rerun as rr
 
         t_now, valid = int(sc.t_now), sc.agent_valid[0]
-        strips, colors, slots = [], [], []
-        for n in range(1, sc.num_agents):
-            fut = sc.agent_xy[0, n, t_now:][valid[n, t_now:]].double().numpy()
-            fut = (
-                fut[np.r_[np.arange(0, len(fut) - 1, PATH_STRIDE), len(fut) - 1]]
-                if len(fut)
-                else fut
-            )
-            if len(fut) > 1:
-                strips.append(fut)
-                colors.append(C.pack(C.KIND_COLORS[self._kind.get(n, "original")]))
-                slots.append(n)
-        key = (tuple(colors), tuple(slots), sc.agent_xy[0], valid)
-        if self._unchanged(-1, key):
+        kinds = tuple(self._kind.get(n, "original") for n in range(sc.num_agents))
+        if self._unchanged(-1, (kinds, sc.agent_xy[0, :, t_now:], valid[:, t_now:])):
             return
+        xy = sc.agent_xy[0, :, t_now:].double().numpy()
+        ok = valid[:, t_now:].numpy()
+        strips, colors = [], []
+        for n in range(1, sc.num_agents):
+            fut = xy[n][ok[n]]
+            if len(fut) > 1:
+                strips.append(fut[np.r_[np.arange(0, len(fut) - 1, PATH_STRIDE), len(fut) - 1]])
+                colors.append(C.pack(C.KIND_COLORS[kinds[n]]))
         self._log(
             self._step,
             None,
@@ -433,22 +456,10 @@ class EpisodeRecorder:
         if hit >= 1:
             st = rollout.agent_state[0, hit].double()
             agent = _boxes(st[:, :2], st[:, 2], sc.agent_size[0, hit])
-            self._log(
-                step,
-                None,
-                f"world/agents/{hit}",
-                rr.LineStrips2D(
-                    [
-                        _boxes(
-                            sc.agent_xy[0, hit, t_now],
-                            sc.agent_yaw[0, hit, t_now],
-                            sc.agent_size[0, hit],
-                        )
-                    ],
-                    colors=[C.pack(C.HIT)],
-                    radii=[C.HIT_RADIUS],
-                ),
-            )
+            outlines = _boxes(sc.agent_xy[0], sc.agent_yaw[0], sc.agent_size[0][:, None])
+            self._now(sc, outlines, hit=hit)  # the edit_step view: the hit agent stands out
+            v = sc.agent_valid[0, hit].numpy()  # and its track on sim_time
+            self._strips(f"world/agents/{hit}", np.arange(len(v))[v] * dt, outlines[hit][v], C.HIT)
             at = min(first + 1, len(agent) - 1)
             self._log(
                 step,

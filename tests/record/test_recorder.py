@@ -107,8 +107,13 @@ def test_the_hit_agent_stands_out(folder, episodes):
     assert rec.outcome.at_fault == bool(ep.drive.collided_at_fault[0])
     assert rec.box_colors[hit] == C.HIT
     assert [s for s, c in rec.box_colors.items() if c == C.HIT] == [hit]
-    hit_rows = read_rows(path)[f"world/agents/{hit}"]
-    assert hit_rows[-1].data["LineStrips2D:radii"][0] == pytest.approx(C.HIT_RADIUS)
+    rows = read_rows(path)
+    now = rows["world/now"][-1].data  # the edit_step view: the hit slot thick and magenta
+    i = now["LineStrips2D:class_ids"].index(hit)
+    assert now["LineStrips2D:radii"][i] == pytest.approx(C.HIT_RADIUS)
+    assert sum(r > C.RADIUS * 2 for r in now["LineStrips2D:radii"]) == 1
+    track = [r for r in rows[f"world/agents/{hit}"] if "sim_time" in r.times]  # and on sim_time
+    assert track and C.unpack(int(track[-1].data["LineStrips2D:colors"][0])) == C.HIT
     assert "world/av/rollout/hit" in read_rows(path)
 
 
