@@ -56,3 +56,28 @@ __all__ = [
     "scene_polylines",
     "wta_loss",
 ]
+
+# the hybrid-action actor / critic for rsl-rl (editor_policy, hybrid_distribution)
+from marl_edit.models.editor_policy import (  # noqa: E402
+    EDITOR_OBS_GROUPS,
+    EDITOR_OBS_KEYS,
+    EditorActor,
+    EditorCritic,
+    make_encoder,
+)
+from marl_edit.models.hybrid_distribution import (  # noqa: E402
+    FALLBACK_SLOT,
+    MASKED_LOGIT,
+    HybridDistribution,
+)
+
+__all__ += [
+    "EDITOR_OBS_GROUPS",
+    "EDITOR_OBS_KEYS",
+    "FALLBACK_SLOT",
+    "MASKED_LOGIT",
+    "EditorActor",
+    "EditorCritic",
+    "HybridDistribution",
+    "make_encoder",
+]
