@@ -60,6 +60,9 @@ def test_collisions_policy_keeps_only_collided_episodes_and_changes_no_result(po
     for (r0, d0, s0), (r1, d1, s1) in zip(ref, got, strict=True):
         assert torch.equal(r0, r1) and torch.equal(d0, d1)
         assert torch.equal(s0.finished, s1.finished)
+        assert {b: log.to_json() for b, log in s0.finished_logs.items()} == {
+            b: log.to_json() for b, log in s1.finished_logs.items()
+        }
         if s0.final_scenario is not None:
             assert torch.equal(s0.final_scenario.agent_xy, s1.final_scenario.agent_xy)
     collided = [bool(c) for _, _, s in got for c in s.collided[s.finished]]
