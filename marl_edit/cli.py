@@ -35,6 +35,7 @@ from marl_edit.jobs import (
     pretrain_plausibility,
     recordings,
     simulate,
+    train,
 )
 
 PROG = "marl-edit"
@@ -86,6 +87,7 @@ JOBS: dict[str, Job] = {
         default_config=pretrain_forecast.DEFAULT_CONFIG,
     ),
     "play": Job(play.Config, play.run, play.report, default_config=play.DEFAULT_CONFIG),
+    "train": Job(train.Config, train.run, train.report, default_config=train.DEFAULT_CONFIG),
     "view": Job(recordings.ViewConfig, recordings.run_view, recordings.report_view),
     "recordings summarize": Job(
         recordings.SummarizeConfig, recordings.run_summarize, recordings.report_summarize

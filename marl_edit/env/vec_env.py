@@ -42,7 +42,9 @@ of an iteration and skips steps where a key is absent):
 - ``accept/<op>`` (acceptance rate among the rows that chose that operation this step, absent
   if none did; ``op`` = :class:`~marl_edit.edits.base.Op` name in lower case),
   ``accept/all`` (over all rows) and ``action/invalid_meta`` (share of rows whose meta column
-  decoded to no operation).
+  decoded to no operation);
+- ``action/op_<op>``: the share of rows choosing each operation this step (the edit-type
+  histogram).
 """
 
 from __future__ import annotations
@@ -226,7 +228,9 @@ class EditorVecEnv(VecEnv):
         chosen = torch.bincount(op, minlength=NUM_OPS + 1)[:NUM_OPS]
         ok = torch.bincount(op, weights=accepted, minlength=NUM_OPS + 1)[:NUM_OPS]
         rate = (ok / chosen.clamp(min=1)).to(torch.float32)
+        share = (chosen / max(1, self.num_envs)).to(torch.float32)
         for o, n in zip(Op, chosen.tolist(), strict=True):
+            log[f"action/op_{o.name.lower()}"] = share[int(o)]  # the edit-type histogram
             if n:
                 log[f"accept/{o.name.lower()}"] = rate[int(o)]
         log["accept/all"] = accepted.mean()

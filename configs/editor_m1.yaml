@@ -1,0 +1,50 @@
+# marl-edit train, ablation M1 (see configs/ablation_m1.yaml): the same env section on the highway pool.
+iterations: 100
+planner: idm
+seed: 0
+save_interval: 25
+output: null            # null: $MARL_EDIT_CACHE/train/<pool> (give one per rung)
+resume: null
+device: cpu
+threads: 0
+progress: true
+env:
+  pool: highway
+  pool_size: 64
+  pool_seed: 0
+  num_envs: 64
+  max_edits: 6
+  seed: 0
+  edits:
+    enabled: [0, 1, 4]
+  reward:
+    w_plaus: 1.0
+    r_ok: 0.1
+    r_bad: 0.5
+    w_commonsense: 0.5
+    w_risk: 1.0
+    w_col: 1.0
+    use_plausibility: true
+    use_risk: false
+    use_collision: true
+    model: cvae
+ppo:
+  num_steps_per_env: 8
+  num_learning_epochs: 4
+  num_mini_batches: 4
+  learning_rate: 0.0003
+  schedule: adaptive
+  desired_kl: 0.01
+  clip_param: 0.2
+  entropy_coef: 0.005
+  gamma: 1.0              # the paper's undiscounted editing MDP
+  lam: 0.95
+policy:
+  encoder: {hidden: 64, subgraph_layers: 3, global_layers: 1, heads: 4, ffn: 128}
+  encoder_path: null      # a `marl-edit pretrain forecast` encoder (vectornet_encoder.pt) to start from
+  hidden_dims: [128]
+  init_std: 0.5
+recording:
+  mode: "off"             # off | every | every-k | collisions
+  k: 1
+  dir: null               # null: <output>/recordings

@@ -1,0 +1,93 @@
+"""marl-edit train: the real rsl-rl OnPolicyRunner on the EditorVecEnv with the hybrid policy,
+tiny budgets: summary, TensorBoard scalars, weights_only checkpoints, resume, determinism."""
+
+import json
+
+import pytest
+import torch
+
+from marl_edit.cli import JOBS, main
+from marl_edit.config import load_config
+from marl_edit.jobs import editor_weights, train
+
+CI = "configs/editor_ci.yaml"
+
+
+def run_train(tmp_path, capsys, name, *extra):
+    out = tmp_path / name
+    assert main(["train", "--config", CI, f"output={out}", "--json", *extra]) == 0
+    return json.loads(capsys.readouterr().out), out
+
+
+def test_ci_config_trains_writes_tensorboard_and_loadable_checkpoints(tmp_path, capsys):
+    s, out = run_train(tmp_path, capsys, "a")
+    assert s["iterations"] == 2 and s["last_iteration"] == 1 and s["resumed_from"] is None
+    assert s["last"]["episodes"] > 0 and 0.0 <= s["last"]["collision"] <= 1.0
+    ck = torch.load(out / "editor.pt", weights_only=True)  # plain data: no pickle needed
+    assert ck["format"] == editor_weights.FORMAT and ck["iteration"] == 1
+    assert (out / "checkpoints" / "editor_0.pt").is_file()
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    ev = EventAccumulator(str(out / "tb"))
+    ev.Reload()
+    tags = set(ev.Tags()["scalars"])
+    for tag in (
+        "Policy/entropy_meta",
+        "Policy/entropy_pointer",
+        "Policy/entropy_params",
+        "Editor/collision",
+        "Editor/n_safe",
+        "Editor/solvable",
+        "Performance/steps_per_second",
+    ):
+        assert tag in tags, (tag, sorted(tags))
+    assert any(t.endswith("action/op_perturb") for t in tags), sorted(tags)
+    assert any("reward/plausibility" in t for t in tags), sorted(tags)
+    assert len(ev.Scalars("Editor/n_safe")) == 2
+
+
+def test_same_seed_same_weights_and_resume_continues_the_count(tmp_path, capsys):
+    a, out_a = run_train(tmp_path, capsys, "a")
+    b, out_b = run_train(tmp_path, capsys, "b")
+    wa = torch.load(out_a / "editor.pt", weights_only=True)["actor"]
+    wb = torch.load(out_b / "editor.pt", weights_only=True)["actor"]
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+    r, out_r = run_train(tmp_path, capsys, "r", f"resume={out_a / 'editor.pt'}", "iterations=1")
+    assert r["resumed_from"] == 1 and r["last_iteration"] == 2
+    ck = torch.load(out_r / "editor.pt", weights_only=True)
+    assert ck["iteration"] == 2 and any(not torch.equal(ck["actor"][k], wa[k]) for k in wa)
+
+
+def test_resume_with_another_env_config_is_one_line(tmp_path, capsys):
+    _, out = run_train(tmp_path, capsys, "a")
+    argv = ["train", "--config", CI, f"output={tmp_path / 'x'}", f"resume={out / 'editor.pt'}"]
+    assert main([*argv, "env.max_edits=4"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "env.max_edits" in err[0]
+
+
+def test_every_editor_config_validates(capsys):
+    from pathlib import Path
+
+    names = sorted(p.name for p in Path("configs").glob("editor_*.yaml"))
+    assert {
+        "editor_highway.yaml",
+        "editor_merge.yaml",
+        "editor_intersection.yaml",
+        "editor_ngsim.yaml",
+        "editor_ci.yaml",
+        "editor_m0.yaml",
+        "editor_m3.yaml",
+    } <= set(names)
+    for name in names:
+        cfg = load_config(Path("configs") / name, train.Config, [])
+        assert isinstance(cfg, train.Config)
+    assert JOBS["train"].config is train.Config
+
+
+@pytest.mark.parametrize(
+    "bad", ["iterations=0", "ppo.schedule=cosine", "policy.encoder_path=/nope.pt"]
+)
+def test_bad_train_config_is_one_line(bad, capsys):
+    assert main(["train", "--config", CI, bad]) == 2
+    assert len(capsys.readouterr().err.strip().splitlines()) == 1
