@@ -29,6 +29,7 @@ from marl_edit.config import ConfigError, load_config, parse_override, to_dict
 from marl_edit.errors import MarlEditError
 from marl_edit.jobs import (
     data_build,
+    generate,
     play,
     pretrain_anchors,
     pretrain_forecast,
@@ -87,6 +88,7 @@ JOBS: dict[str, Job] = {
         default_config=pretrain_forecast.DEFAULT_CONFIG,
     ),
     "play": Job(play.Config, play.run, play.report, default_config=play.DEFAULT_CONFIG),
+    "generate": Job(generate.Config, generate.run, generate.report),
     "train": Job(train.Config, train.run, train.report, default_config=train.DEFAULT_CONFIG),
     "view": Job(recordings.ViewConfig, recordings.run_view, recordings.report_view),
     "recordings summarize": Job(

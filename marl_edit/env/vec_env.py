@@ -133,6 +133,8 @@ class EditorVecEnv(VecEnv):
         into ``record_dir`` (default ``recordings/editor-vec-env/<timestamp>/``); None if OFF."""
         self.episodes_finished = 0
         """Episodes finished since construction (the recordings' episode numbers)."""
+        self.last_recordings: dict[int, Path] = {}
+        """Row -> the recording of the episode it finished in the last step (kept ones)."""
         self.last_result: StepResult | None = None
         """The core's :class:`~marl_edit.env.core.StepResult` of the last step (every term, the
         finished rows' final scenarios and edit logs); None before the first step."""
@@ -198,12 +200,13 @@ class EditorVecEnv(VecEnv):
     def _record(self, res: StepResult) -> None:
         """Hand each finished episode to the recorder (in row order), count them."""
         rows = res.finished.tolist()
+        self.last_recordings = {}
         if self.recorder is not None:
             pool = self.core.pool
             for k, b in enumerate(rows):
                 index = int(res.base_index[b])
                 drive = None if res.final_rollout is None else rollout_row(res.final_rollout, k)
-                self.recorder.finished(
+                path = self.recorder.finished(
                     self.episodes_finished + k,
                     pool.scenarios.index([index]),
                     res.finished_logs[b],
@@ -212,6 +215,8 @@ class EditorVecEnv(VecEnv):
                     drive=drive,
                     meta={"seed": str(int(res.seed[b]) >> EDIT_INDEX_BITS), "row": str(b)},
                 )
+                if path is not None:
+                    self.last_recordings[b] = path
         self.episodes_finished += len(rows)
 
     def log_of(self, res: StepResult, meta: torch.Tensor) -> dict[str, torch.Tensor]:

@@ -188,17 +188,11 @@ def crop(obs: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
 
 
 def encoder_view(obs: Mapping[str, torch.Tensor], cfg: Config) -> dict[str, torch.Tensor]:
-    """``obs`` without the agent steps after the batch's latest t_now when the encoder reads
-    history only (it ignores them then: this only saves time). Targets come from ``obs``."""
-    from marl_edit.models.polylines import AgentWindow
+    """``obs`` without the agent steps the encoder ignores (:func:`~marl_edit.models.polylines.
+    history_view`): this only saves time. Targets come from ``obs``."""
+    from marl_edit.models.polylines import history_view
 
-    if cfg.encoder.polylines.agent_window is not AgentWindow.HISTORY:
-        return dict(obs)
-    t = int(obs["t_now"].max()) + 1
-    out = dict(obs)
-    for k in ("agent_xy", "agent_yaw", "agent_speed", "agent_valid"):
-        out[k] = obs[k][:, :, :t]
-    return out
+    return history_view(obs, cfg.encoder.polylines)
 
 
 def _to(obs: Mapping[str, torch.Tensor], device) -> dict[str, torch.Tensor]:

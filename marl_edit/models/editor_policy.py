@@ -41,6 +41,7 @@ from torch import nn
 from marl_edit.config import ConfigError, build
 from marl_edit.models.forecast import load_encoder
 from marl_edit.models.hybrid_distribution import HybridDistribution, mask_logits
+from marl_edit.models.polylines import history_view
 from marl_edit.models.vectornet import VectorNet, VectorNetConfig
 
 EDITOR_OBS_KEYS = (
@@ -132,7 +133,7 @@ class _EditorModel(nn.Module):
 
     def encode(self, obs: TensorDict):
         """-> (SceneEncoding, context c [B, D + M + 1]) of the module docstring."""
-        enc = self.encoder(obs)
+        enc = self.encoder(history_view(obs, self.encoder.cfg.polylines))
         dtype = enc.scene.dtype
         meta_mask = obs["meta_mask"].to(dtype)
         edits = torch.log1p(obs["edit_count"].to(dtype).clamp(min=0)).reshape(-1, 1)

@@ -262,3 +262,19 @@ def scene_polylines(
         lanes=_lane_vectors(obs, cfg, origin, c, s, dtype),
         regions=_region_vectors(obs, cfg, origin, c, s, dtype),
     )
+
+
+AGENT_TIME_KEYS = ("agent_xy", "agent_yaw", "agent_speed", "agent_valid")
+
+
+def history_view(obs: Mapping[str, torch.Tensor], cfg: PolylineConfig) -> dict[str, torch.Tensor]:
+    """``obs`` without the agent steps after the batch's latest t_now when ``cfg`` reads history
+    only (the encoder ignores them then: the same output, a fifth of the vectors on a 1 s + 5 s
+    window). One host read of ``t_now``."""
+    out = dict(obs)
+    if cfg.agent_window is not AgentWindow.HISTORY:
+        return out
+    t = int(obs["t_now"].max()) + 1
+    for k in AGENT_TIME_KEYS:
+        out[k] = obs[k][:, :, :t]
+    return out

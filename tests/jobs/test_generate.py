@@ -1,0 +1,67 @@
+"""marl-edit generate: a trained editor's suite is written per scenario and every edit log
+replays its final scenario bit for bit; recordings of the collided episodes; nothing is
+overwritten."""
+
+import json
+
+import pytest
+import torch
+
+from marl_edit.cli import main
+from marl_edit.edits.log import EditLog, replay
+from marl_edit.env import EnvConfig, load_pool
+from marl_edit.jobs import editor_weights
+from marl_edit.record import read_recording
+from marl_edit.scenario import io as scenario_io
+from marl_edit.scenario.scenario import FIELDS
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    out = tmp_path_factory.mktemp("train")
+    assert main(["train", "--config", "configs/editor_ci.yaml", f"output={out}", "--json"]) == 0
+    return out / "editor.pt"
+
+
+def test_suite_replays_bit_for_bit_and_summarises(checkpoint, tmp_path, capsys):
+    out = tmp_path / "gen"
+    argv = ["generate", "--checkpoint", str(checkpoint), "--n", "10", "--out", str(out)]
+    assert main([*argv, "--json", "--quiet", "recording.mode=every"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s["n"] == 10 and 0.0 <= s["collision_rate"] <= 1.0
+    folders = sorted((out / "suite").iterdir())
+    assert len(folders) == 10
+    ck = editor_weights.load(checkpoint)
+    pool = load_pool(EnvConfig(**{k: ck["env"][k] for k in ("pool", "pool_size", "pool_seed")}))
+    for f in folders:
+        info = json.loads((f / "scenario.json").read_text())
+        log = EditLog.from_json((f / "edit_log.json").read_text())
+        final = scenario_io.load(f / "final.scn.safetensors")
+        base = pool.scenarios.index([info["base_index"]])
+        assert log.base_id == info["base_id"] == base.scenario_id[0]
+        again = replay(base, log)
+        assert all(torch.equal(getattr(again, k), getattr(final, k)) for k in FIELDS)
+        rec = read_recording(info["recording"])
+        assert rec.scenario_id == info["base_id"] and rec.outcome.collided == info["collided"]
+    assert json.loads((out / "summary.json").read_text())["n"] == 10
+    # the same seed gives the same suite; an existing suite is never overwritten
+    assert main([*argv, "--quiet"]) == 2
+    assert "exists already" in capsys.readouterr().err
+
+
+def test_greedy_is_deterministic_across_runs(checkpoint, tmp_path, capsys):
+    logs = []
+    for name in ("a", "b"):
+        out = tmp_path / name
+        argv = ["generate", "--checkpoint", str(checkpoint), "--n", "4", "--out", str(out)]
+        assert main([*argv, "--greedy", "--quiet", "--json"]) == 0
+        capsys.readouterr()
+        logs.append([(f / "edit_log.json").read_text() for f in sorted((out / "suite").iterdir())])
+    assert logs[0] == logs[1]
+
+
+def test_missing_checkpoint_is_one_line(tmp_path, capsys):
+    argv = ["generate", "--checkpoint", str(tmp_path / "no.pt"), "--out", str(tmp_path / "o")]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no.pt" in err[0]
