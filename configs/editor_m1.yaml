@@ -18,12 +18,12 @@ env:
   edits:
     enabled: [0, 1, 4]
   reward:
-    w_plaus: 1.0
+    w_plaus: 0.1           # per edit: 6 plausible edits must not outweigh one collision
     r_ok: 0.1
     r_bad: 0.5
     w_commonsense: 0.5
     w_risk: 1.0
-    w_col: 1.0
+    w_col: 2.0             # the at-fault collision of the final drive: the goal
     use_plausibility: true
     use_risk: false
     use_collision: true

@@ -42,6 +42,17 @@ class EditorKind(enum.Enum):
 
     RANDOM = "random"
     """Masked random actions (:class:`RandomEditor`)."""
+    DEFAULT = "default"
+    """The shipped trained editor (``marl-edit train``, highway pool, IDM planner)."""
+
+
+def editor_spec(text: str) -> str:
+    """``random``, ``default`` or an editor checkpoint file; anything else is refused."""
+    if text in (EditorKind.RANDOM.value, EditorKind.DEFAULT.value):
+        return text
+    if not Path(text).expanduser().is_file():
+        raise ConfigError(f"editor: {text!r} is not random, default or an editor checkpoint file")
+    return text
 
 
 @dataclasses.dataclass(frozen=True)
@@ -64,8 +75,10 @@ class Config:
 
     scenarios: str | None = None
     """Scenario pool: highway | merge | intersection | commonroad:PATH; None = env.pool."""
-    editor: EditorKind = EditorKind.RANDOM
-    """Editor policy."""
+    editor: str = "random"
+    """random | default (the shipped trained editor) | a checkpoint of ``marl-edit train``."""
+    greedy: bool = False
+    """A trained editor's mode (argmax meta-action and pointer, Gaussian mean), not samples."""
     planner: PlannerKind = PlannerKind.IDM
     """Frozen AV planner driving the edited scenes."""
     episodes: int = 4
@@ -85,6 +98,7 @@ class Config:
     ``every`` if the mode is off)."""
 
     def __post_init__(self):
+        editor_spec(self.editor)
         check_int("episodes", self.episodes, 1)
         check_int("seed", self.seed, 0)
         if self.scenarios is not None:
@@ -101,6 +115,42 @@ class Config:
             mode = RecordMode.EVERY if mode is RecordMode.OFF else mode
             rec = dataclasses.replace(self.recording, mode=mode, dir=str(self.record))
             object.__setattr__(self, "recording", rec)
+
+
+class TrainedEditor:
+    """A trained editor (:mod:`marl_edit.jobs.editor_weights`) acting in the AEC env: its actor
+    reads the env core's observation (the EditorVecEnv view of it, B = 1) and samples (or, with
+    ``greedy``, takes the mode of) the hybrid action, seeded by ``seed``."""
+
+    def __init__(self, path, env, greedy: bool, seed: int):
+        import torch
+
+        from marl_edit.jobs import editor_weights
+
+        self.env, self.greedy = env, greedy
+        self.generator = torch.Generator().manual_seed(seed)
+        self.actor, self.checkpoint = editor_weights.load_actor(path, self._obs())
+
+    def _obs(self):
+        from tensordict import TensorDict
+
+        obs = self.env.core.observation()
+        out = {k: v.float() if v.is_floating_point() else v for k, v in obs.items()}
+        return TensorDict(out, batch_size=[1])
+
+    def __call__(self, mask: dict) -> dict:
+        import numpy as np
+        import torch
+
+        state = torch.get_rng_state()
+        torch.manual_seed(int(torch.randint(0, 2**62, (1,), generator=self.generator)))
+        try:
+            with torch.inference_mode():
+                a = self.actor(self._obs(), stochastic_output=not self.greedy)[0]
+        finally:
+            torch.set_rng_state(state)
+        params = a[2:].numpy().astype(np.float32)
+        return {"meta": int(a[0]), "agent": int(a[1]), "params": params}
 
 
 class RandomEditor:
@@ -135,7 +185,7 @@ class RandomEditor:
         return {"meta": meta, "agent": agent, "params": params}
 
 
-def _episode(env, policy, editor: RandomEditor, seed: int | None) -> dict:
+def _episode(env, policy, editor, seed: int | None) -> dict:
     """Play one episode; returns its record (edits, terms, n_safe, drive outcome)."""
     from marl_edit.edits.base import Op
     from marl_edit.env.aec import EDIT_TERMS, EDITOR, FINAL_TERMS, PLANNER
@@ -216,7 +266,12 @@ def run(cfg: Config) -> dict:
         checks.writable("record", Path(rec.dir), folder=True)
     env = EditPlannerAEC(cfg.env, cfg.planner.make(), record=rec.policy, record_dir=rec.dir)
     policy = PlannerPolicy(env.planner, env)
-    editor = RandomEditor(cfg.random, env.num_slots, NUM_PARAMS, cfg.seed)
+    if cfg.editor == EditorKind.RANDOM.value:
+        editor = RandomEditor(cfg.random, env.num_slots, NUM_PARAMS, cfg.seed)
+    else:
+        from marl_edit.jobs.generate import checkpoint_path
+
+        editor = TrainedEditor(checkpoint_path(cfg.editor), env, cfg.greedy, cfg.seed)
     records = []
     for i in tqdm(range(cfg.episodes), desc="play", unit="ep", file=sys.stderr, disable=cfg.quiet):
         records.append(_episode(env, policy, editor, cfg.seed if i == 0 else None))
@@ -227,7 +282,7 @@ def run(cfg: Config) -> dict:
     n_valid = max(len(valid), 1)
     return {
         "scenarios": str(cfg.env.pool_spec),
-        "editor": cfg.editor.value,
+        "editor": cfg.editor,
         "planner": cfg.planner.value,
         "seed": cfg.seed,
         "episodes": cfg.episodes,

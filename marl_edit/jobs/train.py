@@ -292,7 +292,7 @@ def _train(cfg, env, resume, out, OnPolicyRunner) -> dict:
     def on_iteration(r, it, loss, st) -> None:
         actor = r.alg.actor
         for part, value in getattr(actor, "output_entropy_parts", {}).items():
-            st[f"Policy/entropy_{part}"] = float(value.mean())
+            st[f"Policy/entropy_{part}"] = float(value.detach().mean())
         ep = stats.take()
         for k in ("reward", "collision", "at_fault", "n_safe", "solvable", "length"):
             if ep[k] is not None:
