@@ -1,12 +1,12 @@
 # marl-edit train: the editor learns (rsl-rl PPO) on the highway-env highway pool, IDM planner frozen.
-iterations: 100
+iterations: 80
 planner: idm
 seed: 0
 save_interval: 25
 output: null            # null: $MARL_EDIT_CACHE/train/<pool>
 resume: null
 device: cpu
-threads: 0
+threads: 1              # the shipped editor was trained on one CPU thread (same weights for a seed)
 progress: true
 env:
   pool: highway

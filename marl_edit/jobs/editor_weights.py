@@ -135,6 +135,14 @@ def save(
     )
 
 
+def slim(src: str | Path, dest: str | Path) -> Path:
+    """Copy checkpoint ``src`` to ``dest`` without what only training needs (critic, optimizer,
+    random state): the inference file ``generate`` / ``play --editor`` load."""
+    ck = load(src)
+    ck.update(critic={}, optimizer={}, rng={}, stats=dict(ck.get("stats", {})))
+    return atomic_torch_save(ck, dest)
+
+
 def load(path: str | Path) -> dict:
     """Read and check an editor checkpoint (``torch.load(weights_only=True)``)."""
     path = Path(path).expanduser()

@@ -29,6 +29,7 @@ from __future__ import annotations
 import contextlib
 import copy
 import dataclasses
+import json
 import math
 import os
 import sys
@@ -112,6 +113,9 @@ class Config:
     """torch CPU threads (0: torch's default)."""
     progress: bool = True
     """Print one line per iteration on stderr."""
+    install: bool = False
+    """Also write the final actor (no critic, no optimizer: a few hundred kB) over the package's
+    shipped editor, ``marl_edit/assets/editor_highway_idm.pt``."""
     env: EnvConfig = EnvConfig(num_envs=64)
     """The editing environment (pool, operations, reward terms, L_max, num_envs)."""
     ppo: PPOConfig = PPOConfig()
@@ -140,6 +144,20 @@ class Config:
         return default_cache_dir() / "train" / sanitise(str(PoolSpec.parse(self.env.pool)))
 
 
+def distributed_device(device: str) -> tuple[str, int]:
+    """(device, global rank): under ``torchrun`` (WORLD_SIZE > 1) each process takes
+    ``cuda:<LOCAL_RANK>`` (rsl-rl's multi-GPU training requires it) and seeds its envs and
+    sampling with ``seed + rank``; else ``device`` and rank 0."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return device, 0
+    if not device.startswith("cuda"):
+        raise ConfigError(
+            f"device: multi-GPU training (WORLD_SIZE={world}) needs device cuda, got {device!r}"
+        )
+    return f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}", int(os.environ.get("RANK", "0"))
+
+
 def train_cfg(cfg: Config) -> dict:
     """The rsl-rl train config of ``cfg``."""
     from marl_edit.models import EDITOR_OBS_GROUPS
@@ -160,23 +178,42 @@ class EpisodeStats:
     """Means over the episodes finished since the last :meth:`take` (from each step's
     ``StepResult``): reward, collision and at-fault rates, n_safe, solvable share, length."""
 
-    KEYS = ("episodes", "reward", "collision", "at_fault", "n_safe", "solvable", "length")
+    TERM_KEYS = tuple(
+        f"term_{k}" for k in ("plausibility", "feasibility", "commonsense", "risk", "collision")
+    )
+    KEYS = (
+        "episodes",
+        "reward",
+        "collision",
+        "at_fault",
+        "n_safe",
+        "solvable",
+        "length",
+        *TERM_KEYS,
+    )
 
     def __init__(self):
         self.sums = dict.fromkeys(self.KEYS, 0.0)
         self.returns = None
+        self.terms = None
 
     def step(self, res, edit_count_before) -> None:
         import torch
 
         if self.returns is None:
             self.returns = torch.zeros_like(res.reward, dtype=torch.float64)
+            self.terms = {k: torch.zeros_like(self.returns) for k in self.TERM_KEYS}
         self.returns += res.reward.double()
+        for k in self.TERM_KEYS:
+            self.terms[k] += res.terms[k[5:]].double()
         rows = res.finished
         if rows.numel():
             s = self.sums
             s["episodes"] += rows.numel()
             s["reward"] += float(self.returns[rows].sum())
+            for k in self.TERM_KEYS:
+                s[k] += float(self.terms[k][rows].sum())
+                self.terms[k][rows] = 0.0
             s["collision"] += float(res.collided[rows].sum())
             s["at_fault"] += float(res.collided_at_fault[rows].sum())
             n_safe = res.n_safe[rows]
@@ -215,8 +252,9 @@ def run(cfg: Config) -> dict:
         )
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
-    torch.manual_seed(cfg.seed)
-    env_cfg = dataclasses.replace(cfg.env, device=cfg.device)
+    device, rank = distributed_device(cfg.device)
+    torch.manual_seed(cfg.seed + rank)
+    env_cfg = dataclasses.replace(cfg.env, device=device, seed=cfg.env.seed + rank)
     rec = cfg.recording
     record_dir = rec.dir if rec.dir is not None else out / "recordings"
     env = EditorVecEnv(env_cfg, cfg.planner.make(), record=rec.policy, record_dir=record_dir)
@@ -235,7 +273,8 @@ def _train(cfg, env, resume, out, OnPolicyRunner) -> dict:
 
     from marl_edit.jobs import editor_weights
 
-    runner = OnPolicyRunner(env, train_cfg(cfg), log_dir=str(out / "tb"), device=cfg.device)
+    device, rank = distributed_device(cfg.device)
+    runner = OnPolicyRunner(env, train_cfg(cfg), log_dir=str(out / "tb"), device=device)
     if resume is not None:
         runner.alg.load(
             {
@@ -294,13 +333,13 @@ def _train(cfg, env, resume, out, OnPolicyRunner) -> dict:
         for part, value in getattr(actor, "output_entropy_parts", {}).items():
             st[f"Policy/entropy_{part}"] = float(value.detach().mean())
         ep = stats.take()
-        for k in ("reward", "collision", "at_fault", "n_safe", "solvable", "length"):
+        for k in EpisodeStats.KEYS[1:]:
             if ep[k] is not None:
                 st[f"Editor/{k}"] = ep[k]
         history.append({"iteration": it, **ep, **{f"loss_{k}": float(v) for k, v in loss.items()}})
         done = it + 1 - (resume["iteration"] + 1 if resume is not None else 0)
-        if done % cfg.save_interval == 0 or done == cfg.iterations:
-            save(it, ep)
+        if rank == 0 and (done % cfg.save_interval == 0 or done == cfg.iterations):
+            save(it, ep)  # one writer under torchrun: rank 0
         if cfg.progress:
             fps = (done * env.num_envs * cfg.ppo.num_steps_per_env) / (time.perf_counter() - t0)
             print(
@@ -314,7 +353,12 @@ def _train(cfg, env, resume, out, OnPolicyRunner) -> dict:
     runner.learn(cfg.iterations)
     wall = time.perf_counter() - t0
     last = history[-1] if history else {}
-    return {
+    installed = None
+    if cfg.install:
+        from marl_edit.jobs.generate import default_checkpoint
+
+        installed = str(editor_weights.slim(out / "editor.pt", default_checkpoint()))
+    summary = {
         "pool": str(cfg.env.pool_spec),
         "planner": cfg.planner.value,
         "iterations": cfg.iterations,
@@ -334,8 +378,13 @@ def _train(cfg, env, resume, out, OnPolicyRunner) -> dict:
         "edits_per_second": round(
             cfg.iterations * cfg.env.num_envs * cfg.ppo.num_steps_per_env / max(wall, 1e-9), 1
         ),
+        "installed": installed,
         "history": history,
     }
+    from marl_edit.files import atomic_text
+
+    atomic_text(out / "summary.json", json.dumps(summary, indent=1))
+    return summary
 
 
 def _fmt(x) -> str:

@@ -91,3 +91,29 @@ def test_every_editor_config_validates(capsys):
 def test_bad_train_config_is_one_line(bad, capsys):
     assert main(["train", "--config", CI, bad]) == 2
     assert len(capsys.readouterr().err.strip().splitlines()) == 1
+
+
+def test_slim_copy_keeps_only_the_actor_and_still_drives_generate(tmp_path, capsys):
+    _, out = run_train(tmp_path, capsys, "a")
+    slim = editor_weights.slim(out / "editor.pt", tmp_path / "slim.pt")
+    ck = torch.load(slim, weights_only=True)
+    assert ck["critic"] == {} and ck["optimizer"] == {} and ck["actor"]
+    assert slim.stat().st_size < (out / "editor.pt").stat().st_size
+    argv = ["generate", "--checkpoint", str(slim), "--n", "3", "--out", str(tmp_path / "g")]
+    assert main([*argv, "--quiet", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["n"] == 3
+
+
+def test_shipped_editor_loads_when_present(capsys):
+    from marl_edit.jobs.generate import default_checkpoint
+
+    path = default_checkpoint()
+    if not path.is_file():
+        pytest.skip(
+            f"no shipped editor at {path} (marl-edit train --config configs/editor_highway.yaml --install)"
+        )
+    ck = editor_weights.load(path)
+    assert path.stat().st_size < 5_000_000 and ck["planner"] == "idm"
+    assert ck["env"]["pool"] == "highway"
+    assert main(["play", "--editor", "default", "--episodes", "1", "--quiet", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["editor"] == "default"
