@@ -14,6 +14,10 @@ from marl_edit.record import palette as C
 from marl_edit.record.reader import Recording
 
 
+AROUND = 25.0
+"""Metres drawn around the AV, its anchors and its driven path [m]."""
+
+
 def _rgb(c: tuple[int, int, int, int]) -> tuple[float, float, float, float]:
     return tuple(x / 255 for x in c)
 
@@ -29,7 +33,7 @@ def render_png(rec: Recording, out: str | os.PathLike, *, dpi: int = 120) -> Pat
 
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    fig, ax = plt.subplots(figsize=(14, 4), dpi=dpi)
+    fig, ax = plt.subplots(figsize=(12, 5), dpi=dpi)
     try:
         for lane in rec.lanes:
             ax.plot(lane[:, 0], lane[:, 1], color=_rgb(C.LANE), lw=0.8, ls="--", zorder=1)
@@ -53,11 +57,16 @@ def render_png(rec: Recording, out: str | os.PathLike, *, dpi: int = 120) -> Pat
             ax.plot(box[:, 0], box[:, 1], color=_rgb(color), lw=lw, zorder=6)
             if slot == 0:
                 ax.annotate("AV", box[:4].mean(0), fontsize=7, ha="center", va="center", zorder=7)
+        # the view: around the AV (its box, anchors, driven path) plus AROUND metres; the
+        # whole scene only when there is no AV to centre on
         drv = () if rec.driven is None else (rec.driven,)
-        pts = [a for a in (*rec.boxes.values(), *rec.anchors.values(), *drv) if len(a)]
+        av = [rec.boxes[0]] if 0 in rec.boxes else []
+        focus = [a for a in (*av, *rec.anchors.values(), *drv) if len(a)]
+        pts = focus or [a for a in rec.boxes.values() if len(a)]
         if pts:
             allp = np.concatenate(pts)
-            lo, hi = allp.min(0) - 5.0, allp.max(0) + 5.0
+            margin = AROUND if focus else 5.0
+            lo, hi = allp.min(0) - margin, allp.max(0) + margin
             ax.set_xlim(lo[0], hi[0])
             ax.set_ylim(hi[1], lo[1])
         ax.set_aspect("equal", adjustable="box")
