@@ -119,9 +119,11 @@ def main() -> None:
         "reward": unit,
         "seed": args.seed,
     }
-    sets = {"highway (pool seed %d)" % args.pool_seed: EnvConfig(
-        pool="highway", pool_size=64, pool_seed=args.pool_seed, **common
-    )}
+    sets = {
+        f"highway (pool seed {args.pool_seed})": EnvConfig(
+            pool="highway", pool_size=64, pool_seed=args.pool_seed, **common
+        )
+    }
     if NGSIM_HELDOUT.is_dir():
         files = ",".join(str(p) for p in sorted(NGSIM_HELDOUT.glob("*.xml")))
         sets["NGSIM heldout"] = EnvConfig(pool=f"commonroad:{files}", pool_size=64, **common)

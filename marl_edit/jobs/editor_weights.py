@@ -61,7 +61,8 @@ class PolicyConfig:
     encoder: EncoderConfig = EncoderConfig()
     """Encoder size (ignored where ``encoder_path`` is given: that file's config is used)."""
     encoder_path: str | None = None
-    """A pretrained encoder (``marl-edit pretrain forecast``) that initialises both encoders."""
+    """A pretrained encoder (``marl-edit pretrain forecast``) that initialises both encoders;
+    ``default`` = the one the package ships (``marl_edit/assets/vectornet_forecast.pt``)."""
     hidden_dims: tuple[int, ...] = (128,)
     """MLP widths after the encoder."""
     init_std: float = 0.5
@@ -72,15 +73,25 @@ class PolicyConfig:
             check_int(f"policy.hidden_dims[{i}]", h, 1)
         if not (isinstance(self.init_std, float | int) and 0 < float(self.init_std) < 10):
             raise ConfigError(f"policy.init_std must be in (0, 10), got {self.init_std!r}")
-        if self.encoder_path is not None and not Path(self.encoder_path).expanduser().is_file():
-            raise ConfigError(f"policy.encoder_path: no such file {self.encoder_path}")
+        if self.encoder_path is not None and not self.encoder_file().is_file():
+            raise ConfigError(f"policy.encoder_path: no such file {self.encoder_file()}")
+
+    def encoder_file(self) -> Path | None:
+        """The pretrained encoder file (``default``: the shipped one), None if not used."""
+        if self.encoder_path is None:
+            return None
+        if self.encoder_path == "default":
+            from marl_edit.jobs.pretrain_forecast import SHIPPED_ENCODER
+
+            return SHIPPED_ENCODER
+        return Path(self.encoder_path).expanduser()
 
     def model_cfgs(self) -> tuple[dict, dict]:
         """The ``actor`` and ``critic`` entries of an rsl-rl train config."""
         from marl_edit.models import EditorActor, EditorCritic, HybridDistribution
 
         if self.encoder_path is not None:
-            enc = {"encoder_path": str(Path(self.encoder_path).expanduser())}
+            enc = {"encoder_path": str(self.encoder_file())}
         else:
             enc = {"encoder": to_dict(self.encoder)}
         actor = {

@@ -51,7 +51,17 @@ DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "forecast.yam
 NAME = "forecast"
 HIGHWAY_WORKERS_FROM = 16
 """highway-env scenario counts from which the traffic is recorded in two processes."""
-NOT_FINGERPRINTED = ("epochs", "progress", "output", "device", "threads", "eval_batch_size")
+NOT_FINGERPRINTED = (
+    "epochs",
+    "progress",
+    "output",
+    "device",
+    "threads",
+    "eval_batch_size",
+    "install",
+)
+SHIPPED_ENCODER = Path(__file__).resolve().parents[1] / "assets" / "vectornet_forecast.pt"
+"""The pretrained encoder the package ships (written by ``--install``)."""
 """Config fields a resumed run may change."""
 OBS_KEYS = (
     "agent_xy",
@@ -120,6 +130,9 @@ class Config:
     """torch intra-op threads (0 = torch's default)."""
     progress: bool = True
     """Print per-epoch lines on stderr."""
+    install: bool = False
+    """Also copy the encoder over the package's shipped one
+    (``marl_edit/assets/vectornet_forecast.pt``, the editor's default initialisation)."""
     encoder: VectorNetConfig = VectorNetConfig()
     """The VectorNet encoder (hidden dim, layers, heads, polylines)."""
     forecast: ForecastConfig = ForecastConfig()
@@ -405,9 +418,17 @@ def run(cfg: Config) -> dict:
         )
     finally:
         torch.set_num_threads(threads)
+    installed = None
+    if cfg.install:
+        import shutil
+
+        from marl_edit.files import atomic_with
+
+        installed = str(atomic_with(SHIPPED_ENCODER, lambda tmp: shutil.copyfile(enc_path, tmp)))
     k = cfg.forecast.modes
     return {
         "encoder": str(enc_path),
+        "installed": installed,
         "checkpoint": str(out / f"checkpoint-{NAME}.pt"),
         "train_data": data.description,
         "heldout_data": data.heldout_description,

@@ -13,7 +13,6 @@ from marl_edit.errors import InputError
 from marl_edit.record import palette as C
 from marl_edit.record.reader import Recording
 
-
 AROUND = 25.0
 """Metres drawn around the AV, its anchors and its driven path [m]."""
 
