@@ -62,27 +62,12 @@ from marl_edit.env.core import EDIT_INDEX_BITS, TERMS, EditorCore, StepResult
 from marl_edit.env.pool import Pool
 from marl_edit.env.recording import episode_writer
 from marl_edit.errors import InputError
+from marl_edit.models.polylines import OBSERVATION_KEYS
 from marl_edit.record.episode import rollout_row
 from marl_edit.record.policy import RecordingPolicy
 from marl_edit.sim.planner import Planner
 
-POLICY_KEYS = (
-    "agent_xy",
-    "agent_yaw",
-    "agent_speed",
-    "agent_valid",
-    "agent_size",
-    "agent_type",
-    "lane_xy",
-    "lane_valid",
-    "lane_width",
-    "region_box",
-    "region_valid",
-    "meta_mask",
-    "agent_mask",
-    "edit_count",
-    "t_now",
-)
+POLICY_KEYS = OBSERVATION_KEYS
 """The core's observation keys, in the order they are flattened into ``"policy"``."""
 POLICY_GROUP = "policy"
 OBS_GROUPS = {"actor": [POLICY_GROUP], "critic": [POLICY_GROUP]}

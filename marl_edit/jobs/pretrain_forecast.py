@@ -43,6 +43,7 @@ from marl_edit.models.forecast import (
     min_ade_fde,
     save_encoder,
 )
+from marl_edit.models.polylines import SCENE_KEYS
 from marl_edit.models.vectornet import VectorNetConfig
 from marl_edit.scenario import Scenario
 
@@ -63,19 +64,7 @@ NOT_FINGERPRINTED = (
 SHIPPED_ENCODER = Path(__file__).resolve().parents[1] / "assets" / "vectornet_forecast.pt"
 """The pretrained encoder the package ships (written by ``--install``)."""
 """Config fields a resumed run may change."""
-OBS_KEYS = (
-    "agent_xy",
-    "agent_yaw",
-    "agent_speed",
-    "agent_valid",
-    "agent_size",
-    "agent_type",
-    "lane_xy",
-    "lane_valid",
-    "lane_width",
-    "region_box",
-    "region_valid",
-)
+OBS_KEYS = SCENE_KEYS
 """The observation keys (``EditorCore.observation``) the encoder reads, besides ``t_now``."""
 
 

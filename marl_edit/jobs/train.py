@@ -32,6 +32,7 @@ import dataclasses
 import json
 import math
 import os
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -39,6 +40,7 @@ from pathlib import Path
 from marl_edit.config import ConfigError, to_dict
 from marl_edit.config.fields import check_in_range, check_int
 from marl_edit.env.config import EnvConfig, PoolSpec
+from marl_edit.files import atomic_with
 from marl_edit.jobs import checks
 from marl_edit.jobs.choices import PlannerKind, RecordConfig
 from marl_edit.jobs.editor_weights import PolicyConfig
@@ -316,16 +318,7 @@ def _train(cfg, env, resume, out, OnPolicyRunner) -> dict:
             env_generator=env.core.generator,
             stats=episode_stats,
         )
-        editor_weights.save(
-            out / "editor.pt",
-            runner,
-            iteration=it,
-            policy=cfg.policy,
-            env=to_dict(cfg.env),
-            planner=cfg.planner.value,
-            env_generator=env.core.generator,
-            stats=episode_stats,
-        )
+        atomic_with(out / "editor.pt", lambda tmp: shutil.copyfile(path, tmp))  # the last one
         last_ckpt[:] = [path]
 
     def on_iteration(r, it, loss, st) -> None:

@@ -41,26 +41,10 @@ from torch import nn
 from marl_edit.config import ConfigError, build
 from marl_edit.models.forecast import load_encoder
 from marl_edit.models.hybrid_distribution import HybridDistribution, mask_logits
-from marl_edit.models.polylines import history_view
+from marl_edit.models.polylines import OBSERVATION_KEYS, history_view
 from marl_edit.models.vectornet import VectorNet, VectorNetConfig
 
-EDITOR_OBS_KEYS = (
-    "agent_xy",
-    "agent_yaw",
-    "agent_speed",
-    "agent_valid",
-    "agent_size",
-    "agent_type",
-    "lane_xy",
-    "lane_valid",
-    "lane_width",
-    "region_box",
-    "region_valid",
-    "meta_mask",
-    "agent_mask",
-    "edit_count",
-    "t_now",
-)
+EDITOR_OBS_KEYS = OBSERVATION_KEYS
 """The structured observation keys the actor and critic read (``EditorCore.observation``)."""
 EDITOR_OBS_GROUPS = {"actor": list(EDITOR_OBS_KEYS), "critic": list(EDITOR_OBS_KEYS)}
 """``obs_groups`` of a train config for :class:`EditorActor` / :class:`EditorCritic` (copy it:

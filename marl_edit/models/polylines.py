@@ -264,6 +264,23 @@ def scene_polylines(
     )
 
 
+SCENE_KEYS = (
+    "agent_xy",
+    "agent_yaw",
+    "agent_speed",
+    "agent_valid",
+    "agent_size",
+    "agent_type",
+    "lane_xy",
+    "lane_valid",
+    "lane_width",
+    "region_box",
+    "region_valid",
+)
+"""The scene keys of the editor's observation (``EditorCore.observation``) the encoder reads."""
+OBSERVATION_KEYS = (*SCENE_KEYS, "meta_mask", "agent_mask", "edit_count", "t_now")
+"""Every key of the editor's observation, in the order the flat ``"policy"`` vector takes them:
+the one schema of the env (which builds it) and the models (which read it)."""
 AGENT_TIME_KEYS = ("agent_xy", "agent_yaw", "agent_speed", "agent_valid")
 
 
