@@ -244,6 +244,11 @@ def run(cfg: Config) -> dict:
     checks.require_device(cfg.device)
     out = cfg.output_dir()
     checks.writable("output", out, folder=True)
+    if cfg.resume is None and (out / "editor.pt").exists():
+        raise ConfigError(
+            f"output: {out} holds a trained editor already (editor.pt); give --resume "
+            f"{out / 'editor.pt'} to continue it, or another output folder (nothing is overwritten)"
+        )
     resume = editor_weights.load(cfg.resume) if cfg.resume is not None else None
     if resume is not None and resume["env"] != to_dict(cfg.env):
         from marl_edit.checkpoint import first_difference

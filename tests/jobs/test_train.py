@@ -58,6 +58,15 @@ def test_same_seed_same_weights_and_resume_continues_the_count(tmp_path, capsys)
     assert ck["iteration"] == 2 and any(not torch.equal(ck["actor"][k], wa[k]) for k in wa)
 
 
+def test_a_second_run_into_a_trained_output_is_refused_and_loses_nothing(tmp_path, capsys):
+    _, out = run_train(tmp_path, capsys, "a")
+    before = (out / "editor.pt").read_bytes()
+    assert main(["train", "--config", CI, f"output={out}"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "editor.pt" in err[0] and "resume" in err[0]
+    assert (out / "editor.pt").read_bytes() == before
+
+
 def test_resume_with_another_env_config_is_one_line(tmp_path, capsys):
     _, out = run_train(tmp_path, capsys, "a")
     argv = ["train", "--config", CI, f"output={tmp_path / 'x'}", f"resume={out / 'editor.pt'}"]
