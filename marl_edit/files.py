@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import pickle
 import tempfile
 from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
@@ -126,4 +127,7 @@ def load_torch(path: str | os.PathLike, what: str, error: type[Exception] = File
     try:
         return torch.load(path, weights_only=True, map_location="cpu")
     except Exception as e:  # noqa: BLE001 - torch raises many types for corrupt files
-        raise error(f"{path}: not a readable {what} file ({type(e).__name__}: {e})") from None
+        why = str(e).split(". ")[0].splitlines()[0] if str(e) else ""  # torch's first sentence
+        if isinstance(e, pickle.UnpicklingError):
+            why = "not a torch file of plain tensors and containers (loaded with weights_only=True)"
+        raise error(f"{path}: not a readable {what} file ({type(e).__name__}: {why})") from None

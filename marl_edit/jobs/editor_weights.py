@@ -69,6 +69,8 @@ class PolicyConfig:
     """Initial std of the continuous parameters (before the tanh squash)."""
 
     def __post_init__(self):
+        if not self.hidden_dims:
+            raise ConfigError("policy.hidden_dims must list at least one width, got []")
         for i, h in enumerate(self.hidden_dims):
             check_int(f"policy.hidden_dims[{i}]", h, 1)
         if not (isinstance(self.init_std, float | int) and 0 < float(self.init_std) < 10):
