@@ -1,7 +1,7 @@
 # marl-edit play: a random editor edits, then the frozen IDM/MOBIL planner drives the result.
 scenarios: null         # highway | merge | intersection | commonroad:PATH; null = env.pool
 editor: random
-planner: idm            # idm | log
+planner: idm            # idm | log | package.module:Class | path/to/file.py:Class
 episodes: 4
 seed: 0                 # env (base draws, edit seeds) and the editor's random draws
 quiet: false            # true: no progress bar

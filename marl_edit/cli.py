@@ -30,6 +30,7 @@ from marl_edit.errors import MarlEditError
 from marl_edit.jobs import (
     data_build,
     generate,
+    planner_eval,
     play,
     pretrain_anchors,
     pretrain_forecast,
@@ -95,6 +96,7 @@ JOBS: dict[str, Job] = {
         recordings.SummarizeConfig, recordings.run_summarize, recordings.report_summarize
     ),
     "recordings png": Job(recordings.PngConfig, recordings.run_png, recordings.report_png),
+    "planner eval": Job(planner_eval.Config, planner_eval.run, planner_eval.report),
 }
 
 

@@ -3,7 +3,8 @@
 Layers, lowest first (a module may import its own layer's package and any lower layer):
 
     errors, files, config, checkpoint   <- geometry <- scenario <- sim
-        <- {risk, plausibility, metrics, planners} <- sources <- {jobs, testing} <- cli
+        <- {risk, plausibility, metrics} <- sources <- planners <- models <- edits <- record
+        <- env <- {jobs, testing} <- cli
 
 Imports are read from the source (module level and inside functions alike), so a lazy import
 that hides a cycle or an upward dependency is caught too.
@@ -23,8 +24,9 @@ LAYERS = (
     ("geometry",),
     ("scenario",),
     ("sim",),
-    ("risk", "plausibility", "metrics", "planners"),
+    ("risk", "plausibility", "metrics"),
     ("sources",),
+    ("planners",),
     ("models",),
     ("edits",),
     ("record",),

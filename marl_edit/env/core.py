@@ -17,6 +17,8 @@ reported separately in :attr:`StepResult.terms`:
     risk         = w_risk * risk.reward(AnchorRisk(edited scenario))       on finishing rows
     collision    = w_col * [the planner collides at fault in a closed-loop ``sim.rollout`` of
                    the edited scenario]                                     on finishing rows
+                   (0 on an *invalid* drive: the planner failed, a plug-in's exception, wrong
+                   shape or non-finite action, and drove on braking; ``StepResult.invalid``)
     reward       = the sum of the terms
 
 A row finishes when it plays Terminate (``terminated``) or when its edit counter reaches L_max
@@ -95,9 +97,13 @@ class StepResult:
     n_safe: torch.Tensor
     """Safe anchors of the final scenario on finished rows (use_risk), -1 elsewhere (long)."""
     collided: torch.Tensor
-    """The planner collided in the final rollout (finished rows with use_collision, else False)."""
+    """The planner collided in the final rollout (finished rows with use_collision whose drive
+    is valid, else False)."""
     collided_at_fault: torch.Tensor
     """... and was at fault."""
+    invalid: torch.Tensor
+    """The final rollout was invalid (``Rollout.invalid``: the planner failed on it; finished
+    rows with use_collision, else False). Not a collision: its collision term is 0."""
     finished: torch.Tensor
     """Indices of the rows that finished (long [K], ascending)."""
     final_scenario: Scenario | None
@@ -313,6 +319,7 @@ class EditorCore:
         n_safe = torch.full((B,), -1, dtype=torch.long, device=dev)
         collided = torch.zeros(B, dtype=torch.bool, device=dev)
         at_fault = torch.zeros_like(collided)
+        invalid = torch.zeros_like(collided)
         final = drive = None
         if finished.numel():
             final = sc.index(finished)
@@ -325,8 +332,10 @@ class EditorCore:
                 )
             if rc.use_collision:
                 out = drive = rollout(final, self.planner, traffic=self.traffic)
-                collided[finished] = out.collided
-                at_fault[finished] = out.collided_at_fault
+                valid = ~out.invalid  # an invalid drive is not a collision
+                invalid[finished] = out.invalid
+                collided[finished] = out.collided & valid
+                at_fault[finished] = out.collided_at_fault & valid
                 terms["collision"] = rc.w_col * at_fault.float()
         reward = sum(terms.values())
 
@@ -345,6 +354,7 @@ class EditorCore:
             n_safe=n_safe,
             collided=collided,
             collided_at_fault=at_fault,
+            invalid=invalid,
             finished=finished,
             final_scenario=final,
             final_rollout=drive,

@@ -37,8 +37,9 @@ of an iteration and skips steps where a key is absent):
 - over the finished rows (absent when none finished): ``episode/time_out`` (share that timed
   out), ``episode/n_safe`` (mean safe anchors of the final scenario) and ``episode/solvable``
   (share with n_safe > 0), both with ``use_risk``; ``episode/collision`` and
-  ``episode/collision_at_fault`` (planner collision rates in the final rollout), with
-  ``use_collision``;
+  ``episode/collision_at_fault`` (planner collision rates in the final rollout, invalid drives
+  counting as no collision) and ``episode/invalid`` (share of invalid drives: the planner
+  failed, ``StepResult.invalid``), with ``use_collision``;
 - ``accept/<op>`` (acceptance rate among the rows that chose that operation this step, absent
   if none did; ``op`` = :class:`~marl_edit.edits.base.Op` name in lower case),
   ``accept/all`` (over all rows) and ``action/invalid_meta`` (share of rows whose meta column
@@ -240,4 +241,5 @@ class EditorVecEnv(VecEnv):
                 log["episode/collision_at_fault"] = (
                     res.collided_at_fault[done].to(torch.float32).mean()
                 )
+                log["episode/invalid"] = res.invalid[done].to(torch.float32).mean()
         return log

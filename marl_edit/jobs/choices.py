@@ -34,19 +34,21 @@ class DataSource(enum.Enum):
         return cls.COMMONROAD if value == "ngsim" else None
 
 
-class PlannerKind(enum.Enum):
-    """Built-in AV planners."""
+def check_planner(field: str, spec: str | None) -> None:
+    """A job's planner spec (``idm``, ``log``, ``module:Class``, ``file.py:Class``; see
+    :func:`marl_edit.planners.load`) must give a planner: the loader builds one now, so an
+    unknown name, a missing file or class, or a class without ``act`` is a config error naming
+    the spec before any work starts. None passes (a job's "default planner")."""
+    if spec is None:
+        return
+    from marl_edit.planners import PlannerSpecError, load
 
-    IDM = "idm"
-    """Batched IDM/MOBIL (``marl_edit.planners.IDMPlanner``)."""
-    LOG = "log"
-    """Follows the AV's own logged trajectory (``marl_edit.planners.LogFollowingPlanner``)."""
-
-    def make(self):
-        """A fresh planner of this kind."""
-        from marl_edit.planners import IDMPlanner, LogFollowingPlanner
-
-        return IDMPlanner() if self is PlannerKind.IDM else LogFollowingPlanner()
+    if not isinstance(spec, str):
+        raise ConfigError(f"{field}: expected a planner spec string, got {spec!r}")
+    try:
+        load(spec)
+    except PlannerSpecError as e:  # its message names the spec: "planner 'x': ..."
+        raise ConfigError(str(e) if field == "planner" else f"{field}: {e}") from None
 
 
 @dataclasses.dataclass(frozen=True)

@@ -8,7 +8,10 @@ batched ``EditorVecEnv``; the frozen planner drives each final scene closed-loop
 ``n`` finished episodes are written, each to ``DIR/suite/<NNNN>_<base id>/``:
 
 - ``scenario.json``: the base scenario id, pool, pool index and episode seed, the outcome
-  (collided, at fault, n_safe before / after, the reward terms) and its recording if any;
+  (collided, at fault, invalid, n_safe before / after, the reward terms) and its recording if
+  any. An *invalid* episode is one whose drive the planner failed (a plug-in's exception, wrong
+  shape or non-finite action, :class:`~marl_edit.planners.CheckedPlanner`): the summary counts
+  them (``invalid_episodes``) and leaves them out of the collision rates;
 - ``edit_log.json``: the edit log (``marl_edit.edits.log``): replayed on the base it gives
   ``final.scn.safetensors`` bit for bit;
 - ``final.scn.safetensors``: the final scenario (``marl_edit.scenario.io``).
@@ -29,7 +32,7 @@ from pathlib import Path
 from marl_edit.config import ConfigError, to_dict
 from marl_edit.config.fields import check_int
 from marl_edit.jobs import checks
-from marl_edit.jobs.choices import PlannerKind, RecordConfig
+from marl_edit.jobs.choices import RecordConfig, check_planner
 from marl_edit.record.policy import RecordMode, sanitise
 
 
@@ -47,8 +50,9 @@ class Config:
     """Output folder (``suite/``, ``recordings/``, ``summary.json``)."""
     greedy: bool = False
     """The policy's mode instead of samples."""
-    planner: PlannerKind | None = None
-    """Frozen planner; None = the one the editor was trained against."""
+    planner: str | None = None
+    """Frozen planner (idm | log | package.module:Class | path/to/file.py:Class); None = the
+    one the editor was trained against (its checkpoint's spec)."""
     num_envs: int = 32
     """Episodes run at once."""
     seed: int = 0
@@ -60,6 +64,7 @@ class Config:
 
     def __post_init__(self):
         check_int("n", self.n, 1)
+        check_planner("planner", self.planner)
         check_int("num_envs", self.num_envs, 1)
         check_int("seed", self.seed, 0)
         if not str(self.out).strip():
@@ -76,13 +81,14 @@ def checkpoint_path(spec: str) -> Path:
 
 
 def build(cfg_checkpoint: str, scenarios, num_envs, seed, device, planner, record, record_dir):
-    """(EditorVecEnv, actor, checkpoint) for a checkpoint: the trained env config, with the
-    pool / batch / seed / device given."""
+    """(EditorVecEnv, actor, checkpoint, planner spec) for a checkpoint: the trained env config,
+    with the pool / batch / seed / device given; ``planner`` None = the checkpoint's."""
     import torch
 
     from marl_edit.config import build as build_config
     from marl_edit.env import EditorVecEnv, EnvConfig
     from marl_edit.jobs import editor_weights
+    from marl_edit.planners import load
 
     path = checkpoint_path(cfg_checkpoint)
     if not path.is_file():
@@ -93,11 +99,12 @@ def build(cfg_checkpoint: str, scenarios, num_envs, seed, device, planner, recor
     if scenarios is not None:
         changes["pool"] = scenarios
     env_cfg = dataclasses.replace(env_cfg, **changes)
-    kind = planner if planner is not None else PlannerKind(ck["planner"])
+    spec = planner if planner is not None else str(ck["planner"])
+    frozen = load(spec, device)
     torch.manual_seed(seed)
-    env = EditorVecEnv(env_cfg, kind.make(), record=record, record_dir=record_dir)
+    env = EditorVecEnv(env_cfg, frozen, record=record, record_dir=record_dir)
     actor, ck = editor_weights.load_actor(path, env.get_observations(), device)
-    return env, actor, ck, kind
+    return env, actor, ck, spec
 
 
 def run(cfg: Config) -> dict:
@@ -161,11 +168,12 @@ def run(cfg: Config) -> dict:
                     "pool": str(env.cfg.pool_spec),
                     "base_index": int(res.base_index[b]),
                     "episode_seed": int(res.seed[b]) >> EDIT_INDEX_BITS,
-                    "planner": planner.value,
+                    "planner": planner,
                     "checkpoint": str(checkpoint_path(cfg.checkpoint)),
                     "greedy": cfg.greedy,
                     "collided": bool(res.collided[b]),
                     "at_fault": bool(res.collided_at_fault[b]),
+                    "invalid": bool(res.invalid[b]),
                     "n_safe_before": int(res.n_safe_base[b]),
                     "n_safe_after": int(res.n_safe[b]),
                     "return": round(float(returns[b]), 6),
@@ -180,15 +188,18 @@ def run(cfg: Config) -> dict:
             returns[res.finished] = 0.0
     bar.close()
     n = len(written)
+    valid = [w for w in written if not w["invalid"]]  # invalid drives: not in the rates
+    n_valid = max(len(valid), 1)
     summary = {
         "checkpoint": str(checkpoint_path(cfg.checkpoint)),
         "trained_iterations": ck["iteration"],
         "pool": str(env.cfg.pool_spec),
-        "planner": planner.value,
+        "planner": planner,
         "greedy": cfg.greedy,
         "n": n,
-        "collision_rate": round(sum(w["collided"] for w in written) / n, 6),
-        "at_fault_rate": round(sum(w["at_fault"] for w in written) / n, 6),
+        "invalid_episodes": n - len(valid),
+        "collision_rate": round(sum(w["collided"] for w in valid) / n_valid, 6),
+        "at_fault_rate": round(sum(w["at_fault"] for w in valid) / n_valid, 6),
         "mean_n_safe_before": round(sum(w["n_safe_before"] for w in written) / n, 6),
         "mean_n_safe_after": round(sum(max(w["n_safe_after"], 0) for w in written) / n, 6),
         "mean_return": round(sum(w["return"] for w in written) / n, 6),
@@ -210,7 +221,8 @@ def report(s: dict) -> str:
             f"generate: {s['n']} scenarios from {s['pool']} with {s['checkpoint']} "
             f"({s['trained_iterations'] + 1} iterations trained), planner {s['planner']}"
             f"{', greedy' if s['greedy'] else ''}, {s['seconds']} s",
-            f"  collision rate {s['collision_rate']:.3f} (at fault {s['at_fault_rate']:.3f}); "
+            f"  collision rate {s['collision_rate']:.3f} (at fault {s['at_fault_rate']:.3f}, "
+            f"{s.get('invalid_episodes', 0)} invalid episodes left out); "
             f"n_safe {s['mean_n_safe_before']:.2f} -> {s['mean_n_safe_after']:.2f}; "
             f"mean return {s['mean_return']:.3f}, {s['mean_edits']:.2f} edits",
             f"  accepted / chosen: {ops}",

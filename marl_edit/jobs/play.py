@@ -6,7 +6,10 @@ planner drives the edited scene closed-loop through :class:`~marl_edit.env.Plann
 The summary has every episode's edits (operation, agent slot, accepted or the rejection
 reason), its editor reward terms, the safe anchors before / after (``n_safe``) and the drive's
 outcome, plus the means over the episodes. An exception raised inside the planner (its ``act``
-or a non-finite action) ends that episode as *invalid*: counted, never fatal.
+or a non-finite action) ends that episode as *invalid*: counted, never fatal. A plug-in planner
+(``--planner file.py:Class``) is checked by :class:`~marl_edit.planners.CheckedPlanner`, which
+drives a failing step with a hard brake: its drive ends, and the episode is invalid too. Invalid
+episodes are left out of the means and rates.
 
 The random editor (:class:`RandomEditor`) draws from the action space with the env's action
 mask (``infos["editor"]["action_mask"]``): with probability ``p_invalid`` an unmasked draw
@@ -28,7 +31,7 @@ from marl_edit.config import ConfigError
 from marl_edit.config.fields import check_in_range, check_int
 from marl_edit.env.config import EnvConfig, PoolSpec
 from marl_edit.jobs import checks
-from marl_edit.jobs.choices import PlannerKind, RecordConfig
+from marl_edit.jobs.choices import RecordConfig, check_planner
 from marl_edit.record.policy import RecordMode
 
 DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "play.yaml"
@@ -79,8 +82,9 @@ class Config:
     """random | default (the shipped trained editor) | a checkpoint of ``marl-edit train``."""
     greedy: bool = False
     """A trained editor's mode (argmax meta-action and pointer, Gaussian mean), not samples."""
-    planner: PlannerKind = PlannerKind.IDM
-    """Frozen AV planner driving the edited scenes."""
+    planner: str = "idm"
+    """Frozen AV planner driving the edited scenes: idm | log | package.module:Class |
+    path/to/file.py:Class (a plug-in, :mod:`marl_edit.planners.plugin`)."""
     episodes: int = 4
     """Episodes to play."""
     seed: int = 0
@@ -99,6 +103,7 @@ class Config:
 
     def __post_init__(self):
         editor_spec(self.editor)
+        check_planner("planner", self.planner)
         check_int("episodes", self.episodes, 1)
         check_int("seed", self.seed, 0)
         if self.scenarios is not None:
@@ -229,6 +234,11 @@ def _episode(env, policy, editor, seed: int | None) -> dict:
     if log is not None:  # the slot actually edited or filled (AddAgent picks its own)
         for e, rec in zip(edits, log.records, strict=False):
             e["agent"] = rec.slot
+    reason = None if error is None else f"the planner raised {error}"
+    flags = getattr(policy.planner, "invalid", None)
+    if error is None and flags is not None and bool(flags.any()):  # a CheckedPlanner's verdict
+        reasons = getattr(policy.planner, "reasons", {})
+        error = reason = reasons.get(0, "the planner failed")
     rec = {
         "base": log.base_id if log is not None else None,
         "edits": edits,
@@ -243,6 +253,7 @@ def _episode(env, policy, editor, seed: int | None) -> dict:
     }
     if error is not None:
         rec["error"] = error
+        rec["invalid_reason"] = reason
     return rec
 
 
@@ -258,13 +269,20 @@ def run(cfg: Config) -> dict:
 
     from marl_edit.edits.action import NUM_PARAMS
     from marl_edit.env import EditPlannerAEC, PlannerPolicy
+    from marl_edit.planners import ActionKind, load
 
     checks.require_device(cfg.env.device)
     torch.manual_seed(cfg.seed)
     rec = cfg.recording
     if rec.dir is not None:
         checks.writable("record", Path(rec.dir), folder=True)
-    env = EditPlannerAEC(cfg.env, cfg.planner.make(), record=rec.policy, record_dir=rec.dir)
+    planner = load(cfg.planner, cfg.env.device)
+    if planner.action_kind is not ActionKind.CONTINUOUS:  # the AEC planner agent's Box(2)
+        raise ConfigError(
+            f"planner {cfg.planner!r}: play drives CONTINUOUS planners (accel, steer), not "
+            f"{planner.action_kind.value}"
+        )
+    env = EditPlannerAEC(cfg.env, planner, record=rec.policy, record_dir=rec.dir)
     policy = PlannerPolicy(env.planner, env)
     if cfg.editor == EditorKind.RANDOM.value:
         editor = RandomEditor(cfg.random, env.num_slots, NUM_PARAMS, cfg.seed)
@@ -283,7 +301,7 @@ def run(cfg: Config) -> dict:
     return {
         "scenarios": str(cfg.env.pool_spec),
         "editor": cfg.editor,
-        "planner": cfg.planner.value,
+        "planner": cfg.planner,
         "seed": cfg.seed,
         "episodes": cfg.episodes,
         "edits": sum(len(r["edits"]) for r in records),
@@ -327,7 +345,8 @@ def report(s: dict) -> str:
         terms = ", ".join(f"{k} {v:+.3f}" for k, v in r["terms"].items())
         lines.append(f"    reward: {terms}; total {r['total']:+.3f}")
         if r["invalid"]:
-            lines.append(f"    INVALID: the planner raised {r['error']}")
+            why = r.get("invalid_reason") or f"the planner raised {r['error']}"
+            lines.append(f"    INVALID: {why}")
             continue
         drive = "collided" if r["collided"] else "no collision"
         if r["collided"]:

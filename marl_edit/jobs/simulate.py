@@ -14,7 +14,7 @@ import time
 from marl_edit.config import ConfigError
 from marl_edit.config.fields import check_device_name, check_int
 from marl_edit.jobs import checks
-from marl_edit.jobs.choices import PlannerKind, World
+from marl_edit.jobs.choices import World, check_planner
 from marl_edit.sim.traffic import TrafficMode
 from marl_edit.sources.highway import TrafficConfig
 
@@ -31,8 +31,9 @@ class Config:
     """Seed of the recorded traffic (scenario i uses child seed i of it)."""
     horizon: int | None = None
     """Steps to drive (0.1 s each); None = to the end of the logged window."""
-    planner: PlannerKind = PlannerKind.IDM
-    """AV planner."""
+    planner: str = "idm"
+    """AV planner: idm | log | package.module:Class | path/to/file.py:Class
+    (:func:`marl_edit.planners.load`)."""
     traffic_mode: TrafficMode = TrafficMode.REPLAY
     """How the other agents move: replay their logs, IDM/MOBIL drivers, or replay-idm (their
     logged path and schedule, braking by IDM for a leader, the AV included)."""
@@ -58,6 +59,7 @@ class Config:
                 )
             object.__setattr__(self, "traffic_mode", TrafficMode.IDM)
         check_int("n", self.n, 1)
+        check_planner("planner", self.planner)
         check_int("seed", self.seed, 0)
         check_int("workers", self.workers, 1)
         check_device_name("device", self.device)
@@ -74,10 +76,12 @@ def run(cfg: Config) -> dict:
     from tqdm import tqdm
 
     from marl_edit.metrics.collision_rate import collision_rate
+    from marl_edit.planners import load
     from marl_edit.sim.rollout import rollout
     from marl_edit.sources.highway import default_cache_dir, generate
 
     checks.require_device(cfg.device)
+    planner = load(cfg.planner, cfg.device)
     torch.manual_seed(cfg.seed)
     t0 = time.perf_counter()
     with tqdm(
@@ -98,17 +102,23 @@ def run(cfg: Config) -> dict:
             progress=lambda done, total: bar.update(done - bar.n),
         )
     t1 = time.perf_counter()
-    result = rollout(scenarios, cfg.planner.make(), cfg.horizon, traffic=cfg.traffic_mode)
+    result = rollout(scenarios, planner, cfg.horizon, traffic=cfg.traffic_mode)
     t2 = time.perf_counter()
-    valid = torch.ones_like(result.collided)
-    coll_rate, coll_count = collision_rate(result.collided, valid)
-    fault_rate, fault_count = collision_rate(result.collided_at_fault, valid)
-    off_rate, off_count = collision_rate(result.went_offroad, valid)
+    valid = ~result.invalid  # a failed (plug-in) planner's drive is no collision nor off-road
+
+    def rate(flags):  # (rate, count) over the valid drives; (0, 0) when none is valid
+        if not bool(valid.any()):
+            return torch.tensor(0.0), torch.tensor(0)
+        return collision_rate(flags, valid)
+
+    coll_rate, coll_count = rate(result.collided)
+    fault_rate, fault_count = rate(result.collided_at_fault)
+    off_rate, off_count = rate(result.went_offroad)
     return {
         "world": cfg.world.value,
         "scenarios": cfg.n,
         "seed": cfg.seed,
-        "planner": cfg.planner.value,
+        "planner": cfg.planner,
         "traffic": cfg.traffic_mode.value,
         "horizon_steps": int(result.ego_action.shape[1]),
         "collision_rate": round(float(coll_rate), 4),
@@ -117,6 +127,7 @@ def run(cfg: Config) -> dict:
         "at_fault_collisions": int(fault_count),
         "offroad_rate": round(float(off_rate), 4),
         "offroad": int(off_count),
+        "invalid": int(result.invalid.sum()),
         "record_s": round(t1 - t0, 2),
         "rollout_s": round(t2 - t1, 3),
     }
@@ -132,6 +143,11 @@ def report(s: dict) -> str:
             f"  collision rate {s['collision_rate']:.3f} ({s['collisions']}/{n}), at fault "
             f"{s['at_fault_collision_rate']:.3f} ({s['at_fault_collisions']}/{n})",
             f"  off-road rate  {s['offroad_rate']:.3f} ({s['offroad']}/{n})",
+            *(
+                [f"  invalid drives {s['invalid']}/{n} (the planner failed; not in the rates)"]
+                if s.get("invalid")
+                else []
+            ),
             f"  recorded in {s['record_s']} s, rolled out in {s['rollout_s']} s",
         ]
     )

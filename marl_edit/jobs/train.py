@@ -42,7 +42,7 @@ from marl_edit.config.fields import check_in_range, check_int
 from marl_edit.env.config import EnvConfig, PoolSpec
 from marl_edit.files import atomic_with
 from marl_edit.jobs import checks
-from marl_edit.jobs.choices import PlannerKind, RecordConfig
+from marl_edit.jobs.choices import RecordConfig, check_planner
 from marl_edit.jobs.editor_weights import PolicyConfig
 
 DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "editor_highway.yaml"
@@ -99,8 +99,9 @@ class Config:
 
     iterations: int = 100
     """PPO iterations to run (more after ``--resume``)."""
-    planner: PlannerKind = PlannerKind.IDM
-    """The frozen AV planner (drives each finished episode's closed-loop rollout)."""
+    planner: str = "idm"
+    """The frozen AV planner (drives each finished episode's closed-loop rollout): idm | log |
+    package.module:Class | path/to/file.py:Class (:func:`marl_edit.planners.load`)."""
     seed: int = 0
     """Seeds torch (sampling, minibatches); the env has its own ``env.seed``."""
     save_interval: int = 25
@@ -127,6 +128,7 @@ class Config:
 
     def __post_init__(self):
         check_int("iterations", self.iterations, 1)
+        check_planner("planner", self.planner)
         check_int("seed", self.seed, 0)
         check_int("save_interval", self.save_interval, 1)
         check_int("threads", self.threads, 0)
@@ -240,8 +242,10 @@ def run(cfg: Config) -> dict:
 
     from marl_edit.env import EditorVecEnv
     from marl_edit.jobs import editor_weights
+    from marl_edit.planners import load
 
     checks.require_device(cfg.device)
+    planner = load(cfg.planner, cfg.device)  # a bad spec fails before any folder is made
     out = cfg.output_dir()
     checks.writable("output", out, folder=True)
     if cfg.resume is None and (out / "editor.pt").exists():
@@ -264,7 +268,7 @@ def run(cfg: Config) -> dict:
     env_cfg = dataclasses.replace(cfg.env, device=device, seed=cfg.env.seed + rank)
     rec = cfg.recording
     record_dir = rec.dir if rec.dir is not None else out / "recordings"
-    env = EditorVecEnv(env_cfg, cfg.planner.make(), record=rec.policy, record_dir=record_dir)
+    env = EditorVecEnv(env_cfg, planner, record=rec.policy, record_dir=record_dir)
     # rsl-rl prints (its observation sets, a table per iteration): progress on stderr (or
     # nowhere); stdout stays the summary's (--json prints one line)
     sink = sys.stderr if cfg.progress else open(os.devnull, "w")  # noqa: SIM115
@@ -319,7 +323,7 @@ def _train(cfg, env, resume, out, OnPolicyRunner) -> dict:
             iteration=it,
             policy=cfg.policy,
             env=to_dict(cfg.env),
-            planner=cfg.planner.value,
+            planner=cfg.planner,
             env_generator=env.core.generator,
             stats=episode_stats,
         )
@@ -358,7 +362,7 @@ def _train(cfg, env, resume, out, OnPolicyRunner) -> dict:
         installed = str(editor_weights.slim(out / "editor.pt", default_checkpoint()))
     summary = {
         "pool": str(cfg.env.pool_spec),
-        "planner": cfg.planner.value,
+        "planner": cfg.planner,
         "iterations": cfg.iterations,
         "last_iteration": runner.current_learning_iteration,
         "resumed_from": resume["iteration"] if resume is not None else None,

@@ -1,7 +1,24 @@
-"""AV planners implementing the simulator's planner protocol (:mod:`marl_edit.sim.planner`)."""
+"""AV planners implementing the simulator's planner protocol (:mod:`marl_edit.sim.planner`).
+
+``load(spec)`` (:mod:`marl_edit.planners.loader`) gives a planner for a spec string: ``idm``,
+``log``, ``package.module:ClassName`` or ``path/to/file.py:ClassName`` (a plug-in,
+:mod:`marl_edit.planners.plugin`).
+"""
 
 from marl_edit.planners.idm import IDMPlanner
+from marl_edit.planners.loader import SPEC_HELP, PlannerSpecError, load
 from marl_edit.planners.log_following import LogFollowingPlanner
+from marl_edit.planners.plugin import CheckedPlanner
 from marl_edit.sim.planner import ActionKind, Observation, Planner
 
-__all__ = ["ActionKind", "IDMPlanner", "LogFollowingPlanner", "Observation", "Planner"]
+__all__ = [
+    "SPEC_HELP",
+    "ActionKind",
+    "CheckedPlanner",
+    "IDMPlanner",
+    "LogFollowingPlanner",
+    "Observation",
+    "Planner",
+    "PlannerSpecError",
+    "load",
+]

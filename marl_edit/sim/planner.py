@@ -80,6 +80,10 @@ class Planner(Protocol):
     ``mask=None``, or for the rows where ``mask [B]`` is True after ``sim.reset_where`` replaced
     them (``scenario`` then holds the new rows; a planner must reset exactly those rows of any
     state it keeps and leave the others untouched). ``act`` is then called once per 0.1 s step.
+
+    A planner may also keep ``invalid``, a Bool[B] tensor of the rows on which it failed since
+    its last reset (:class:`marl_edit.planners.plugin.CheckedPlanner` does, for user plug-ins):
+    :func:`~marl_edit.sim.rollout.rollout` reports it as ``Rollout.invalid``.
     """
 
     action_kind: ActionKind

@@ -46,6 +46,16 @@ class Rollout:
     """The AV's side touched first (:class:`~marl_edit.sim.contact.Contact`). Shape: [B] (long)."""
     at_fault: torch.Tensor
     """The AV is at fault for its first collision (:mod:`marl_edit.sim.contact`). Shape: [B]."""
+    invalid: torch.Tensor | None = None
+    """The planner failed on this row at some step (a plug-in's exception, wrong shape or
+    non-finite action: :class:`~marl_edit.planners.plugin.CheckedPlanner`, which drove on with
+    a hard brake). Counted apart from collisions. Always False for a planner without such flags
+    (the built-in ones). None at construction = all False. Shape: [B] (bool)."""
+
+    def __post_init__(self):
+        if self.invalid is None:
+            invalid = torch.zeros_like(self.first_collision, dtype=torch.bool)
+            object.__setattr__(self, "invalid", invalid)
 
     @property
     def collided(self) -> torch.Tensor:
@@ -121,4 +131,15 @@ def _rollout(scenario, planner, horizon, traffic, reactive, config) -> Rollout:
         collided_with=state.collided_with,
         contact=contact,
         at_fault=at_fault,
+        invalid=planner_invalid(planner, state.first_collision),
     )
+
+
+def planner_invalid(planner: Planner, like: torch.Tensor) -> torch.Tensor:
+    """The planner's per-row failure flags after a drive: its ``invalid`` attribute where it
+    keeps one (a Bool[B] tensor, as :class:`~marl_edit.planners.plugin.CheckedPlanner` does),
+    else all False. ``like``: a [B] tensor giving the batch size and device. Shape: [B]."""
+    flags = getattr(planner, "invalid", None)
+    if isinstance(flags, torch.Tensor) and flags.shape == like.shape:
+        return flags.to(device=like.device, dtype=torch.bool).clone()
+    return torch.zeros_like(like, dtype=torch.bool)

@@ -100,6 +100,20 @@ def test_terminate_first_ends_with_the_risk_reward_of_the_unedited_base(pool):
     assert torch.allclose(out.reward, sum(out.terms.values()))
 
 
+def test_a_failing_plugin_planner_makes_invalid_rows_that_are_no_collisions(pool):
+    from marl_edit.planners import load
+    from marl_edit.planners.plugin import SAFE_ACCEL
+
+    plugins = Path(__file__).resolve().parents[1] / "planners" / "plugins"
+    cfg = EnvConfig(pool="highway", pool_size=8, num_envs=4)
+    core = EditorCore(cfg, load(f"{plugins / 'nan_rows.py'}:NaNRows"), pool=pool)
+    out = core.step(action([Op.TERMINATE] * 4, [-1] * 4, torch.zeros(NUM_PARAMS)))
+    assert out.invalid.tolist() == [False, True, False, True]  # NaN on the odd rows
+    assert torch.equal(out.final_rollout.invalid, out.invalid)
+    assert not out.collided[1::2].any() and torch.all(out.terms["collision"][1::2] == 0)
+    assert torch.all(out.final_rollout.ego_action[1::2, 0, 0] == SAFE_ACCEL)
+
+
 def test_stopped_car_added_ahead_of_the_av_lowers_n_safe(pool):
     core = make_core(pool, num_envs=8)
     # AV's lane (0 -> bin 2), 12 m ahead (-30 + (p + 1) / 2 * 90 = 12), centred, speed 0,

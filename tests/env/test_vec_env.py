@@ -145,6 +145,7 @@ def test_extras_log_has_every_metric_finite_and_episode_ones_only_when_rows_fini
     per_edit |= {"reward/total", "accept/all", "action/invalid_meta"}
     finished_keys = {"reward/risk", "reward/collision", "episode/time_out", "episode/n_safe"}
     finished_keys |= {"episode/solvable", "episode/collision", "episode/collision_at_fault"}
+    finished_keys |= {"episode/invalid"}
 
     meta = [i % 4 for i in range(B)]  # every operation but Terminate; nothing finishes
     _, rewards, _, extras = env.step(flat(meta, [1 + i for i in range(B)]))

@@ -3,6 +3,7 @@ replays its final scenario bit for bit; recordings of the collided episodes; not
 overwritten."""
 
 import json
+from pathlib import Path
 
 import pytest
 import torch
@@ -65,3 +66,17 @@ def test_missing_checkpoint_is_one_line(tmp_path, capsys):
     assert main(argv) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "no.pt" in err[0]
+
+
+def test_a_failing_plugin_planner_counts_invalid_episodes_apart(checkpoint, tmp_path, capsys):
+    plugin = Path(__file__).resolve().parents[1] / "planners" / "plugins" / "raises.py"
+    out = tmp_path / "gen"
+    argv = ["generate", "--checkpoint", str(checkpoint), "--planner", f"{plugin}:Raises"]
+    argv += ["--n", "4", "--out", str(out), "--quiet", "--json", "recording.mode=every"]
+    assert main(argv) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s["n"] == 4 and s["invalid_episodes"] == 4 and s["planner"] == f"{plugin}:Raises"
+    assert s["collision_rate"] == 0.0 and s["at_fault_rate"] == 0.0
+    for f in sorted((out / "suite").iterdir()):
+        info = json.loads((f / "scenario.json").read_text())
+        assert info["invalid"] and not info["collided"]

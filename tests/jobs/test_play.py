@@ -9,7 +9,7 @@ from marl_edit.cli import JOBS, main
 from marl_edit.config import load_config
 from marl_edit.edits.base import Op
 from marl_edit.jobs import play
-from marl_edit.jobs.choices import PlannerKind
+from marl_edit.planners import loader
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 KEYS = {
@@ -108,7 +108,7 @@ def test_a_raising_planner_makes_invalid_episodes_not_a_crash(tmp_path, monkeypa
             raise RuntimeError("boom")
 
     monkeypatch.setenv("MARL_EDIT_CACHE", str(tmp_path))
-    monkeypatch.setattr(PlannerKind, "make", lambda self: Broken())
+    monkeypatch.setitem(loader.BUILTINS, "idm", Broken)  # a built-in: not wrapped, it raises
     s = play.run(play.Config(episodes=2, quiet=True, env=EnvConfig(pool_size=2)))
     assert s["invalid_episodes"] == 2 and s["collision_rate"] == 0.0
     assert all(r["error"] == "RuntimeError: boom" for r in s["per_episode"])

@@ -1,0 +1,146 @@
+"""One way to name an AV planner: a spec string, turned into a planner by :func:`load`.
+
+Specs:
+
+- ``idm``: :class:`~marl_edit.planners.IDMPlanner` (batched IDM/MOBIL);
+- ``log``: :class:`~marl_edit.planners.LogFollowingPlanner` (follows the AV's own log);
+- ``ppo``, ``il``: learned planners, registered here but not available yet (issue 12);
+- ``package.module:ClassName``: a class importable from ``sys.path``;
+- ``path/to/file.py:ClassName``: a class in a Python file (relative to the working folder).
+
+A class named by module or file is a plug-in (:mod:`marl_edit.planners.plugin`): constructed
+without arguments and wrapped in a :class:`~marl_edit.planners.plugin.CheckedPlanner`, so its
+failures make invalid drives instead of errors. A spec that cannot give a planner (an unknown
+name, a missing file, module or class, a class that needs arguments or has no callable ``act``)
+raises :class:`PlannerSpecError` naming the spec, before any simulation starts.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib
+import importlib.util
+import sys
+from collections.abc import Callable
+from pathlib import Path
+
+from marl_edit.errors import InputError
+from marl_edit.planners.plugin import CheckedPlanner
+from marl_edit.sim.planner import Planner
+
+
+class PlannerSpecError(InputError):
+    """A planner spec names no usable planner; the message names the spec."""
+
+
+def _idm():
+    from marl_edit.planners.idm import IDMPlanner
+
+    return IDMPlanner()
+
+
+def _log():
+    from marl_edit.planners.log_following import LogFollowingPlanner
+
+    return LogFollowingPlanner()
+
+
+BUILTINS: dict[str, Callable[[], Planner] | None] = {
+    "idm": _idm,
+    "log": _log,
+    "ppo": None,
+    "il": None,
+}
+"""Built-in planner names -> a factory of a fresh planner; None = registered, not available yet
+(a learned planner plugs in here by replacing its None by its factory)."""
+
+SPEC_HELP = "idm | log | ppo | il | package.module:ClassName | path/to/file.py:ClassName"
+"""The spec forms, for messages and config docstrings."""
+
+
+def _import_file(spec: str, path_text: str):
+    path = Path(path_text).expanduser()
+    if not path.is_file():
+        raise PlannerSpecError(f"planner {spec!r}: no such file {path}")
+    path = path.resolve()
+    digest = hashlib.sha1(str(path).encode()).hexdigest()[:12]
+    name = f"marl_edit_planner_plugin_{path.stem}_{digest}"  # unique per file
+    if name in sys.modules:
+        return sys.modules[name]
+    module_spec = importlib.util.spec_from_file_location(name, path)
+    if module_spec is None or module_spec.loader is None:
+        raise PlannerSpecError(f"planner {spec!r}: {path} cannot be imported as Python")
+    module = importlib.util.module_from_spec(module_spec)
+    sys.modules[name] = module
+    try:
+        module_spec.loader.exec_module(module)
+    except Exception as e:
+        del sys.modules[name]
+        raise PlannerSpecError(
+            f"planner {spec!r}: importing {path} raised {type(e).__name__}: {e}"
+        ) from e
+    return module
+
+
+def _import_module(spec: str, name: str):
+    try:
+        return importlib.import_module(name)
+    except ModuleNotFoundError as e:
+        if e.name is not None and name.startswith(e.name):
+            raise PlannerSpecError(f"planner {spec!r}: no module named {name!r}") from None
+        raise PlannerSpecError(f"planner {spec!r}: importing {name} raised {e}") from e
+    except Exception as e:
+        raise PlannerSpecError(
+            f"planner {spec!r}: importing {name} raised {type(e).__name__}: {e}"
+        ) from e
+
+
+def plugin_class(spec: str) -> type:
+    """The class a ``module:Class`` or ``file.py:Class`` spec names (imported, not built)."""
+    where, sep, cls_name = spec.rpartition(":")
+    if not sep or not where or not cls_name.isidentifier():
+        raise PlannerSpecError(f"planner {spec!r}: expected {SPEC_HELP}")
+    is_file = where.endswith(".py") or "/" in where or "\\" in where
+    module = _import_file(spec, where) if is_file else _import_module(spec, where)
+    cls = getattr(module, cls_name, None)
+    if cls is None:
+        raise PlannerSpecError(f"planner {spec!r}: {where} has no class {cls_name!r}")
+    if not isinstance(cls, type):
+        raise PlannerSpecError(f"planner {spec!r}: {where}.{cls_name} is not a class")
+    if not callable(getattr(cls, "act", None)):
+        raise PlannerSpecError(f"planner {spec!r}: class {cls_name} has no callable act(obs)")
+    return cls
+
+
+def load(spec: str, device: str = "cpu") -> Planner:
+    """A fresh planner for ``spec`` (module docstring): a built-in one as is, a plug-in class
+    constructed without arguments and wrapped in a :class:`CheckedPlanner`.
+
+    ``device``: where a learned planner puts its weights (built-ins and plug-ins act on the
+    device of the observation they get). Raises :class:`PlannerSpecError` naming the spec.
+    """
+    if not isinstance(spec, str) or not spec.strip():
+        raise PlannerSpecError(f"planner: expected {SPEC_HELP}, got {spec!r}")
+    spec = spec.strip()
+    if spec in BUILTINS:
+        factory = BUILTINS[spec]
+        if factory is None:
+            raise PlannerSpecError(f"planner {spec!r} is not available yet (issue 12)")
+        return factory()
+    if ":" not in spec:
+        raise PlannerSpecError(
+            f"planner {spec!r}: not a built-in planner ({', '.join(BUILTINS)}) nor a "
+            "module:Class or file.py:Class"
+        )
+    cls = plugin_class(spec)
+    try:
+        planner = cls()
+    except Exception as e:
+        raise PlannerSpecError(
+            f"planner {spec!r}: {cls.__name__}() cannot be constructed without arguments "
+            f"({type(e).__name__}: {e})"
+        ) from e
+    try:  # an unknown action_kind fails here, not mid-drive
+        return CheckedPlanner(planner, spec)
+    except InputError as e:
+        raise PlannerSpecError(str(e)) from None

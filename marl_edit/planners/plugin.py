@@ -1,0 +1,185 @@
+"""The plug-in contract: what a user's planner class must (and may) have, and the wrapper that
+checks it on every step.
+
+A plug-in (``marl-edit play --planner my_planner.py:MyPlanner``) is a class constructed without
+arguments that has
+
+- ``act(obs) -> action`` (required): ``obs`` a :class:`~marl_edit.sim.planner.Observation`
+  batched over B scenarios; the action a torch tensor or anything numpy turns into an array
+  (an ``np.ndarray``, a list): [B, 2] (acceleration [m/s^2], steering angle [rad]) for
+  ``ActionKind.CONTINUOUS``, [B] meta-action indices for ``ActionKind.META``;
+- ``reset(scenario, geometry)`` or ``reset(scenario, geometry, mask=None)`` (optional): called
+  when scenarios start. A two-argument reset is called for the whole batch even when only the
+  rows of ``mask`` restarted (it cannot tell them apart);
+- ``action_kind`` (optional): an :class:`~marl_edit.sim.planner.ActionKind` or its value,
+  default ``ActionKind.CONTINUOUS``.
+
+:class:`CheckedPlanner` wraps a plug-in so that its failures never stop a simulation: an
+exception inside ``act`` (or ``reset``), an action of the wrong shape, or a non-finite value
+marks the rows concerned *invalid* (``invalid`` [B], with a reason per row in ``reasons``) and
+drives them with a safe action instead (a hard brake, :data:`SAFE_ACCEL` and zero steering; the
+meta-action SLOWER for META planners). Invalid drives are counted apart from collisions.
+"""
+
+from __future__ import annotations
+
+import inspect
+
+import numpy as np
+import torch
+
+from marl_edit.errors import InputError
+from marl_edit.geometry.lanes import LaneGeometry
+from marl_edit.scenario import Scenario
+from marl_edit.sim.controllers import MetaAction
+from marl_edit.sim.planner import ActionKind, Observation
+
+SAFE_ACCEL = -5.0  # [m/s^2], highway-env's ContinuousAction lower bound: a hard brake
+"""Acceleration of the safe action that replaces an invalid one (steering 0 [rad])."""
+SAFE_META = int(MetaAction.SLOWER)
+"""Meta-action that replaces an invalid one for ``ActionKind.META`` planners."""
+
+
+def action_kind_of(planner, spec: str) -> ActionKind:
+    """The plug-in's ``action_kind`` (default CONTINUOUS); an unknown one is an InputError."""
+    kind = getattr(planner, "action_kind", ActionKind.CONTINUOUS)
+    if isinstance(kind, ActionKind):
+        return kind
+    try:
+        return ActionKind(kind)
+    except ValueError:
+        values = ", ".join(k.value for k in ActionKind)
+        raise InputError(
+            f"planner {spec!r}: action_kind must be an ActionKind ({values}), got {kind!r}"
+        ) from None
+
+
+def _takes_mask(reset) -> bool:
+    """Whether ``reset`` accepts a third positional argument (the restart mask)."""
+    try:
+        params = list(inspect.signature(reset).parameters.values())
+    except (TypeError, ValueError):  # no signature (a builtin): pass the mask
+        return True
+    if any(p.kind is inspect.Parameter.VAR_POSITIONAL for p in params):
+        return True
+    positional = (inspect.Parameter.POSITIONAL_ONLY, inspect.Parameter.POSITIONAL_OR_KEYWORD)
+    return sum(p.kind in positional for p in params) >= 3
+
+
+class CheckedPlanner:
+    """A plug-in planner (module docstring) behind the planner protocol, its actions checked.
+
+    ``invalid`` [B] (bool) and ``reasons`` (row -> the first failure's text) say which rows
+    failed since the last :meth:`reset` (a reset with a mask clears those rows only). The check
+    is batched: one finiteness mask over the batch per step, and Python runs per row only to
+    write the reasons of rows that failed.
+    """
+
+    def __init__(self, planner, spec: str):
+        act = getattr(planner, "act", None)
+        if not callable(act):
+            raise InputError(f"planner {spec!r}: {type(planner).__name__} has no callable act(obs)")
+        self.planner = planner
+        self.spec = spec
+        self.action_kind = action_kind_of(planner, spec)
+        reset = getattr(planner, "reset", None)
+        self._reset = reset if callable(reset) else None
+        self._reset_takes_mask = self._reset is not None and _takes_mask(self._reset)
+        self.invalid: torch.Tensor | None = None
+        """Rows that failed since the last reset. Shape: [B] (bool)."""
+        self.reasons: dict[int, str] = {}
+        """Row -> why it is invalid (its first failure)."""
+
+    def __repr__(self) -> str:
+        return f"CheckedPlanner({self.spec!r})"
+
+    # ------------------------------------------------------------------------------ flags
+    def _flag(self, bad: torch.Tensor, reason: str) -> None:
+        """Mark rows ``bad`` [B] invalid with ``reason`` (cold path: only when some failed)."""
+        self.invalid = self.invalid | bad  # not in place: the flags may be inference tensors
+        for b in bad.nonzero()[:, 0].tolist():
+            self.reasons.setdefault(int(b), reason)
+
+    def _ensure(self, B: int, device: torch.device) -> None:
+        if self.invalid is None or self.invalid.shape != (B,):
+            self.invalid = torch.zeros(B, dtype=torch.bool, device=device)
+            self.reasons = {}
+        elif self.invalid.device != device:
+            self.invalid = self.invalid.to(device)
+
+    # ------------------------------------------------------------------------------ protocol
+    def reset(
+        self, scenario: Scenario, geometry: LaneGeometry, mask: torch.Tensor | None = None
+    ) -> None:
+        B = scenario.batch_size
+        device = scenario.agent_xy.device
+        if mask is None:
+            self.invalid = None
+        self._ensure(B, device)
+        if mask is not None:
+            m = mask.to(device=device, dtype=torch.bool)
+            self.invalid = self.invalid & ~m
+            for b in m.nonzero()[:, 0].tolist():
+                self.reasons.pop(int(b), None)
+        if self._reset is None:
+            return
+        try:
+            if self._reset_takes_mask:
+                self._reset(scenario, geometry, mask)
+            else:
+                self._reset(scenario, geometry)
+        except Exception as e:  # noqa: BLE001 - a plug-in's failure is an invalid drive
+            rows = torch.ones(B, dtype=torch.bool, device=device) if mask is None else m
+            self._flag(rows, f"the planner's reset raised {type(e).__name__}: {e}")
+
+    def _safe(self, B: int, device, dtype) -> torch.Tensor:
+        if self.action_kind is ActionKind.META:
+            return torch.full((B,), SAFE_META, dtype=torch.long, device=device)
+        out = torch.zeros(B, 2, dtype=dtype, device=device)
+        out[:, 0] = SAFE_ACCEL
+        return out
+
+    def act(self, obs: Observation) -> torch.Tensor:
+        B, device, dtype = obs.ego.shape[0], obs.ego.device, obs.ego.dtype
+        self._ensure(B, device)
+        all_rows = torch.ones(B, dtype=torch.bool, device=device)
+        safe = self._safe(B, device, dtype)
+        try:
+            raw = self.planner.act(obs)
+        except Exception as e:  # noqa: BLE001 - a plug-in's failure is an invalid drive
+            self._flag(all_rows, f"the planner's act raised {type(e).__name__}: {e}")
+            return safe
+        meta = self.action_kind is ActionKind.META
+        try:
+            if isinstance(raw, torch.Tensor):
+                action = raw.detach()
+            else:
+                action = torch.as_tensor(np.asarray(raw, dtype=np.float64))
+            action = action.to(device=device, dtype=torch.float64 if meta else dtype)
+        except Exception as e:  # noqa: BLE001
+            self._flag(
+                all_rows,
+                f"the planner's act returned a {type(raw).__name__}, not a tensor or array "
+                f"({type(e).__name__}: {e})",
+            )
+            return safe
+        want = (B,) if meta else (B, 2)
+        if tuple(action.shape) != want:
+            self._flag(
+                all_rows,
+                f"the planner's act returned shape {tuple(action.shape)}, expected {want}",
+            )
+            return safe
+        finite = torch.isfinite(action) if meta else torch.isfinite(action).all(-1)
+        if meta:  # an index of MetaAction: a whole number in range
+            finite = (
+                finite & (action == action.round()) & (action >= 0) & (action < len(MetaAction))
+            )
+            action = torch.where(finite, action, float(SAFE_META)).long()
+        bad = ~finite
+        if bool(bad.any()):  # one host read per step; the rows' texts only when some failed
+            what = "an invalid meta-action" if meta else "a non-finite action"
+            self._flag(bad, f"the planner's act returned {what}")
+            if not meta:
+                action = torch.where(bad[:, None], safe, action)
+        return action
