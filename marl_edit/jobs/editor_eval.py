@@ -11,25 +11,14 @@ config and seed see the same first base scenario in every row.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
 
 import torch
 
+from marl_edit.metrics import wilson_interval as wilson
+
 Editor = Callable[[object, torch.Generator], torch.Tensor]
 """(observation TensorDict, generator) -> flat actions [B, 2 + P]."""
-
-
-def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """95 % Wilson score interval of a rate k / n: (p + z^2/2n -+ z sqrt(p(1-p)/n + z^2/4n^2))
-    / (1 + z^2/n)."""
-    if n == 0:
-        return (float("nan"), float("nan"))
-    p = k / n
-    d = 1 + z * z / n
-    c = p + z * z / (2 * n)
-    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
-    return ((c - h) / d, (c + h) / d)
 
 
 def random_editor(num_params: int) -> Editor:

@@ -62,7 +62,7 @@ def run(cfg: Config) -> dict:
     """Run the chosen simulator(s); returns ``{"sims": {name: metrics}, ...}``."""
     import torch
 
-    from marl_edit.jobs.editor_eval import wilson
+    from marl_edit.metrics import wilson_interval as wilson
     from marl_edit.planners import load
     from marl_edit.planners.highway_env import evaluate, evaluate_marl_edit
 

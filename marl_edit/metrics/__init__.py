@@ -8,7 +8,7 @@ registered by name in :mod:`marl_edit.metrics.registry`.
 """
 
 from marl_edit.metrics import registry
-from marl_edit.metrics.collision_rate import collision_rate, scenario_collided
+from marl_edit.metrics.collision_rate import collision_rate, scenario_collided, wilson_interval
 from marl_edit.metrics.displacement import ade, fde, pointwise_l2
 from marl_edit.metrics.histogram import (
     HistogramEdges,
@@ -30,6 +30,7 @@ __all__ = [
     "UnknownMetricError",
     "ade",
     "collision_rate",
+    "wilson_interval",
     "fde",
     "fit_edges",
     "fit_motion_edges",

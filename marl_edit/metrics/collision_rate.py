@@ -6,6 +6,8 @@ rate       = sum_b [collided_b AND valid_b] / sum_b valid_b   (fraction of valid
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 from marl_edit.metrics.registry import register
@@ -43,3 +45,17 @@ def collision_rate(collided: torch.Tensor, valid: torch.Tensor):
         raise ValueError("collision_rate: no valid scenarios")
     count = (collided.to(torch.bool) & m).sum()
     return count.to(torch.float64) / total.to(torch.float64), count
+
+
+def wilson_interval(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """Wilson score interval of a rate k / n (95 % for z = 1.96); (nan, nan) for n = 0.
+
+    (p + z^2 / 2n -+ z sqrt(p (1 - p) / n + z^2 / 4n^2)) / (1 + z^2 / n), p = k / n.
+    """
+    if n == 0:
+        return (float("nan"), float("nan"))
+    p = k / n
+    d = 1 + z * z / n
+    c = p + z * z / (2 * n)
+    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    return (max(0.0, (c - h) / d), min(1.0, (c + h) / d))  # rounding may cross 0 or 1
