@@ -71,6 +71,9 @@ from marl_edit.scenario import Scenario
 from marl_edit.sim import engine
 from marl_edit.sim.planner import ActionKind, Observation
 
+NUM_META = 5
+"""highway-env's DiscreteMetaAction: LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER."""
+
 POLICY_GROUP = "policy"
 KINEMATICS_KEY = "kinematics"
 OBS_GROUPS = {"actor": [POLICY_GROUP], "critic": [POLICY_GROUP]}
@@ -181,6 +184,10 @@ class PlannerEnvConfig:
     end_on_offroad: bool = True
     """Leaving the drivable area ends the episode (a terminal state)."""
     reward: DriveReward = DriveReward()
+    action_kind: ActionKind = ActionKind.CONTINUOUS
+    """continuous: (accel [m/s^2], steer [rad]) [B, 2]; meta: highway-env's DiscreteMetaAction,
+    one index [B, 1] (0 LANE_LEFT, 1 IDLE, 2 LANE_RIGHT, 3 FASTER, 4 SLOWER) tracked by
+    highway-env's controllers (``sim.controllers.meta_action_control``)."""
 
     def __post_init__(self):
         if not isinstance(self.env, EnvConfig):
@@ -194,6 +201,10 @@ class PlannerEnvConfig:
             )
         if not isinstance(self.reward, DriveReward):
             raise ConfigError(f"PlannerEnvConfig.reward must be a DriveReward, got {self.reward!r}")
+        if not isinstance(self.action_kind, ActionKind):
+            raise ConfigError(
+                f"PlannerEnvConfig.action_kind must be an ActionKind, got {self.action_kind!r}"
+            )
 
 
 # ---------------------------------------------------------------------------------- env
@@ -216,7 +227,8 @@ class PlannerVecEnv(VecEnv):
     ``buffer`` shares a :class:`ScenarioBuffer` (else one of ``cfg.buffer_capacity`` started
     from the pool).
 
-    Attributes: ``num_envs`` (B), ``num_actions`` (2: accel, steer), ``max_episode_length`` (the
+    Attributes: ``num_envs`` (B), ``num_actions`` (2: accel, steer; 1: a meta-action index with
+    ``action_kind`` META), ``max_episode_length`` (the
     horizon), ``episode_length_buf`` ([B] long: steps of each env's episode, 0 after a reset),
     ``device``, ``cfg`` (the :class:`PlannerEnvConfig`), :attr:`state` (the engine's
     :class:`~marl_edit.sim.engine.SimState`, built in inference mode: run engine calls on it
@@ -246,9 +258,10 @@ class PlannerVecEnv(VecEnv):
             raise InputError("PlannerVecEnv: give a pool or a buffer, not both")
         self.buffer = buffer
         self.num_envs = cfg.env.num_envs
-        self.num_actions = 2
+        self.meta = cfg.action_kind is ActionKind.META
+        self.num_actions = 1 if self.meta else 2
         self.traffic = cfg.env.traffic_mode
-        self.sim_config = engine.SimConfig(ActionKind.CONTINUOUS)
+        self.sim_config = engine.SimConfig(cfg.action_kind)
         sc = buffer.scenarios
         window = sc.num_steps - 1 - sc.t_now
         if cfg.horizon is not None and cfg.horizon > window:
@@ -335,7 +348,10 @@ class PlannerVecEnv(VecEnv):
             act = actions.to(self.device)
             if not bool(torch.isfinite(act).all()):
                 raise InputError("PlannerVecEnv.step: actions must be finite")
-            act = torch.minimum(torch.maximum(act, self._low), self._high)
+            if self.meta:  # a float index column: rounded, clipped to the 5 meta-actions
+                act = act.round().clamp(0, NUM_META - 1).long().view(-1)
+            else:
+                act = torch.minimum(torch.maximum(act, self._low), self._high)
             state, info = engine.step(self.state, act)
             r, terms = drive_reward(
                 info.collision, av_forward_speed(state), ~info.offroad, self.cfg.reward

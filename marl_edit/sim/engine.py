@@ -363,6 +363,7 @@ def reset_where(
             "any_log_idm",
             "any_open_end",
             "common_step",
+            "meta_speeds",  # the meta-actions' target speeds: one table for every row
         ):
             continue
         dim = 1 if name in ("logged_state", "logged_valid") else 0
