@@ -25,6 +25,7 @@ from marl_edit.config import ConfigError, to_dict
 from marl_edit.config.fields import check_int
 from marl_edit.errors import MarlEditError
 from marl_edit.files import FileFormatError, atomic_torch_save, check_header, load_torch
+from marl_edit.models.vectornet import VectorNetConfig
 
 FORMAT = "marl_edit.editor_checkpoint"
 VERSION = 1
@@ -35,31 +36,12 @@ class EditorCheckpointError(MarlEditError):
 
 
 @dataclasses.dataclass(frozen=True)
-class EncoderConfig:
-    """The VectorNet encoder of the actor and of the critic (each its own weights)."""
-
-    hidden: int = 64
-    """Embedding width D."""
-    subgraph_layers: int = 3
-    global_layers: int = 1
-    heads: int = 4
-    ffn: int = 128
-
-    def __post_init__(self):
-        for name in ("hidden", "subgraph_layers", "global_layers", "heads", "ffn"):
-            check_int(f"policy.encoder.{name}", getattr(self, name), 1)
-        if self.hidden % self.heads:
-            raise ConfigError(
-                f"policy.encoder.hidden ({self.hidden}) must be a multiple of heads ({self.heads})"
-            )
-
-
-@dataclasses.dataclass(frozen=True)
 class PolicyConfig:
     """The editor's hybrid actor and its critic (:mod:`marl_edit.models.editor_policy`)."""
 
-    encoder: EncoderConfig = EncoderConfig()
-    """Encoder size (ignored where ``encoder_path`` is given: that file's config is used)."""
+    encoder: VectorNetConfig = VectorNetConfig()
+    """Encoder size and polylines (ignored where ``encoder_path`` is given: that file's config
+    is used)."""
     encoder_path: str | None = None
     """A pretrained encoder (``marl-edit pretrain forecast``) that initialises both encoders;
     ``default`` = the one the package ships (``marl_edit/assets/vectornet_forecast.pt``)."""

@@ -131,10 +131,12 @@ class TrainedEditor:
         import torch
 
         from marl_edit.jobs import editor_weights
+        from marl_edit.jobs.editor_eval import actor_editor
 
         self.env, self.greedy = env, greedy
         self.generator = torch.Generator().manual_seed(seed)
         self.actor, self.checkpoint = editor_weights.load_actor(path, self._obs())
+        self._act = actor_editor(self.actor, greedy)
 
     def _obs(self):
         from tensordict import TensorDict
@@ -145,15 +147,8 @@ class TrainedEditor:
 
     def __call__(self, mask: dict) -> dict:
         import numpy as np
-        import torch
 
-        state = torch.get_rng_state()
-        torch.manual_seed(int(torch.randint(0, 2**62, (1,), generator=self.generator)))
-        try:
-            with torch.inference_mode():
-                a = self.actor(self._obs(), stochastic_output=not self.greedy)[0]
-        finally:
-            torch.set_rng_state(state)
+        a = self._act(self._obs(), self.generator)[0]
         params = a[2:].numpy().astype(np.float32)
         return {"meta": int(a[0]), "agent": int(a[1]), "params": params}
 
