@@ -187,6 +187,8 @@ class RandomEditor:
 
 def _episode(env, policy, editor, seed: int | None) -> dict:
     """Play one episode; returns its record (edits, terms, n_safe, drive outcome)."""
+    import numpy as np
+
     from marl_edit.edits.base import Op
     from marl_edit.env.aec import EDIT_TERMS, EDITOR, FINAL_TERMS, PLANNER
 
@@ -215,11 +217,14 @@ def _episode(env, policy, editor, seed: int | None) -> dict:
                 }
             )
             continue
-        try:  # anything raised by the planner (or its action) makes the episode invalid
-            env.step(policy(obs))
+        try:  # anything raised by the planner, or a non-finite action, makes it invalid
+            action = policy(obs)
+            if not np.all(np.isfinite(np.asarray(action, dtype=np.float64))):
+                raise ValueError(f"non-finite planner action {action}")
         except Exception as e:  # noqa: BLE001 - counted, reported, never fatal
             error = f"{type(e).__name__}: {e}"
             break
+        env.step(action)  # the env's own errors (e.g. a recording that cannot be written) stop
         out = env.infos.get(EDITOR, {})
         if out.get("final"):
             final = out
@@ -270,7 +275,12 @@ def run(cfg: Config) -> dict:
     torch.manual_seed(cfg.seed)
     rec = cfg.recording
     if rec.dir is not None:
-        checks.writable("record", Path(rec.dir), folder=True)
+        folder = checks.writable("record", Path(rec.dir), folder=True)
+        if folder.is_dir() and any(folder.glob("*.rrd")):
+            raise ConfigError(
+                f"record: {folder} holds recordings already; give a new folder (nothing is "
+                "overwritten)"
+            )
     planner = load(cfg.planner, cfg.env.device)
     if planner.action_kind is not ActionKind.CONTINUOUS:  # the AEC planner agent's Box(2)
         raise ConfigError(

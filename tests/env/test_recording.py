@@ -243,3 +243,16 @@ def test_ctrl_c_during_a_recorded_play_leaves_every_finished_file_readable(tmp_p
     for f in files:
         rec = read_recording(f)  # every finished episode's file is whole
         assert rec.outcome is not None and rec.edits
+
+
+def test_play_refuses_a_folder_that_holds_recordings_and_changes_nothing(tmp_path, capsys):
+    out = tmp_path / "rec"
+    args = ["play", "--episodes", "1", "--quiet", "--record", str(out), "env.pool_size=8"]
+    assert main(args) == 0
+    (f,) = out.glob("*.rrd")
+    before = f.read_bytes()
+    capsys.readouterr()
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "holds recordings already" in err[0]
+    assert list(out.glob("*.rrd")) == [f] and f.read_bytes() == before

@@ -1,5 +1,3 @@
-
-
 def test_wilson_interval_known_values():
     import math
 
