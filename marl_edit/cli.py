@@ -34,6 +34,8 @@ from marl_edit.jobs import (
     play,
     pretrain_anchors,
     pretrain_forecast,
+    pretrain_planner_il,
+    pretrain_planner_ppo,
     pretrain_plausibility,
     recordings,
     simulate,
@@ -87,6 +89,18 @@ JOBS: dict[str, Job] = {
         pretrain_forecast.run,
         pretrain_forecast.report,
         default_config=pretrain_forecast.DEFAULT_CONFIG,
+    ),
+    "pretrain planner-il": Job(
+        pretrain_planner_il.Config,
+        pretrain_planner_il.run,
+        pretrain_planner_il.report,
+        default_config=pretrain_planner_il.DEFAULT_CONFIG,
+    ),
+    "pretrain planner-ppo": Job(
+        pretrain_planner_ppo.Config,
+        pretrain_planner_ppo.run,
+        pretrain_planner_ppo.report,
+        default_config=pretrain_planner_ppo.DEFAULT_CONFIG,
     ),
     "play": Job(play.Config, play.run, play.report, default_config=play.DEFAULT_CONFIG),
     "generate": Job(generate.Config, generate.run, generate.report),
@@ -154,7 +168,9 @@ def _split(argv: Sequence[str], cls=None) -> _Args:
 def _match(tokens: Sequence[str]) -> tuple[str | None, list[str]]:
     """The job named by the first one or two tokens (``data build`` or ``data-build``)."""
     for n in (2, 1):
-        name = " ".join(tokens[:n]).replace("-", " ") if len(tokens) >= n else None
+        name = " ".join(tokens[:n]) if len(tokens) >= n else None
+        if name is not None and name not in JOBS:
+            name = name.replace("-", " ")
         if name in JOBS:
             return name, list(tokens[n:])
     return None, list(tokens)

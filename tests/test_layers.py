@@ -3,7 +3,7 @@
 Layers, lowest first (a module may import its own layer's package and any lower layer):
 
     errors, files, config, checkpoint   <- geometry <- scenario <- sim
-        <- {risk, plausibility, metrics} <- sources <- planners <- models <- edits <- record
+        <- {risk, plausibility, metrics} <- sources <- models <- planners <- edits <- record
         <- env <- {jobs, testing} <- cli
 
 Imports are read from the source (module level and inside functions alike), so a lazy import
@@ -26,8 +26,8 @@ LAYERS = (
     ("sim",),
     ("risk", "plausibility", "metrics"),
     ("sources",),
-    ("planners",),
     ("models",),
+    ("planners",),
     ("edits",),
     ("record",),
     ("env",),

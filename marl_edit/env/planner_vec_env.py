@@ -24,11 +24,17 @@ Observations (a ``TensorDict`` with batch size [B]):
 
 Reward per step: :func:`~marl_edit.env.aec.drive_reward` (collision, high speed, on road).
 
+One :meth:`PlannerVecEnv.step` is one decision: ``decision_period`` 0.1 s steps (default 1). A
+meta-action is applied at the first of them and IDLE at the others, as highway-env applies one
+meta-action per policy step (``decision_period`` 10 = its default ``policy_frequency`` of 1 Hz);
+a continuous action is held. The reward of a decision is the mean of its steps' rewards (a drive
+that ends inside the period: the sum up to its end over the period).
+
 Episode ends (``dones`` [B] long, 1 where the env ended and was reset):
 
 - a collision of the AV (a terminal state);
 - the AV off the drivable area after the step, with ``end_on_offroad`` (a terminal state);
-- ``max_episode_length`` steps (the horizon): a time-out, ``extras["time_outs"]`` True there
+- ``max_episode_length`` 0.1 s steps (the horizon): a time-out, ``extras["time_outs"]`` True there
   (the drive is cut, not ended, so PPO bootstraps it with gamma * V(s)).
 
 Finished rows restart at once (:func:`marl_edit.sim.engine.reset_where`, batched) from new draws
@@ -69,7 +75,9 @@ from marl_edit.record.episode import EpisodeWriter, config_hash
 from marl_edit.record.policy import RecordingPolicy, RecordMode, default_folder
 from marl_edit.scenario import Scenario
 from marl_edit.sim import engine
+from marl_edit.sim.controllers import MetaAction
 from marl_edit.sim.planner import ActionKind, Observation
+from marl_edit.sim.traffic import TrafficMode
 
 NUM_META = 5
 """highway-env's DiscreteMetaAction: LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER."""
@@ -180,7 +188,8 @@ class PlannerEnvConfig:
     """Scenarios kept in the :class:`ScenarioBuffer`."""
     horizon: int | None = None
     """Steps of an episode before it times out (``max_episode_length``); None = the logged
-    future of the scenarios (T - 1 - t_now). At most that."""
+    future of the scenarios (T - 1 - t_now). At most that, unless the traffic is reactive IDM
+    (which drives from the state at ``t_now`` and needs no logged future)."""
     end_on_offroad: bool = True
     """Leaving the drivable area ends the episode (a terminal state)."""
     reward: DriveReward = DriveReward()
@@ -189,9 +198,15 @@ class PlannerEnvConfig:
     one index [B, 1] (0 LANE_LEFT, 1 IDLE, 2 LANE_RIGHT, 3 FASTER, 4 SLOWER) tracked by
     highway-env's controllers (``sim.controllers.meta_action_control``)."""
 
+    decision_period: int = 1
+    """0.1 s steps per decision (per :meth:`PlannerVecEnv.step`): a meta-action is applied at
+    the first step and IDLE at the others (highway-env's ``policy_frequency`` = 10 Hz /
+    ``decision_period``: 10 is its default 1 Hz); a continuous action is held."""
+
     def __post_init__(self):
         if not isinstance(self.env, EnvConfig):
             raise ConfigError(f"PlannerEnvConfig.env must be an EnvConfig, got {self.env!r}")
+        check_int("PlannerEnvConfig.decision_period", self.decision_period, 1)
         check_int("PlannerEnvConfig.buffer_capacity", self.buffer_capacity, 1)
         if self.horizon is not None:
             check_int("PlannerEnvConfig.horizon", self.horizon, 1)
@@ -208,6 +223,21 @@ class PlannerEnvConfig:
 
 
 # ---------------------------------------------------------------------------------- env
+def _merge_logs(logs: list[dict], counts: list[torch.Tensor]) -> dict[str, torch.Tensor]:
+    """The ``extras["log"]`` of one decision from those of its steps: per-step means averaged
+    over the steps; ``episode/...`` rates weighted by the drives that ended at each step
+    (absent when none did)."""
+    out = {}
+    for key in dict.fromkeys(k for log in logs for k in log):
+        if key.startswith("episode/"):
+            w = [(log[key], c) for log, c in zip(logs, counts, strict=True) if key in log]
+            n = sum(c for _, c in w)
+            out[key] = (sum(v * c for v, c in w) / n).to(torch.float32)
+        else:
+            out[key] = torch.stack([log[key] for log in logs]).mean()
+    return out
+
+
 def _mode():
     """Run the simulation in inference mode (the engine refreshes scratch tables in place, which
     must always happen in one mode); a no-op when the caller (rsl-rl's rollout) is in it."""
@@ -264,7 +294,8 @@ class PlannerVecEnv(VecEnv):
         self.sim_config = engine.SimConfig(cfg.action_kind)
         sc = buffer.scenarios
         window = sc.num_steps - 1 - sc.t_now
-        if cfg.horizon is not None and cfg.horizon > window:
+        reactive = self.traffic is TrafficMode.IDM  # IDM traffic needs no logged future
+        if cfg.horizon is not None and cfg.horizon > window and not reactive:
             raise InputError(
                 f"PlannerVecEnv: horizon {cfg.horizon} is past the scenarios' logged future "
                 f"({window} steps)"
@@ -336,9 +367,15 @@ class PlannerVecEnv(VecEnv):
 
     # ------------------------------------------------------------------------------ step
     def step(self, actions: torch.Tensor) -> tuple[TensorDict, torch.Tensor, torch.Tensor, dict]:
-        """One 0.1 s step of every drive. ``actions`` [B, 2] (accel [m/s^2], steer [rad]),
-        clipped to highway-env's ranges -> (observations, rewards [B] float32, dones [B] long,
-        extras with ``"time_outs"`` [B] bool and ``"log"``). Non-finite actions raise."""
+        """One decision of every drive: ``decision_period`` 0.1 s steps. ``actions`` [B, 2]
+        (accel [m/s^2], steer [rad], clipped to highway-env's ranges and held for the period) or
+        [B, 1] meta-action indices (applied at the first step, IDLE at the others, as highway-env
+        applies one meta-action per policy step) -> (observations, rewards [B] float32, dones
+        [B] long, extras with ``"time_outs"`` [B] bool and ``"log"``). Non-finite actions raise.
+
+        A drive that ends inside the period ends there: its reward is the sum over its steps up
+        to the end, divided by the period; the later steps of the period do not count, and it
+        restarts at the end of the period."""
         if actions.shape != (self.num_envs, self.num_actions):
             raise InputError(
                 f"PlannerVecEnv.step: actions must be [{self.num_envs}, {self.num_actions}], "
@@ -350,41 +387,59 @@ class PlannerVecEnv(VecEnv):
                 raise InputError("PlannerVecEnv.step: actions must be finite")
             if self.meta:  # a float index column: rounded, clipped to the 5 meta-actions
                 act = act.round().clamp(0, NUM_META - 1).long().view(-1)
+                hold = torch.full_like(act, int(MetaAction.IDLE))
             else:
                 act = torch.minimum(torch.maximum(act, self._low), self._high)
-            state, info = engine.step(self.state, act)
-            r, terms = drive_reward(
-                info.collision, av_forward_speed(state), ~info.offroad, self.cfg.reward
-            )
-            length = self.episode_length_buf + 1
-            terminal = state.collided
-            if self.cfg.end_on_offroad:
-                terminal = terminal | info.offroad
-            time_out = (length >= self.max_episode_length) & ~terminal
-            done = terminal | time_out
-            log = self._log(state, r, terms, done, time_out, length)
-            self.reset_mask = done
-            if self._traces is not None:
-                self._traces.append(state, info)
-            if bool(done.any()):
-                finished = done.nonzero()[:, 0].tolist()
+                hold = act
+            period = self.cfg.decision_period
+            state, length = self.state, self.episode_length_buf
+            ended = torch.zeros(self.num_envs, dtype=torch.bool, device=self.device)
+            time_outs = torch.zeros_like(ended)
+            total = torch.zeros(self.num_envs, dtype=torch.float64, device=self.device)
+            logs, counts = [], []
+            for k in range(period):
+                state, info = engine.step(state, act if k == 0 else hold)
+                r, terms = drive_reward(
+                    info.collision, av_forward_speed(state), ~info.offroad, self.cfg.reward
+                )
+                live = ~ended
+                total = total + torch.where(live, r.to(torch.float64), 0.0)
+                length = torch.where(live, length + 1, length)
+                terminal = state.collided
+                if self.cfg.end_on_offroad:
+                    terminal = terminal | info.offroad
+                time_out = (length >= self.max_episode_length) & ~terminal
+                done = (terminal | time_out) & live
+                logs.append(self._log(state, r, terms, done, time_out, length))
+                counts.append(done.sum())
                 if self._traces is not None:
-                    self._record(state, finished)
-                self.episodes_finished += len(finished)
+                    self._traces.append(state, info)
+                time_outs |= time_out & done
+                ended |= done
+                if bool(done.any()):
+                    finished = done.nonzero()[:, 0].tolist()
+                    if self._traces is not None:
+                        self._record(state, finished)
+                    self.episodes_finished += len(finished)
+            r = total / period if period > 1 else total
+            log = logs[0] if period == 1 else _merge_logs(logs, counts)
+            self.reset_mask = ended
+            if bool(ended.any()):
+                finished = ended.nonzero()[:, 0].tolist()
                 draw = torch.zeros(self.num_envs, dtype=torch.long)
-                rows = done.cpu()
+                rows = ended.cpu()
                 draw[rows] = self.buffer.draw(self.generator, int(rows.sum()))
                 state = engine.reset_where(
-                    state, done, self.buffer.rows(draw), traffic=self.traffic
+                    state, ended, self.buffer.rows(draw), traffic=self.traffic
                 )
                 if self._traces is not None:
                     self._traces.restarted(finished, state)
             self.state = state
-            self.episode_length_buf = torch.where(done, 0, length)
+            self.episode_length_buf = torch.where(ended, 0, length)
             self._obs = None
             obs = self.get_observations()
-            extras = {"time_outs": _out(time_out), "log": {k: _out(v) for k, v in log.items()}}
-            return obs, _out(r.to(torch.float32)), _out(done.long()), extras
+            extras = {"time_outs": _out(time_outs), "log": {k: _out(v) for k, v in log.items()}}
+            return obs, _out(r.to(torch.float32)), _out(ended.long()), extras
 
     def _record(self, state, finished: list[int]) -> None:
         """Hand the drives of rows ``finished`` (ended this step, ``state`` before the reset)

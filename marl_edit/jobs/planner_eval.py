@@ -36,7 +36,8 @@ class Config:
     """Drive a planner in real highway-env and in our simulator on the same seeds."""
 
     planner: str = "idm"
-    """Planner spec (``marl_edit.planners.load``): idm | package.module:ClassName | file.py:ClassName."""
+    """Planner spec (``marl_edit.planners.load``): idm | ppo | il | package.module:ClassName |
+    file.py:ClassName."""
     sim: SimChoice = SimChoice.BOTH
     """highway-env | marl-edit | both."""
     env: str = "highway-v0"

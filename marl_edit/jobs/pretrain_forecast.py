@@ -73,8 +73,9 @@ class ForecastJobError(MarlEditError):
 
 
 @dataclasses.dataclass(frozen=True)
-class Config:
-    """Pretrain the VectorNet encoder on multi-modal motion forecasting."""
+class WindowData:
+    """Where a window-trained job's training and held-out windows come from (the first fields of
+    its config; :func:`load_data` reads them)."""
 
     data: DataSource = DataSource.COMMONROAD
     """commonroad (alias ngsim: NGSIM train/ windows; heldout/ for evaluation) or highway."""
@@ -94,6 +95,28 @@ class Config:
     """Train on at most this many windows (a seeded subset; 0 = all)."""
     max_eval_windows: int = 0
     """Evaluate on at most this many held-out windows (the first ones; 0 = all)."""
+
+    def check_window_data(self) -> None:
+        """The checks of these fields (call from the job config's ``__post_init__``)."""
+        if self.data not in (DataSource.COMMONROAD, DataSource.HIGHWAY):
+            raise ConfigError(
+                f"data: {self.data.value!r} is not a source here; use commonroad or highway"
+            )
+        for name, low in (
+            ("highway_n", 1),
+            ("highway_seed", 0),
+            ("highway_eval_n", 1),
+            ("highway_eval_seed", 0),
+            ("max_windows", 0),
+            ("max_eval_windows", 0),
+        ):
+            check_int(name, getattr(self, name), low)
+
+
+@dataclasses.dataclass(frozen=True)
+class Config(WindowData):
+    """Pretrain the VectorNet encoder on multi-modal motion forecasting."""
+
     epochs: int = 10
     """Epochs to train (a resumed run continues to this many)."""
     batch_size: int = 64
@@ -128,17 +151,8 @@ class Config:
     """The trajectory head and loss (K modes, horizon)."""
 
     def __post_init__(self):
-        if self.data not in (DataSource.COMMONROAD, DataSource.HIGHWAY):
-            raise ConfigError(
-                f"data: {self.data.value!r} is not a source here; use commonroad or highway"
-            )
+        self.check_window_data()
         for name, low in (
-            ("highway_n", 1),
-            ("highway_seed", 0),
-            ("highway_eval_n", 1),
-            ("highway_eval_seed", 0),
-            ("max_windows", 0),
-            ("max_eval_windows", 0),
             ("epochs", 0),
             ("lr_schedule_epochs", 0),
             ("batch_size", 1),
@@ -197,7 +211,8 @@ def encoder_view(obs: Mapping[str, torch.Tensor], cfg: Config) -> dict[str, torc
     return history_view(obs, cfg.encoder.polylines)
 
 
-def _to(obs: Mapping[str, torch.Tensor], device) -> dict[str, torch.Tensor]:
+def to_device(obs: Mapping[str, torch.Tensor], device) -> dict[str, torch.Tensor]:
+    """Every tensor of ``obs`` on ``device``."""
     return {k: v.to(device) for k, v in obs.items()}
 
 
@@ -209,7 +224,7 @@ class Data:
     heldout_description: str
 
 
-def load_data(cfg: Config, log=print) -> Data:
+def load_data(cfg: WindowData, log=print) -> Data:
     """Training windows and held-out windows of the configured source (module docstring)."""
     from marl_edit.jobs.train_windows import default_dataset_path, ngsim_train
 
@@ -280,7 +295,7 @@ def build_model(cfg: Config) -> Forecaster:
         return Forecaster(cfg.encoder, cfg.forecast)
 
 
-def _lr(cfg: Config, epoch: int) -> float:
+def cosine_lr(cfg, epoch: int) -> float:
     """Cosine schedule: lr_min + (lr - lr_min) (1 + cos(pi min(e, E) / E)) / 2 at epoch e,
     E = ``lr_schedule_epochs`` (constant ``lr`` if E = 0)."""
     E = cfg.lr_schedule_epochs
@@ -299,7 +314,7 @@ def evaluate(model: Forecaster, windows: Scenario, cfg: Config) -> dict:
     n = 0
     for lo in range(0, windows.batch_size, batch_size):
         part = windows.index(torch.arange(lo, min(lo + batch_size, windows.batch_size)))
-        obs = _to(crop(observation(part)), device)
+        obs = to_device(crop(observation(part)), device)
         tg = future_targets(obs, model.cfg)
         if not tg.target.any():
             continue
@@ -339,14 +354,14 @@ def train(cfg: Config, data: Data, out: Path, log=print) -> tuple[Forecaster, li
     W = data.train.batch_size
     for epoch in range(start, cfg.epochs):
         for g in opt.param_groups:
-            g["lr"] = _lr(cfg, epoch)
+            g["lr"] = cosine_lr(cfg, epoch)
         order = torch.randperm(W, generator=gen)
         tot = {"loss": 0.0, "reg": 0.0, "cls": 0.0}
         steps = 0
         te = time.perf_counter()
         for lo in range(0, W, cfg.batch_size):
             part = data.train.index(order[lo : lo + cfg.batch_size])
-            obs = _to(crop(observation(part)), device)
+            obs = to_device(crop(observation(part)), device)
             tg = future_targets(obs, cfg.forecast)
             if not tg.target.any():
                 continue

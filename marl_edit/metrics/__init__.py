@@ -3,6 +3,7 @@ registered by name in :mod:`marl_edit.metrics.registry`.
 
 - :mod:`~marl_edit.metrics.histogram`: fixed-edge histograms, JSD, speed/accel/jerk realism.
 - :mod:`~marl_edit.metrics.displacement`: ADE / FDE (L2 distance to a reference trajectory).
+- :mod:`~marl_edit.metrics.il_distance`: L2 distance to the imitation planner's trajectory.
 - :mod:`~marl_edit.metrics.collision_rate`: collision rate of a scenario set.
 - :mod:`~marl_edit.metrics.rule_violations`: off-road, initial overlap, infeasibility, wrong way.
 """
@@ -21,6 +22,7 @@ from marl_edit.metrics.histogram import (
     motion_histograms,
     motion_jsd,
 )
+from marl_edit.metrics.il_distance import l2_to_reference
 from marl_edit.metrics.registry import UnknownMetricError, get, names, register
 from marl_edit.metrics.rule_violations import rule_violation_rate, rule_violations
 
@@ -38,6 +40,7 @@ __all__ = [
     "histogram",
     "histogram_counts",
     "js_divergence",
+    "l2_to_reference",
     "motion_histograms",
     "motion_jsd",
     "names",

@@ -4,7 +4,10 @@ Specs:
 
 - ``idm``: :class:`~marl_edit.planners.IDMPlanner` (batched IDM/MOBIL);
 - ``log``: :class:`~marl_edit.planners.LogFollowingPlanner` (follows the AV's own log);
-- ``ppo``, ``il``: learned planners, registered here but not available yet (issue 12);
+- ``ppo``: :class:`~marl_edit.planners.ppo.PPOPlanner` with the shipped weights (an rsl-rl PPO
+  meta-action driver, ``marl-edit pretrain planner-ppo``);
+- ``il``: the shipped imitation driver (:mod:`marl_edit.planners.imitation`,
+  ``marl-edit pretrain planner-il``);
 - ``package.module:ClassName``: a class importable from ``sys.path``;
 - ``path/to/file.py:ClassName``: a class in a Python file (relative to the working folder).
 
@@ -24,7 +27,7 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
-from marl_edit.errors import InputError
+from marl_edit.errors import InputError, MarlEditError
 from marl_edit.planners.plugin import CheckedPlanner
 from marl_edit.sim.planner import Planner
 
@@ -33,26 +36,38 @@ class PlannerSpecError(InputError):
     """A planner spec names no usable planner; the message names the spec."""
 
 
-def _idm():
+def _idm(device: str):
     from marl_edit.planners.idm import IDMPlanner
 
     return IDMPlanner()
 
 
-def _log():
+def _log(device: str):
     from marl_edit.planners.log_following import LogFollowingPlanner
 
     return LogFollowingPlanner()
 
 
-BUILTINS: dict[str, Callable[[], Planner] | None] = {
+def _ppo(device: str):
+    from marl_edit.planners.ppo import default
+
+    return default(device)
+
+
+def _il(device: str):
+    from marl_edit.planners.imitation import default
+
+    return default(device=device)
+
+
+BUILTINS: dict[str, Callable[[str], Planner] | None] = {
     "idm": _idm,
     "log": _log,
-    "ppo": None,
-    "il": None,
+    "ppo": _ppo,
+    "il": _il,
 }
-"""Built-in planner names -> a factory of a fresh planner; None = registered, not available yet
-(a learned planner plugs in here by replacing its None by its factory)."""
+"""Built-in planner names -> a factory of a fresh planner on a device; None = registered, not
+available yet."""
 
 SPEC_HELP = "idm | log | ppo | il | package.module:ClassName | path/to/file.py:ClassName"
 """The spec forms, for messages and config docstrings."""
@@ -125,8 +140,11 @@ def load(spec: str, device: str = "cpu") -> Planner:
     if spec in BUILTINS:
         factory = BUILTINS[spec]
         if factory is None:
-            raise PlannerSpecError(f"planner {spec!r} is not available yet (issue 12)")
-        return factory()
+            raise PlannerSpecError(f"planner {spec!r} is not available yet")
+        try:
+            return factory(device)
+        except MarlEditError as e:  # e.g. missing or corrupt shipped weights, naming the file
+            raise PlannerSpecError(f"planner {spec!r}: {e}") from None
     if ":" not in spec:
         raise PlannerSpecError(
             f"planner {spec!r}: not a built-in planner ({', '.join(BUILTINS)}) nor a "

@@ -25,6 +25,8 @@ from marl_edit.env.planner_vec_env import KINEMATICS_KEY, OBS_GROUPS, POLICY_GRO
 from marl_edit.errors import InputError
 from marl_edit.planners import IDMPlanner
 from marl_edit.sim import engine
+from marl_edit.sim.controllers import MetaAction
+from marl_edit.sim.planner import ActionKind
 from marl_edit.sim.rollout import rollout
 from marl_edit.sim.traffic import TrafficMode
 from marl_edit.testing.rsl_rl import tiny_train_cfg
@@ -256,3 +258,66 @@ def test_on_policy_runner_trains_two_iterations_on_the_kinematics_observation(po
     assert ((buf >= 0) & (buf < env.max_episode_length)).all()
     # usable outside inference mode after training
     env.step(torch.zeros(B, 2))
+
+
+# ------------------------------------------------------------------------------ decision period
+def test_a_meta_decision_is_the_action_then_idle_for_the_period(pool):
+    """decision_period P: one step(a) = one 0.1 s step with a, P - 1 with IDLE; the reward is
+    the mean of the P step rewards (no drive ends here)."""
+    P = 5
+    meta = dict(horizon=20, action_kind=ActionKind.META, traffic=TrafficMode.IDM)
+    slow = PlannerVecEnv(make_cfg(**meta), pool=pool)
+    fast = PlannerVecEnv(make_cfg(**meta, decision_period=P), pool=pool)
+    a = torch.tensor([[3.0], [0.0], [4.0], [2.0]])  # FASTER, LANE_LEFT, SLOWER, LANE_RIGHT
+    idle = torch.full((B, 1), float(MetaAction.IDLE))
+    rewards = []
+    for k in range(P):
+        _, r, d, _ = slow.step(a if k == 0 else idle)
+        assert not d.any()
+        rewards.append(r)
+    _, r, d, extras = fast.step(a)
+    assert not d.any() and not extras["time_outs"].any()
+    assert torch.equal(fast.state.agent_state, slow.state.agent_state)
+    assert torch.equal(fast.episode_length_buf, torch.full((B,), P))
+    assert torch.allclose(r, torch.stack(rewards).mean(0), atol=1e-6)
+
+
+def test_a_drive_that_ends_inside_the_period_ends_there(pool):
+    crash = crash_scenario(pool.scenarios.index([1]))
+    env = PlannerVecEnv(
+        make_cfg(horizon=40, decision_period=20), buffer=ScenarioBuffer(crash, capacity=1)
+    )
+    ref = PlannerVecEnv(make_cfg(horizon=40), buffer=ScenarioBuffer(crash, capacity=1))
+    hold = torch.zeros(B, 2)  # keep speed and heading: into the parked car within 2 s
+    rewards, at = [], None
+    for k in range(20):
+        _, r, d, _ = ref.step(hold)
+        rewards.append(r)
+        if d.all():
+            at = k + 1
+            break
+    assert at is not None and at < 20
+    _, r, d, extras = env.step(hold)
+    assert d.all() and not extras["time_outs"].any()
+    assert float(extras["log"]["episode/collision"]) == 1.0
+    assert float(extras["log"]["episode/length"]) == at  # the crash step, not the period's end
+    assert torch.allclose(r, torch.stack(rewards).sum(0) / 20, atol=1e-6)
+    assert not env.episode_length_buf.any() and env.state.common_step == 0  # restarted
+
+
+def test_a_horizon_past_the_log_needs_reactive_traffic(pool):
+    window = pool.scenarios.num_steps - 1 - pool.scenarios.t_now
+    with pytest.raises(InputError, match="past the scenarios' logged future"):
+        PlannerVecEnv(make_cfg(horizon=window + 10), pool=pool)
+    env = PlannerVecEnv(make_cfg(horizon=window + 10, traffic=TrafficMode.IDM), pool=pool)
+    assert env.max_episode_length == window + 10
+    timed_out = torch.zeros(B, dtype=torch.bool)
+    for _ in range(window + 10):  # driven past the log's end; only the horizon times out
+        before = env.episode_length_buf.clone()
+        _, _, _, extras = env.step(torch.zeros(B, 2))
+        assert torch.equal(extras["time_outs"], (before == window + 9) & extras["time_outs"])
+        timed_out |= extras["time_outs"]
+        assert bool(torch.isfinite(env.state.agent_state[env.state.agent_valid]).all())
+    assert timed_out.any() and bool((env.episode_length_buf <= window + 9).all())
+    with pytest.raises(Exception, match="decision_period"):
+        make_cfg(decision_period=0)

@@ -54,12 +54,10 @@ def test_builtin_specs_give_the_builtin_planners_unwrapped():
     assert load("idm") is not load("idm")  # a fresh planner per call
 
 
-@pytest.mark.parametrize("name", ["ppo", "il"])
-def test_registered_learned_planners_are_not_available_yet(name):
-    with pytest.raises(
-        PlannerSpecError, match=rf"planner '{name}' is not available yet \(issue 12\)"
-    ):
-        load(name)
+def test_learned_builtins_are_their_planners():
+    from marl_edit.planners.ppo import PPOPlanner
+
+    assert type(load("ppo")) is PPOPlanner
 
 
 def test_builtin_rollout_is_never_invalid(scenarios):

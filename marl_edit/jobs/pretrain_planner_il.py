@@ -1,0 +1,425 @@
+"""``marl-edit pretrain planner-il``: behaviour cloning of the AV's future (the ``il`` planner).
+
+Data: the NGSIM train/ window dataset (agent 0 of each window is the AV whose future is cloned),
+or highway-env IDM/MOBIL traffic when no NGSIM data exists (or on request); the same loader as
+``pretrain forecast`` (:func:`marl_edit.jobs.pretrain_forecast.load_data`). A window is a
+sample when its AV is valid now and at least ``min_future`` of the H future steps are valid.
+
+Model: :class:`marl_edit.planners.imitation.ILModel`, its encoder initialised from the
+pretrained forecasting encoder (``encoder_path``; default the shipped
+``marl_edit/assets/vectornet_forecast.pt``) and fine-tuned at ``lr * encoder_lr_scale``.
+
+Loss: masked Huber of the waypoints, L = sum_h m_h huber(w_h - y_h) / sum_h m_h, averaged over
+samples (y: the target waypoints in the AV frame at now).
+
+Augmentation (ChauffeurNet, Bansal et al. 2018), drawn per sample from the job's generator:
+
+- past-motion dropout: with probability ``history_dropout`` the AV's past steps (before now)
+  are hidden, so the model cannot just extrapolate its own past;
+- perturbation (synthesised recoveries): with probability ``perturb_prob`` the AV's pose now is
+  moved by d ~ U(-max_lateral, max_lateral) [m] across its heading and turned by
+  dpsi ~ U(-max_yaw, max_yaw) [rad]; its past moves rigidly with it (about the pose now). The
+  target is the logged future with the offset fading out,
+  y_h = p_h + (1 - s((h + 1) / R)) d n,   s(u) = 3u^2 - 2u^3 (u clipped to [0, 1]),
+  R = ``recover_steps``, n the unit normal of the logged heading, expressed in the perturbed
+  frame: the model learns to return to the log.
+
+Evaluation (never trained or tuned on): NGSIM heldout/ windows (or highway-env traffic of
+another seed). Reported: ADE / FDE of the IL waypoints against the logged AV future and of
+constant velocity (``models.forecast.constant_velocity``) on the same targets.
+
+Reproducibility: head initialised under ``torch.manual_seed(seed)`` in a forked RNG; batch order
+and augmentation from the job's own generator. After every epoch
+``<output>/checkpoint-planner-il.pt`` is written and a re-run with the same output resumes from
+it. At the end the weights go to ``<output>/planner_il.pt``; ``install`` copies them over the
+shipped ``marl_edit/assets/planner_il.pt``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+from marl_edit import checkpoint
+from marl_edit.config import ConfigError
+from marl_edit.config.fields import check_device_name, check_in_range, check_int, check_number
+from marl_edit.geometry import to_local
+from marl_edit.jobs import checks
+from marl_edit.jobs.pretrain_forecast import (
+    Data,
+    WindowData,
+    cosine_lr,
+    crop,
+    load_data,
+    to_device,
+)
+from marl_edit.metrics import ade, fde
+from marl_edit.models.forecast import constant_velocity, load_encoder
+from marl_edit.planners import imitation as IL
+from marl_edit.scenario import Scenario
+
+DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "planner_il.yaml"
+"""The config file used when none is given (if present: a source checkout)."""
+NAME = "planner-il"
+NOT_FINGERPRINTED = (
+    "epochs",
+    "progress",
+    "output",
+    "device",
+    "threads",
+    "eval_batch_size",
+    "install",
+)
+"""Config fields a resumed run may change."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Config(WindowData):
+    """Train the imitation (behaviour-cloning) planner on the AV's logged futures."""
+
+    epochs: int = 6
+    """Epochs to train (a resumed run continues to this many)."""
+    batch_size: int = 64
+    """Windows per Adam step."""
+    eval_batch_size: int = 128
+    """Windows per evaluation forward pass."""
+    lr: float = 1e-3
+    """Adam learning rate of the head (at epoch 0 of the cosine schedule)."""
+    lr_min: float = 1e-4
+    """Learning rate at the end of the cosine schedule."""
+    lr_schedule_epochs: int = 0
+    """Length of the cosine schedule lr -> lr_min in epochs (later epochs stay at lr_min); 0 = a
+    constant lr. Separate from ``epochs`` so that a run extended to more epochs stays exact."""
+    encoder_lr_scale: float = 0.3
+    """The encoder's learning rate relative to the head's (0 = frozen encoder)."""
+    grad_clip: float = 5.0
+    """Max gradient norm (0 = no clipping)."""
+    huber_delta: float = 1.0
+    """Huber transition of the waypoint loss [m]."""
+    min_future: int = 15
+    """A sample needs at least this many valid future steps."""
+    history_dropout: float = 0.3
+    """Probability of hiding the AV's past motion (past-motion dropout)."""
+    perturb_prob: float = 0.5
+    """Probability of perturbing the AV's pose now (synthesised recovery)."""
+    max_lateral: float = 1.0
+    """Largest lateral perturbation [m]."""
+    max_yaw: float = 0.1
+    """Largest heading perturbation [rad]."""
+    recover_steps: int = 15
+    """Steps over which the target fades back to the log (R; 15 = 1.5 s)."""
+    encoder_path: str | None = None
+    """Pretrained encoder (``pretrain forecast``); None = the shipped one; "none" = random."""
+    seed: int = 0
+    """Seed of the head's weights, the subset, the batch order and the augmentation."""
+    output: str | None = None
+    """Output folder of the checkpoint and weights; None = $MARL_EDIT_CACHE/planner-il."""
+    device: str = "cpu"
+    """torch device: cpu, cuda, cuda:N or mps."""
+    threads: int = 1
+    """torch intra-op threads (0 = torch's default)."""
+    progress: bool = True
+    """Print per-epoch lines on stderr."""
+    install: bool = False
+    """Also copy the weights over the shipped ``marl_edit/assets/planner_il.pt``."""
+    planner: IL.ILConfig = IL.ILConfig()
+    """The model's horizon / history / head and the closed-loop tracker."""
+
+    def __post_init__(self):
+        self.check_window_data()
+        for name, low in (
+            ("epochs", 0),
+            ("lr_schedule_epochs", 0),
+            ("batch_size", 1),
+            ("eval_batch_size", 1),
+            ("min_future", 1),
+            ("recover_steps", 1),
+            ("seed", 0),
+            ("threads", 0),
+        ):
+            check_int(name, getattr(self, name), low)
+        check_number("lr", self.lr, low=0.0)
+        check_number("lr_min", self.lr_min, low=0.0, strict=False)
+        check_number("encoder_lr_scale", self.encoder_lr_scale, low=0.0, strict=False)
+        check_number("grad_clip", self.grad_clip, low=0.0, strict=False)
+        check_number("huber_delta", self.huber_delta, low=0.0)
+        check_in_range("history_dropout", self.history_dropout, 0.0, 1.0)
+        check_in_range("perturb_prob", self.perturb_prob, 0.0, 1.0)
+        check_number("max_lateral", self.max_lateral, low=0.0, strict=False)
+        check_number("max_yaw", self.max_yaw, low=0.0, strict=False)
+        check_device_name("device", self.device)
+        if self.min_future > self.planner.horizon:
+            raise ConfigError(
+                f"min_future ({self.min_future}) must be <= planner.horizon ({self.planner.horizon})"
+            )
+
+    def output_dir(self) -> Path:
+        from marl_edit.sources.highway import default_cache_dir
+
+        return Path(self.output).expanduser() if self.output else default_cache_dir() / NAME
+
+
+# ----------------------------------------------------------------------------- samples
+def smoothstep(u: torch.Tensor) -> torch.Tensor:
+    """s(u) = 3u^2 - 2u^3 on u clipped to [0, 1]: 0 -> 1 with zero slope at both ends."""
+    u = u.clamp(0.0, 1.0)
+    return u * u * (3.0 - 2.0 * u)
+
+
+def samples(
+    sc: Scenario,
+    cfg: Config,
+    gen: torch.Generator | None = None,
+) -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor]:
+    """(encoder input, target waypoints [B, H, 2] in the (perturbed) AV frame, valid [B, H]);
+    ``gen`` None = no augmentation (evaluation). Rows that are no sample have valid all False."""
+    pc = cfg.planner
+    H = pc.horizon
+    state, hvalid = IL.logged_history(sc, pc.history)  # [B, N, Th, 4], [B, N, Th]
+    B, _, Th, _ = state.shape
+    t_now = int(sc.t_now)
+    fut_local, fvalid, now_ok = IL.av_future(sc, H)
+    if gen is not None:
+        # draws in a fixed order and shape, independent of the data's values
+        u = torch.rand(B, 5, generator=gen, dtype=torch.float64).to(state.dtype)
+        drop = u[:, 0] < cfg.history_dropout
+        pert = (u[:, 1] < cfg.perturb_prob) & now_ok
+        d = torch.where(pert, (2 * u[:, 2] - 1) * cfg.max_lateral, 0.0)  # [B] [m]
+        dpsi = torch.where(pert, (2 * u[:, 3] - 1) * cfg.max_yaw, 0.0)  # [B] [rad]
+        o, psi = state[:, 0, -1, :2], state[:, 0, -1, 2]  # pose now
+        n = torch.stack([-torch.sin(psi), torch.cos(psi)], -1)  # unit normal (to the right)
+        o2, psi2 = o + d[:, None] * n, psi + dpsi
+        # the AV's past moves rigidly about its pose now: p' = o2 + R(dpsi) (p - o)
+        c, s = torch.cos(dpsi)[:, None], torch.sin(dpsi)[:, None]
+        rel = state[:, 0, :, :2] - o[:, None]
+        moved = torch.stack(
+            [c * rel[..., 0] - s * rel[..., 1], s * rel[..., 0] + c * rel[..., 1]], -1
+        )
+        av = torch.cat(
+            [
+                o2[:, None] + moved,
+                (state[:, 0, :, 2] + dpsi[:, None])[..., None],
+                state[:, 0, :, 3:],
+            ],
+            -1,
+        )
+        av = torch.where(hvalid[:, 0, :, None], av, 0.0)
+        state = torch.cat([av[:, None], state[:, 1:]], 1)
+        past = torch.arange(Th, device=state.device) < Th - 1
+        hvalid = hvalid.clone()
+        hvalid[:, 0] = hvalid[:, 0] & ~(drop[:, None] & past)
+        # target: the logged future with the offset fading out, in the perturbed frame
+        T = sc.agent_xy.shape[2]
+        idx = torch.arange(t_now + 1, t_now + 1 + H, device=state.device).clamp(max=T - 1)
+        fut = sc.agent_xy[:, 0, idx].to(state.dtype)
+        fade = 1.0 - smoothstep(torch.arange(1, H + 1, dtype=state.dtype) / cfg.recover_steps)
+        fut = fut + fade[None, :, None] * (d[:, None, None] * n[:, None])
+        target = to_local(fut, o2[:, None], psi2[:, None])
+        target = torch.where(fvalid[..., None], target, 0.0)
+    else:
+        target = fut_local
+    ok = now_ok & (fvalid.sum(-1) >= cfg.min_future)
+    obs = IL.scene_obs(sc, state[..., :2], state[..., 2], state[..., 3], hvalid)
+    return obs, target, fvalid & ok[:, None]
+
+
+def waypoint_loss(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor, delta: float):
+    """Masked Huber loss (module docstring), averaged over rows with a valid step."""
+    hub = torch.nn.functional.huber_loss(pred, target, reduction="none", delta=delta).sum(-1)
+    m = valid.to(hub.dtype)
+    rows = m.sum(-1) > 0
+    per = (hub * m).sum(-1) / m.sum(-1).clamp(min=1.0)
+    return per[rows].mean() if bool(rows.any()) else pred.sum() * 0.0
+
+
+def build_model(cfg: Config) -> IL.ILModel:
+    """A fresh model: the pretrained encoder, a head drawn under ``manual_seed(seed)``."""
+    if cfg.encoder_path == "none":
+        enc = None
+        from marl_edit.models.vectornet import VectorNetConfig
+
+        enc_cfg = VectorNetConfig()
+    else:
+        enc = load_encoder(Path(cfg.encoder_path) if cfg.encoder_path else IL.SHIPPED_ENCODER)
+        enc_cfg = enc.cfg
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(cfg.seed)
+        model = IL.ILModel(enc_cfg, cfg.planner)
+    if enc is not None:
+        model.encoder.load_state_dict(enc.state_dict())
+    return model
+
+
+@torch.no_grad()
+def evaluate(model: IL.ILModel, windows: Scenario, cfg: Config) -> dict:
+    """ADE / FDE of the IL waypoints and of constant velocity vs the logged AV future (means
+    over samples, metres)."""
+    device = torch.device(cfg.device)
+    model.eval()
+    sums = torch.zeros(4, dtype=torch.float64)
+    n = 0
+    H = cfg.planner.horizon
+    for lo in range(0, windows.batch_size, cfg.eval_batch_size):
+        part = windows.index(torch.arange(lo, min(lo + cfg.eval_batch_size, windows.batch_size)))
+        obs, target, valid = samples(part, cfg)
+        sel = valid.any(-1)
+        if not bool(sel.any()):
+            continue
+        obs = to_device(crop(obs), device)
+        pred = model(obs).cpu().to(target.dtype)
+        cv = constant_velocity(IL.window_obs(part, max(cfg.planner.history, 2)), H, cfg.planner.dt)[
+            :, 0
+        ]
+        a, _ = ade(pred[sel], target[sel], valid[sel])
+        f, _ = fde(pred[sel], target[sel], valid[sel])
+        ca, _ = ade(cv[sel].to(target.dtype), target[sel], valid[sel])
+        cf, _ = fde(cv[sel].to(target.dtype), target[sel], valid[sel])
+        sums += torch.stack([a.sum(), f.sum(), ca.sum(), cf.sum()]).double()
+        n += int(sel.sum())
+    model.train()
+    m = (sums / max(n, 1)).tolist()
+    return {
+        "targets": n,
+        "ADE": round(m[0], 4),
+        "FDE": round(m[1], 4),
+        "cv_ADE": round(m[2], 4),
+        "cv_FDE": round(m[3], 4),
+        "horizon_s": round(H * cfg.planner.dt, 2),
+    }
+
+
+def train(cfg: Config, data: Data, out: Path, log=print):
+    """Train (or resume) to ``cfg.epochs``; returns (model, history, seconds this run)."""
+    device = torch.device(cfg.device)
+    model = build_model(cfg).to(device)
+    groups = [{"params": list(model.head.parameters()), "scale": 1.0}]
+    if cfg.encoder_lr_scale > 0:
+        groups.append({"params": list(model.encoder.parameters()), "scale": cfg.encoder_lr_scale})
+    else:
+        model.encoder.requires_grad_(False)
+    opt = torch.optim.Adam(groups, lr=cfg.lr)
+    gen = torch.Generator().manual_seed(cfg.seed + 1)
+    fp = checkpoint.fingerprint(cfg, exclude=NOT_FINGERPRINTED)
+    ck_path = out / f"checkpoint-{NAME}.pt"
+    start, history = 0, []
+    if ck_path.is_file():
+        ck = checkpoint.load(ck_path, name=NAME, fingerprint=fp)
+        ck.restore(model, opt, {"batches": gen})
+        start, history = ck.epoch, list(ck.extra.get("history", []))
+        log(f"{NAME}: resumed from {ck_path} at epoch {start}")
+    t0 = time.perf_counter()
+    W = data.train.batch_size
+    model.train()
+    for epoch in range(start, cfg.epochs):
+        for g in opt.param_groups:
+            g["lr"] = cosine_lr(cfg, epoch) * g["scale"]
+        order = torch.randperm(W, generator=gen)
+        tot, steps = 0.0, 0
+        te = time.perf_counter()
+        for lo in range(0, W, cfg.batch_size):
+            part = data.train.index(order[lo : lo + cfg.batch_size])
+            obs, target, valid = samples(part, cfg, gen)
+            if not bool(valid.any()):
+                continue
+            obs = to_device(crop(obs), device)
+            pred = model(obs)
+            loss = waypoint_loss(
+                pred, target.to(device, pred.dtype), valid.to(device), cfg.huber_delta
+            )
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            if cfg.grad_clip:
+                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+            opt.step()
+            tot += float(loss.detach())
+            steps += 1
+        row = {"epoch": epoch + 1, "loss": round(tot / max(steps, 1), 5)}
+        row["seconds"] = round(time.perf_counter() - te, 2)
+        history.append(row)
+        checkpoint.save(
+            ck_path,
+            name=NAME,
+            epoch=epoch + 1,
+            fingerprint=fp,
+            model=model,
+            optimizer=opt,
+            generators={"batches": gen},
+            extra={"history": history},
+        )
+        log(f"{NAME}: epoch {epoch + 1}/{cfg.epochs} loss {row['loss']:.4f} {row['seconds']:.1f} s")
+    return model, history, time.perf_counter() - t0
+
+
+def run(cfg: Config) -> dict:
+    """Train, evaluate on held-out windows, write the weights; returns the summary."""
+    log = (lambda s: print(s, file=sys.stderr)) if cfg.progress else (lambda s: None)
+    checks.require_device(cfg.device)
+    out = checks.writable("output", cfg.output_dir(), folder=True)
+    threads = torch.get_num_threads()
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    t0 = time.perf_counter()
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        data = load_data(cfg, log)
+        log(f"{NAME}: train on {data.description}; evaluate on {data.heldout_description}")
+        model, history, train_s = train(cfg, data, out, log)
+        metrics = evaluate(model, data.heldout, cfg)
+        path = IL.save_weights(
+            model.cpu(),
+            out / "planner_il.pt",
+            meta={
+                "trained_on": data.description,
+                "epochs": cfg.epochs,
+                "seed": cfg.seed,
+                "heldout": {"data": data.heldout_description, **metrics},
+            },
+        )
+    finally:
+        torch.set_num_threads(threads)
+    installed = None
+    if cfg.install:
+        import shutil
+
+        from marl_edit.files import atomic_with
+
+        installed = str(atomic_with(IL.SHIPPED_WEIGHTS, lambda tmp: shutil.copyfile(path, tmp)))
+    return {
+        "weights": str(path),
+        "installed": installed,
+        "checkpoint": str(out / f"checkpoint-{NAME}.pt"),
+        "train_data": data.description,
+        "heldout_data": data.heldout_description,
+        "train_windows": data.train.batch_size,
+        "heldout_windows": data.heldout.batch_size,
+        "epochs": cfg.epochs,
+        "train_loss": history[-1]["loss"] if history else None,
+        "history": history,
+        "heldout": metrics,
+        "beats_constant_velocity": bool(
+            metrics["ADE"] < metrics["cv_ADE"] and metrics["FDE"] < metrics["cv_FDE"]
+        ),
+        "train_seconds": round(train_s, 1),
+        "seconds": round(time.perf_counter() - t0, 1),
+    }
+
+
+def report(s: dict) -> str:
+    """The summary as the lines ``marl-edit pretrain planner-il`` prints."""
+    h = s["heldout"]
+    loss = "n/a" if s["train_loss"] is None else f"{s['train_loss']:.4f}"
+    return "\n".join(
+        [
+            f"weights: {s['weights']}"
+            + (f" (installed: {s['installed']})" if s["installed"] else ""),
+            f"trained on {s['train_data']}: {s['epochs']} epochs, final train loss {loss}",
+            f"held-out ({s['heldout_data']}, {h['targets']} AV futures, {h['horizon_s']} s):",
+            f"  IL planner       ADE {h['ADE']:.3f} m  FDE {h['FDE']:.3f} m",
+            f"  const. velocity  ADE {h['cv_ADE']:.3f} m  FDE {h['cv_FDE']:.3f} m",
+            f"trained in {s['train_seconds']} s (total {s['seconds']} s)",
+        ]
+    )

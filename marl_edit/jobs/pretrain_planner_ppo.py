@@ -1,0 +1,391 @@
+"""``marl-edit pretrain planner-ppo``: train the ``ppo`` AV planner with rsl-rl PPO.
+
+The driver (:mod:`marl_edit.planners.ppo`) learns in :class:`~marl_edit.env.PlannerVecEnv`, our
+batched simulator (highway-env-parity bicycle and controllers, highway-env's ``Kinematics``
+observation and DiscreteMetaAction, its reward: collision -1, high speed 0.4 over 20-30 m/s,
+normalised), with reactive IDM/MOBIL traffic. The scenes are highway-env's own: the reset state of
+``pool_size`` seeds of each env id in ``envs`` (``planners.highway_env.initial_scenarios``),
+drawn from seed ``pool_seed`` on, far from the evaluation seeds (``marl-edit planner eval`` uses
+0 .. N - 1 by default). An episode lasts ``horizon`` 0.1 s steps (400 = highway-v0's 40 s) and
+ends earlier at a collision or off road; the policy decides every ``decision_period`` steps (10:
+highway-env's default 1 Hz), holding IDLE in between.
+
+Outputs in ``output`` (default ``$MARL_EDIT_CACHE/train/planner-ppo``):
+
+- ``planner_ppo.pt``: the actor alone (``planners.ppo.save_weights``, a few hundred kB);
+- ``checkpoint-planner-ppo.pt`` every ``save_interval`` iterations (``marl_edit.checkpoint``:
+  actor, critic, optimizer, torch's and the env's generators, the history). Re-running with the
+  same output folder continues from it (a checkpoint of another config is refused, naming the
+  field); the envs then restart their episodes, so a resumed run is not bit-identical to an
+  uninterrupted one;
+- ``summary.json``: per-iteration history (episodes ended, collision rate, mean speed, mean
+  return), and a short evaluation in our simulator on ``eval_episodes`` highway-v0 seeds;
+- ``tb/``: rsl-rl's TensorBoard logs.
+
+Reproducible: the same config gives the same weights on the CPU with the same thread count
+(``threads``, default 1). ``--install`` copies ``planner_ppo.pt`` over the shipped
+``marl_edit/assets/planner_ppo.pt``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import dataclasses
+import json
+import os
+import shutil
+import sys
+import time
+from pathlib import Path
+
+from marl_edit import checkpoint
+from marl_edit.config import ConfigError
+from marl_edit.config.fields import check_int
+from marl_edit.files import atomic_text, atomic_with
+from marl_edit.jobs import checks
+from marl_edit.jobs.train import PPOConfig
+
+DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "planner_ppo.yaml"
+"""The config file used when none is given (if present: a source checkout)."""
+NAME = "planner-ppo"
+ENV_IDS = ("highway-v0", "merge-v0")
+"""highway-env envs whose reset states can make the training pool."""
+NOT_FINGERPRINTED = ("iterations", "output", "progress", "device", "install", "eval_episodes")
+"""Config fields a resumed run may change."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """Train the PPO AV planner (rsl-rl) in our simulator on highway-env scenes."""
+
+    iterations: int = 150
+    """PPO iterations (more on a resumed run)."""
+    seed: int = 0
+    """Seeds torch (weights, sampling, minibatches) and the env's scenario draws."""
+    envs: tuple[str, ...] = ("highway-v0",)
+    """highway-env env ids whose reset states form the pool: highway-v0 | merge-v0."""
+    pool_size: int = 256
+    """Reset states per env id."""
+    pool_seed: int = 100_000
+    """First highway-env seed of the pool (evaluation uses 0 .. N - 1)."""
+    num_envs: int = 64
+    """Parallel drives (B)."""
+    horizon: int = 400
+    """0.1 s steps per episode before it times out (highway-v0: 40 s)."""
+    decision_period: int = 10
+    """0.1 s steps per decision (10 = highway-env's default 1 Hz)."""
+    hidden_dims: tuple[int, ...] = (128, 128)
+    """Actor and critic MLP widths."""
+    activation: str = "elu"
+    ppo: PPOConfig = PPOConfig(
+        num_steps_per_env=16,
+        num_learning_epochs=5,
+        entropy_coef=0.01,
+        gamma=0.9,
+    )
+    """rsl-rl PPO; ``num_steps_per_env`` counts decisions."""
+    save_interval: int = 25
+    """A checkpoint every this many iterations (and at the end)."""
+    eval_episodes: int = 20
+    """highway-v0 seeds 0 .. N - 1 driven in our simulator at the end (0: none)."""
+    output: str | None = None
+    """Output folder; None = ``$MARL_EDIT_CACHE/train/planner-ppo``."""
+    device: str = "cpu"
+    threads: int = 1
+    """torch CPU threads (0: torch's default; the same count gives the same weights)."""
+    progress: bool = True
+    """One line per iteration on stderr."""
+    install: bool = False
+    """Copy the trained actor over the shipped ``marl_edit/assets/planner_ppo.pt``."""
+
+    def __post_init__(self):
+        for name, lo in (
+            ("iterations", 1),
+            ("seed", 0),
+            ("pool_size", 1),
+            ("pool_seed", 0),
+            ("num_envs", 1),
+            ("horizon", 1),
+            ("decision_period", 1),
+            ("save_interval", 1),
+            ("eval_episodes", 0),
+            ("threads", 0),
+        ):
+            check_int(name, getattr(self, name), lo)
+        if not self.envs:
+            raise ConfigError("envs: give at least one highway-env env id")
+        for e in self.envs:
+            if e not in ENV_IDS:
+                raise ConfigError(f"envs: unknown env id {e!r}; expected one of {ENV_IDS}")
+        if not self.hidden_dims or not all(
+            isinstance(h, int) and not isinstance(h, bool) and h > 0 for h in self.hidden_dims
+        ):
+            raise ConfigError(f"hidden_dims must be positive ints, got {self.hidden_dims!r}")
+        if self.activation not in ("elu", "relu", "tanh", "selu", "lrelu"):
+            raise ConfigError(f"activation: unknown {self.activation!r}")
+        if self.horizon < self.decision_period:
+            raise ConfigError(
+                f"horizon ({self.horizon}) must be at least decision_period "
+                f"({self.decision_period})"
+            )
+        if self.num_envs * self.ppo.num_steps_per_env < self.ppo.num_mini_batches:
+            raise ConfigError(
+                f"ppo.num_mini_batches ({self.ppo.num_mini_batches}) exceeds the rollout "
+                f"({self.num_envs * self.ppo.num_steps_per_env} samples)"
+            )
+
+    def output_dir(self) -> Path:
+        if self.output is not None:
+            return Path(self.output).expanduser()
+        from marl_edit.sources.highway import default_cache_dir
+
+        return default_cache_dir() / "train" / NAME
+
+
+def train_cfg(cfg: Config) -> dict:
+    """The rsl-rl train config: MLP actor (categorical over 5 meta-actions) and critic, both
+    with empirical observation normalisation."""
+    from marl_edit.env.planner_vec_env import OBS_GROUPS
+    from marl_edit.models.categorical_distribution import CategoricalDistribution
+
+    mlp = {
+        "class_name": "MLPModel",
+        "hidden_dims": list(cfg.hidden_dims),
+        "activation": cfg.activation,
+        "obs_normalization": True,
+    }
+    return {
+        "algorithm": cfg.ppo.algorithm(),
+        "actor": {**mlp, "distribution_cfg": {"class_name": CategoricalDistribution}},
+        "critic": dict(mlp),
+        "obs_groups": copy.deepcopy(OBS_GROUPS),
+        "num_steps_per_env": cfg.ppo.num_steps_per_env,
+        "save_interval": 10**9,  # rsl-rl's own pickled saves: only its final one (ours below)
+        "logger": "tensorboard",
+    }
+
+
+def build_env(cfg: Config):
+    """The training :class:`PlannerVecEnv` over the pool of highway-env reset states."""
+    from marl_edit.env import EnvConfig
+    from marl_edit.env.planner_vec_env import PlannerEnvConfig, PlannerVecEnv, ScenarioBuffer
+    from marl_edit.planners.highway_env import initial_scenarios
+    from marl_edit.scenario import Scenario
+    from marl_edit.sim.planner import ActionKind
+    from marl_edit.sim.traffic import TrafficMode
+
+    rows = [
+        initial_scenarios(e, ActionKind.META, cfg.pool_size, cfg.pool_seed)[0] for e in cfg.envs
+    ]
+    pool = Scenario.stack(rows) if len(rows) > 1 else rows[0]
+    env_cfg = PlannerEnvConfig(
+        EnvConfig(
+            pool="highway",
+            num_envs=cfg.num_envs,
+            traffic=TrafficMode.IDM,
+            seed=cfg.seed,
+            device=cfg.device,
+        ),
+        buffer_capacity=pool.batch_size,
+        horizon=cfg.horizon,
+        action_kind=ActionKind.META,
+        decision_period=cfg.decision_period,
+    )
+    return PlannerVecEnv(env_cfg, buffer=ScenarioBuffer(pool, pool.batch_size))
+
+
+class DriveStats:
+    """Means over the drives ended since the last :meth:`take`, from each step's extras."""
+
+    def __init__(self):
+        self.ended = self.collided = self.length = 0.0
+        self.speed = self.reward = 0.0
+        self.steps = 0
+
+    def step(self, rewards, dones, extras) -> None:
+        log = extras["log"]
+        self.speed += float(log["drive/speed"])
+        self.reward += float(rewards.mean())
+        self.steps += 1
+        n = float(dones.sum())
+        if n and "episode/collision" in log:
+            self.ended += n
+            self.collided += float(log["episode/collision"]) * n
+            self.length += float(log["episode/length"]) * n
+
+    def take(self) -> dict:
+        n, s = self.ended, max(self.steps, 1)
+        out = {
+            "episodes": int(round(n)),
+            "collision": round(self.collided / n, 6) if n else None,
+            "length": round(self.length / n, 2) if n else None,
+            "speed": round(self.speed / s, 4),
+            "reward": round(self.reward / s, 5),
+        }
+        self.__init__()
+        return out
+
+
+def _quiet(progress: bool):
+    """rsl-rl prints a table per iteration on stdout: send it to stderr (or nowhere)."""
+    sink = sys.stderr if progress else open(os.devnull, "w")  # noqa: SIM115
+    stack = contextlib.ExitStack()
+    stack.callback(lambda: sink is sys.stderr or sink.close())
+    stack.enter_context(contextlib.redirect_stdout(sink))
+    return stack
+
+
+def run(cfg: Config) -> dict:
+    """Train (or resume), write the actor and the summary; returns the summary."""
+    import torch
+    from rsl_rl.runners import OnPolicyRunner
+
+    from marl_edit.planners import ppo
+
+    log = (lambda s: print(s, file=sys.stderr)) if cfg.progress else (lambda s: None)
+    checks.require_device(cfg.device)
+    out = checks.writable("output", cfg.output_dir(), folder=True)
+    fp = checkpoint.fingerprint(cfg, exclude=NOT_FINGERPRINTED)
+    ck_path = out / f"checkpoint-{NAME}.pt"
+    ck = checkpoint.load(ck_path, name=NAME, fingerprint=fp) if ck_path.is_file() else None
+    threads = torch.get_num_threads()
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    t0 = time.perf_counter()
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        torch.manual_seed(cfg.seed)
+        log(f"{NAME}: pool of {cfg.pool_size} reset states of {', '.join(cfg.envs)}")
+        env = build_env(cfg)
+        with _quiet(cfg.progress):
+            runner = OnPolicyRunner(env, train_cfg(cfg), log_dir=str(out / "tb"), device=cfg.device)
+        alg = runner.alg
+        both = torch.nn.ModuleDict({"actor": alg.actor, "critic": alg.critic})
+        gens = {"torch": torch.default_generator, "env": env.generator}
+        start, history = 0, []
+        if ck is not None:
+            ck.restore(both, alg.optimizer, gens)
+            start, history = ck.epoch, list(ck.extra.get("history", []))
+            runner.current_learning_iteration = start - 1
+            env.reset()
+            log(f"{NAME}: resumed from {ck_path} at iteration {start}")
+        stats = DriveStats()
+        step = env.step
+
+        def counted(actions):
+            o, r, d, ex = step(actions)
+            stats.step(r, d, ex)
+            return o, r, d, ex
+
+        env.step = counted
+        tl = time.perf_counter()
+
+        def save(done: int) -> None:
+            checkpoint.save(
+                ck_path,
+                name=NAME,
+                epoch=done,
+                fingerprint=fp,
+                model=both,
+                optimizer=alg.optimizer,
+                generators=gens,
+                extra={"history": history},
+            )
+
+        def on_iteration(r, it, loss, st) -> None:
+            row = {"iteration": it + 1, **stats.take()}
+            row.update({f"loss_{k}": round(float(v), 6) for k, v in loss.items()})
+            history.append(row)
+            st["Drive/collision"] = row["collision"] if row["collision"] is not None else 0.0
+            st["Drive/speed"] = row["speed"]
+            if (it + 1) % cfg.save_interval == 0 or it + 1 == cfg.iterations:
+                save(it + 1)
+            if cfg.progress:
+                c = "-" if row["collision"] is None else f"{row['collision']:.3f}"
+                rate = (it + 1 - start) * cfg.num_envs * cfg.ppo.num_steps_per_env
+                rate *= cfg.decision_period / max(time.perf_counter() - tl, 1e-9)
+                log(
+                    f"{NAME}: iteration {it + 1}/{cfg.iterations}, {row['episodes']} drives "
+                    f"ended, collision {c}, speed {row['speed']:.2f} m/s, {rate:.0f} sim steps/s"
+                )
+
+        runner.iteration_callbacks.append(on_iteration)
+        todo = cfg.iterations - start
+        if todo > 0:
+            with _quiet(cfg.progress):
+                runner.learn(todo)
+        train_s = time.perf_counter() - tl
+        weights = ppo.save_weights(
+            out / "planner_ppo.pt",
+            alg.actor,
+            hidden_dims=cfg.hidden_dims,
+            activation=cfg.activation,
+            decision_period=cfg.decision_period,
+            meta={
+                "job": NAME,
+                "seed": cfg.seed,
+                "iterations": cfg.iterations,
+                "envs": list(cfg.envs),
+                "pool_seed": cfg.pool_seed,
+                "pool_size": cfg.pool_size,
+            },
+        )
+        evaluation = None
+        if cfg.eval_episodes:
+            from marl_edit.planners.highway_env import evaluate_marl_edit
+
+            planner = ppo.PPOPlanner.from_file(weights, cfg.device)
+            e = evaluate_marl_edit(planner, "highway-v0", cfg.eval_episodes, 0)
+            evaluation = {
+                k: e[k] for k in ("env_id", "episodes", "seed", "collision_rate", "mean_speed")
+            }
+    finally:
+        torch.set_num_threads(threads)
+    installed = None
+    if cfg.install:
+        installed = str(atomic_with(ppo.SHIPPED, lambda tmp: shutil.copyfile(weights, tmp)))
+    summary = {
+        "weights": str(weights),
+        "installed": installed,
+        "checkpoint": str(ck_path),
+        "envs": list(cfg.envs),
+        "iterations": cfg.iterations,
+        "resumed_from": start or None,
+        "decisions": (cfg.iterations - start) * cfg.num_envs * cfg.ppo.num_steps_per_env,
+        "first": history[0] if history else {},
+        "last": history[-1] if history else {},
+        "eval_our_sim": evaluation,
+        "train_seconds": round(train_s, 1),
+        "seconds": round(time.perf_counter() - t0, 1),
+        "history": history,
+    }
+    atomic_text(out / "summary.json", json.dumps(summary, indent=1))
+    return summary
+
+
+def _c(x) -> str:
+    return "-" if x is None else f"{x:.3f}"
+
+
+def report(s: dict) -> str:
+    """The summary as text."""
+    first, last = s["first"], s["last"]
+    lines = [
+        f"planner-ppo: {s['iterations']} iterations on {', '.join(s['envs'])} "
+        f"({s['decisions']} decisions in {s['train_seconds']} s)",
+        f"  first iteration: collision {_c(first.get('collision'))}, speed "
+        f"{_c(first.get('speed'))} m/s",
+        f"  last iteration:  collision {_c(last.get('collision'))}, speed "
+        f"{_c(last.get('speed'))} m/s",
+    ]
+    e = s["eval_our_sim"]
+    if e:
+        lines.append(
+            f"  our simulator, {e['env_id']} seeds {e['seed']}..{e['seed'] + e['episodes'] - 1}: "
+            f"collision rate {e['collision_rate']:.3f}, mean speed {e['mean_speed']:.2f} m/s"
+        )
+    lines.append(
+        f"  weights: {s['weights']}" + (f" (installed {s['installed']})" if s["installed"] else "")
+    )
+    return "\n".join(lines)
