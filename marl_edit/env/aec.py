@@ -35,7 +35,9 @@ Spaces (the same objects on every call):
   (:meth:`EditorCore.observation`): float32 ``Box`` es, bool fields (validity, action masks) as
   ``MultiBinary``, ``edit_count`` / ``t_now`` as float32 Box (1,);
 - planner action: ``Box(2)`` (acceleration [m/s^2], steering [rad]) with highway-env's
-  ``ContinuousAction`` ranges, clipped to them; a non-finite action raises ``ValueError``;
+  ``ContinuousAction`` ranges, clipped to them; a non-finite action raises ``ValueError``. With
+  a META frozen planner, ``Discrete(5)``: highway-env's DiscreteMetaAction index (0 LANE_LEFT,
+  1 IDLE, 2 LANE_RIGHT, 3 FASTER, 4 SLOWER), tracked by its controllers;
 - planner observation: ``Dict(kinematics=Box(-1, 1, (V, F)))``, highway-env's ``Kinematics``
   table (normalised, clipped); all zeros before the drive starts. A Dict rather than a bare Box
   because PettingZoo's ``api_test`` compares every array observation with the first agent's
@@ -84,12 +86,15 @@ from marl_edit.planners import IDMPlanner
 from marl_edit.record.policy import RecordingPolicy
 from marl_edit.scenario import Scenario
 from marl_edit.sim import engine
+from marl_edit.sim.controllers import MetaAction
 from marl_edit.sim.planner import ActionKind, Observation, Planner
 from marl_edit.sim.rollout import Rollout
 
 EDITOR = "editor"
 PLANNER = "planner"
 AGENTS = (EDITOR, PLANNER)
+NUM_META = len(MetaAction)
+"""highway-env's DiscreteMetaAction: LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER."""
 MAX_ACCEL = 5.0
 """highway-env ``ContinuousAction.ACCELERATION_RANGE`` = (-5, 5) [m/s^2]."""
 MAX_STEER = float(np.pi / 4)
@@ -195,7 +200,10 @@ class EditPlannerAEC(AECEnv):
         """The core's config: B = 1, no closed-loop rollout inside the core."""
         self.planner = planner
         self.drive_reward = drive_reward
-        self.sim_config = engine.SimConfig(ActionKind.CONTINUOUS)
+        kind = ActionKind(planner.action_kind) if planner is not None else ActionKind.CONTINUOUS
+        self.sim_config = engine.SimConfig(kind)
+        """The drive's engine settings: the frozen planner's action kind (CONTINUOUS without
+        one)."""
         self.core = EditorCore(self.config, IDMPlanner(), pool=pool)
         self.render_mode = None
         self.possible_agents = list(AGENTS)
@@ -210,7 +218,9 @@ class EditPlannerAEC(AECEnv):
         }
         self._action_spaces = {
             EDITOR: gym_space(self.num_slots),
-            PLANNER: gym.spaces.Box(
+            PLANNER: gym.spaces.Discrete(NUM_META)
+            if kind is ActionKind.META
+            else gym.spaces.Box(
                 np.array([-MAX_ACCEL, -MAX_STEER], dtype=np.float32),
                 np.array([MAX_ACCEL, MAX_STEER], dtype=np.float32),
                 dtype=np.float32,
@@ -369,14 +379,30 @@ class EditPlannerAEC(AECEnv):
         self.infos[PLANNER] = {"step": 0}
         self.agent_selection = PLANNER
 
-    def _drive(self, action) -> None:
+    def _planner_action(self, action) -> torch.Tensor:
+        """The engine's action [1, 2] (clipped accel, steer) or [1] (a meta-action index)."""
+        space = self._action_spaces[PLANNER]
         a = np.asarray(action, dtype=np.float64).reshape(-1)
+        if isinstance(space, gym.spaces.Discrete):
+            if (
+                a.shape != (1,)
+                or not np.isfinite(a[0])
+                or a[0] != round(a[0])
+                or not 0 <= a[0] < space.n
+            ):
+                raise ValueError(
+                    f"EditPlannerAEC: planner action must be a meta-action index in "
+                    f"0..{space.n - 1}, got {action!r}"
+                )
+            return torch.tensor([int(a[0])], dtype=torch.long)
         if a.shape != (2,) or not np.all(np.isfinite(a)):
             raise ValueError(f"EditPlannerAEC: planner action must be 2 finite numbers, got {a}")
-        space = self._action_spaces[PLANNER]
         a = np.clip(a, space.low, space.high)
+        return torch.tensor(a[None], dtype=self.sim_state.scenario.dtype)
+
+    def _drive(self, action) -> None:
+        act = self._planner_action(action)
         with torch.no_grad():
-            act = torch.tensor(a[None], dtype=self.sim_state.scenario.dtype)
             state, info = engine.step(self.sim_state, act)
             r, terms = drive_reward(
                 info.collision, forward_speed(state), ~info.offroad, self.drive_reward
@@ -480,12 +506,15 @@ class PlannerPolicy:
     """A planner-protocol object as an AEC policy for the ``planner`` agent of ``env``:
     ``policy(obs) -> action`` calls ``planner.act`` on :meth:`EditPlannerAEC.sim_observation`
     (the Kinematics ``obs`` itself is not read), resetting the planner when a new drive starts.
-    Only ``ActionKind.CONTINUOUS`` planners: their (accel, steer) is the agent's action."""
+    Its action is the agent's: (accel, steer) of a CONTINUOUS planner, the meta-action index of
+    a META one (the env's action space follows its frozen planner's kind)."""
 
     def __init__(self, planner: Planner, env: EditPlannerAEC):
-        if planner.action_kind is not ActionKind.CONTINUOUS:
+        kind = ActionKind(planner.action_kind)
+        if kind is not env.sim_config.action_kind:
             raise ValueError(
-                f"PlannerPolicy: the planner must act CONTINUOUS, not {planner.action_kind}"
+                f"PlannerPolicy: the planner acts {kind.value}, the env's planner agent "
+                f"{env.sim_config.action_kind.value}"
             )
         self.planner = planner
         self.env = env
@@ -498,6 +527,8 @@ class PlannerPolicy:
                 self.planner.reset(env.sim_state.scenario, env.sim_state.geometry)
                 self._drive = env.drive_id
             act = self.planner.act(env.sim_observation())
+        if env.sim_config.action_kind is ActionKind.META:
+            return np.int64(act.reshape(-1)[0].item())
         return act[0].detach().cpu().numpy().astype(np.float32).reshape(2)
 
 

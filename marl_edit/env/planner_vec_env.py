@@ -65,7 +65,14 @@ from tensordict import TensorDict
 from marl_edit.config import ConfigError
 from marl_edit.config.fields import check_int
 from marl_edit.edits.log import EditLog
-from marl_edit.env.aec import DRIVE_TERMS, MAX_ACCEL, MAX_STEER, DriveReward, drive_reward
+from marl_edit.env.aec import (
+    DRIVE_TERMS,
+    MAX_ACCEL,
+    MAX_STEER,
+    NUM_META,
+    DriveReward,
+    drive_reward,
+)
 from marl_edit.env.aec import forward_speed as av_forward_speed
 from marl_edit.env.config import EnvConfig
 from marl_edit.env.pool import Pool, load_pool
@@ -78,9 +85,6 @@ from marl_edit.sim import engine
 from marl_edit.sim.controllers import MetaAction
 from marl_edit.sim.planner import ActionKind, Observation
 from marl_edit.sim.traffic import TrafficMode
-
-NUM_META = 5
-"""highway-env's DiscreteMetaAction: LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER."""
 
 POLICY_GROUP = "policy"
 KINEMATICS_KEY = "kinematics"

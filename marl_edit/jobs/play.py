@@ -269,7 +269,7 @@ def run(cfg: Config) -> dict:
 
     from marl_edit.edits.action import NUM_PARAMS
     from marl_edit.env import EditPlannerAEC, PlannerPolicy
-    from marl_edit.planners import ActionKind, load
+    from marl_edit.planners import load
 
     checks.require_device(cfg.env.device)
     torch.manual_seed(cfg.seed)
@@ -282,11 +282,6 @@ def run(cfg: Config) -> dict:
                 "overwritten)"
             )
     planner = load(cfg.planner, cfg.env.device)
-    if planner.action_kind is not ActionKind.CONTINUOUS:  # the AEC planner agent's Box(2)
-        raise ConfigError(
-            f"planner {cfg.planner!r}: play drives CONTINUOUS planners (accel, steer), not "
-            f"{planner.action_kind.value}"
-        )
     env = EditPlannerAEC(cfg.env, planner, record=rec.policy, record_dir=rec.dir)
     policy = PlannerPolicy(env.planner, env)
     if cfg.editor == EditorKind.RANDOM.value:

@@ -36,7 +36,7 @@ from marl_edit.sim.planner import ActionKind, Observation
 
 FORMAT = "marl_edit.planner_ppo"
 VERSION = 1
-NUM_META = 5
+NUM_META = len(MetaAction)
 """highway-env's DiscreteMetaAction size (LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER)."""
 POLICY_GROUP = "policy"
 SHIPPED = Path(__file__).resolve().parents[1] / "assets" / "planner_ppo.pt"

@@ -170,3 +170,33 @@ def test_consecutive_episodes_reset_without_seed_continue_the_core_generator(hig
             env.step(action)
         assert env.agents == [] and env.drive_id == k + 1
     assert env.phase == "done"
+
+
+# ------------------------------------------------------------------------------ meta planners
+def test_a_meta_planner_makes_the_planner_agent_discrete(highway_pool):
+    """With a META frozen planner (the shipped ``ppo``) the planner agent acts Discrete(5):
+    PettingZoo's api_test passes, the frozen policy drives whole episodes, and an index outside
+    0..4 is a clear error."""
+    import gymnasium as gym
+
+    from marl_edit.planners import load
+
+    ppo = load("ppo")
+    api_test(aec_env(config(), ppo, pool=highway_pool), num_cycles=300)
+    env = aec_env(config(), ppo, pool=highway_pool)
+    assert env.action_space(PLANNER) == gym.spaces.Discrete(5)
+    policy = PlannerPolicy(ppo, env)
+    for seed in range(3):
+        turns = play(env, seed, policy)
+        final = [t[4] for t in turns if t[0] == EDITOR and t[4].get("final")]
+        steps = [t for t in turns if t[0] == PLANNER and t[4]["step"] > 0]
+        assert len(final) == 1 and final[0]["drive_steps"] == len(steps) >= 1
+        assert turns[-1][2] or turns[-1][3]
+    env.reset(seed=0)
+    while env.agent_selection != PLANNER:  # Terminate: the drive starts
+        env.step(from_dict({"op": "terminate"}, env.num_slots))
+    for bad in (5, -1, 1.5, float("nan")):
+        with pytest.raises(ValueError, match="meta-action index in 0..4"):
+            env.step(bad)
+    with pytest.raises(ValueError, match="acts continuous, the env's planner agent meta"):
+        PlannerPolicy(IDMPlanner(), env)

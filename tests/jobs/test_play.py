@@ -113,3 +113,17 @@ def test_a_raising_planner_makes_invalid_episodes_not_a_crash(tmp_path, monkeypa
     assert s["invalid_episodes"] == 2 and s["collision_rate"] == 0.0
     assert all(r["error"] == "RuntimeError: boom" for r in s["per_episode"])
     assert "INVALID: the planner raised RuntimeError: boom" in play.report(s)
+
+
+PLUGIN = Path(__file__).resolve().parents[1] / "planners" / "plugins" / "constant.py"
+
+
+@pytest.mark.parametrize("spec", ["ppo", "il", f"{PLUGIN}:ConstantSpeed"])
+def test_play_drives_every_planner_kind(tmp_path, capsys, monkeypatch, spec):
+    """The shipped learned planners and a plug-in file drive play's episodes, deterministically."""
+    monkeypatch.setenv("MARL_EDIT_CACHE", str(tmp_path))
+    first = _play_json(capsys, "--planner", spec)
+    assert first["planner"] == spec and first["episodes"] == 2
+    assert first["invalid_episodes"] == 0
+    assert all(ep["collided"] in (True, False) for ep in first["per_episode"])
+    assert _play_json(capsys, "--planner", spec) == first
