@@ -19,9 +19,9 @@ ppo:
   schedule: adaptive
   desired_kl: 0.01
   clip_param: 0.2
-  entropy_coef: 0.01
+  entropy_coef: 0.005
   value_loss_coef: 1.0
-  gamma: 0.9              # per decision (1 s)
+  gamma: 0.95             # per decision (1 s): a 20 s horizon
   lam: 0.95
   max_grad_norm: 1.0
 save_interval: 1

@@ -1,7 +1,7 @@
 # marl-edit pretrain planner-ppo: the shipped `ppo` AV planner (marl_edit/assets/planner_ppo.pt,
 # written with --install). rsl-rl PPO in our simulator (PlannerVecEnv) on highway-env reset states,
 # reactive IDM/MOBIL traffic, highway-env's Kinematics observation, meta-actions and reward.
-iterations: 150
+iterations: 200
 seed: 0
 envs: [highway-v0]        # highway-v0 | merge-v0: whose reset states form the pool
 pool_size: 256            # reset states per env id
@@ -19,9 +19,9 @@ ppo:
   schedule: adaptive
   desired_kl: 0.01
   clip_param: 0.2
-  entropy_coef: 0.01
+  entropy_coef: 0.005
   value_loss_coef: 1.0
-  gamma: 0.9              # per decision (1 s)
+  gamma: 0.95             # per decision (1 s): a 20 s horizon
   lam: 0.95
   max_grad_norm: 1.0
 save_interval: 25

@@ -22,7 +22,7 @@ from pathlib import Path
 import torch
 
 from marl_edit.jobs import pretrain_planner_il as J
-from marl_edit.jobs.pretrain_forecast import _ngsim_heldout
+from marl_edit.jobs.pretrain_forecast import ngsim_heldout
 from marl_edit.metrics import wilson_interval
 from marl_edit.planners import IDMPlanner, LogFollowingPlanner
 from marl_edit.planners import imitation as IL
@@ -63,7 +63,7 @@ def main() -> None:
     t0 = time.perf_counter()
     model = IL.load_weights(args.weights)
     meta = IL.load_meta(args.weights)
-    held = _ngsim_heldout(lambda s: None)
+    held = ngsim_heldout(lambda s: None)
     if held is None:
         raise SystemExit("eval_planner_il: no NGSIM heldout data (set MARL_EDIT_DATA)")
     sc, desc = held

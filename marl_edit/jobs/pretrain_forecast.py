@@ -232,7 +232,7 @@ def load_data(cfg: WindowData, log=print) -> Data:
     if source is DataSource.COMMONROAD:
         path = Path(cfg.dataset).expanduser() if cfg.dataset else default_dataset_path()
         ds = ngsim_train(path, log)
-        held = _ngsim_heldout(log) if ds is not None else None
+        held = ngsim_heldout(log) if ds is not None else None
         if ds is not None and held is not None:
             train, desc = (
                 ds.windows,
@@ -271,7 +271,7 @@ def load_data(cfg: WindowData, log=print) -> Data:
     return Data(train, heldout, desc, hdesc)
 
 
-def _ngsim_heldout(log):
+def ngsim_heldout(log):
     """(windows, description) of NGSIM heldout/, built (cached) if needed; None if absent."""
     from marl_edit.sources import commonroad, dataset
     from marl_edit.sources.highway import default_cache_dir

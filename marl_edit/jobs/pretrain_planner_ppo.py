@@ -59,7 +59,7 @@ NOT_FINGERPRINTED = ("iterations", "output", "progress", "device", "install", "e
 class Config:
     """Train the PPO AV planner (rsl-rl) in our simulator on highway-env scenes."""
 
-    iterations: int = 150
+    iterations: int = 200
     """PPO iterations (more on a resumed run)."""
     seed: int = 0
     """Seeds torch (weights, sampling, minibatches) and the env's scenario draws."""
@@ -81,8 +81,8 @@ class Config:
     ppo: PPOConfig = PPOConfig(
         num_steps_per_env=16,
         num_learning_epochs=5,
-        entropy_coef=0.01,
-        gamma=0.9,
+        entropy_coef=0.005,
+        gamma=0.95,
     )
     """rsl-rl PPO; ``num_steps_per_env`` counts decisions."""
     save_interval: int = 25
