@@ -38,6 +38,7 @@ from marl_edit.jobs import (
     pretrain_planner_ppo,
     pretrain_plausibility,
     recordings,
+    replay,
     simulate,
     train,
 )
@@ -104,6 +105,7 @@ JOBS: dict[str, Job] = {
     ),
     "play": Job(play.Config, play.run, play.report, default_config=play.DEFAULT_CONFIG),
     "generate": Job(generate.Config, generate.run, generate.report),
+    "replay": Job(replay.Config, replay.run, replay.report),
     "train": Job(train.Config, train.run, train.report, default_config=train.DEFAULT_CONFIG),
     "view": Job(recordings.ViewConfig, recordings.run_view, recordings.report_view),
     "recordings summarize": Job(

@@ -138,6 +138,9 @@ def _convert(value, tp, where: str):
     if isinstance(tp, type) and issubclass(tp, enum.Enum):
         if isinstance(value, tp):
             return value
+        if isinstance(value, bool):  # YAML 1.1 reads off / no / on / yes as booleans
+            words = ("off", "no", "false") if not value else ("on", "yes", "true")
+            value = next((w for w in words if w in {m.value for m in tp}), value)
         try:
             return tp(value)
         except ValueError:

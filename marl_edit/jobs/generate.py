@@ -7,9 +7,10 @@ scenarios of the pool (the one it was trained on unless ``--scenarios`` names an
 batched ``EditorVecEnv``; the frozen planner drives each final scene closed-loop. The first
 ``n`` finished episodes are written, each to ``DIR/suite/<NNNN>_<base id>/``:
 
-- ``scenario.json``: the base scenario id, pool, pool index and episode seed, the outcome
-  (collided, at fault, invalid, n_safe before / after, the reward terms) and its recording if
-  any. An *invalid* episode is one whose drive the planner failed (a plug-in's exception, wrong
+- ``scenario.json``: the base scenario id, pool, pool index and episode seed, the env config
+  (``env_config``: it rebuilds the pool) and traffic mode, the outcome (collided, at fault,
+  first collision step and the agent hit, invalid, n_safe before / after, the return) and its
+  recording if any (``marl-edit replay`` re-drives it). An *invalid* episode is one whose drive the planner failed (a plug-in's exception, wrong
   shape or non-finite action, :class:`~marl_edit.planners.CheckedPlanner`): the summary counts
   them (``invalid_episodes``) and leaves them out of the collision rates;
 - ``edit_log.json``: the edit log (``marl_edit.edits.log``): replayed on the base it gives
@@ -163,6 +164,7 @@ def run(cfg: Config) -> dict:
                 folder = suite / f"{i:04d}_{sanitise(log.base_id)}"
                 folder.mkdir()
                 rec_file = env.last_recordings.get(b)
+                drive = res.final_rollout
                 info = {
                     "base_id": log.base_id,
                     "pool": str(env.cfg.pool_spec),
@@ -174,6 +176,10 @@ def run(cfg: Config) -> dict:
                     "collided": bool(res.collided[b]),
                     "at_fault": bool(res.collided_at_fault[b]),
                     "invalid": bool(res.invalid[b]),
+                    "traffic": env.core.traffic.value,
+                    "first_collision": int(drive.first_collision[k]) if drive is not None else -1,
+                    "collided_with": int(drive.collided_with[k]) if drive is not None else 0,
+                    "env_config": to_dict(env.cfg),
                     "n_safe_before": int(res.n_safe_base[b]),
                     "n_safe_after": int(res.n_safe[b]),
                     "return": round(float(returns[b]), 6),

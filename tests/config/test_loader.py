@@ -153,3 +153,17 @@ def test_config_package_imports_only_errors_from_marl_edit():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     mods = set(eval(out.stdout))
     assert mods <= {"marl_edit", "marl_edit.config", "marl_edit.config.loader", "marl_edit.errors"}
+
+
+def test_yaml_booleans_name_off_on_enum_members():
+    """``mode=off`` is YAML 1.1's False: an enum with an "off" member takes it as that."""
+    from marl_edit.config import build
+    from marl_edit.record.policy import RecordMode
+
+    @dataclasses.dataclass(frozen=True)
+    class C:
+        mode: RecordMode = RecordMode.EVERY
+
+    assert build(C, {"mode": parse_override("mode=off")[1]}).mode is RecordMode.OFF
+    with pytest.raises(ConfigError, match="unknown value True"):
+        build(C, {"mode": True})  # no "on" member: still an error naming the value

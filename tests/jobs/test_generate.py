@@ -80,3 +80,55 @@ def test_a_failing_plugin_planner_counts_invalid_episodes_apart(checkpoint, tmp_
     for f in sorted((out / "suite").iterdir()):
         info = json.loads((f / "scenario.json").read_text())
         assert info["invalid"] and not info["collided"]
+
+
+# ------------------------------------------------------------------------------ replay
+PLUGINS = Path(__file__).resolve().parents[1] / "planners" / "plugins"
+
+
+@pytest.fixture(scope="module")
+def crash_suite(checkpoint, tmp_path_factory):
+    """A suite against a planner that never brakes (collisions to reproduce)."""
+    out = tmp_path_factory.mktemp("crash")
+    spec = f"{PLUGINS / 'constant.py'}:ConstantSpeed"
+    argv = ["generate", "--checkpoint", str(checkpoint), "--n", "12", "--out", str(out)]
+    assert main([*argv, "--quiet", "--planner", spec, "recording.mode=collisions"]) == 0
+    return out
+
+
+def test_replay_reproduces_every_suite_outcome_exactly(crash_suite, capsys):
+    assert main(["replay", str(crash_suite), "--json"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s["scenarios"] == s["compared"] == 12 and s["all_reproduced"] is True
+    assert s["logs_replay"] == s["logs_checked"] == 12
+    assert s["collisions"] >= 1  # collisions are among what is reproduced
+    for r in s["rows"]:
+        assert r["replayed"] == r["recorded"] and r["reproduced"] is True
+
+
+def test_replay_of_one_scenario_with_another_planner_is_reported_not_compared(crash_suite, capsys):
+    one = sorted((crash_suite / "suite").iterdir())[0]
+    assert main(["replay", str(one), "--planner", "idm", "--json"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s["scenarios"] == 1 and s["compared"] == 0 and s["rows"][0]["reproduced"] is None
+
+
+def test_replay_catches_a_changed_outcome_or_scenario(crash_suite, tmp_path, capsys):
+    import shutil
+
+    one = sorted((crash_suite / "suite").iterdir())[0]
+    bad = tmp_path / one.name
+    shutil.copytree(one, bad)
+    info = json.loads((bad / "scenario.json").read_text())
+    info["first_collision"] = 999
+    (bad / "scenario.json").write_text(json.dumps(info))
+    final = scenario_io.load(bad / "final.scn.safetensors")
+    moved = final.replace(agent_xy=final.agent_xy + 0.5)
+    scenario_io.save(moved, bad / "final.scn.safetensors")
+    assert main(["replay", str(bad), "--json"]) == 0
+    r = json.loads(capsys.readouterr().out)["rows"][0]
+    assert r["reproduced"] is False and r["log_replays"] is False
+    del info["traffic"]
+    (bad / "scenario.json").write_text(json.dumps(info))
+    assert main(["replay", str(bad)]) == 2
+    assert "field 'traffic' is missing" in capsys.readouterr().err

@@ -1,0 +1,246 @@
+"""``marl-edit replay``: re-drive a suite's scenarios and check their recorded outcomes.
+
+    marl-edit replay DIR/suite/<id> [--planner SPEC]     # one scenario
+    marl-edit replay DIR [--planner SPEC]                # every scenario of DIR/suite (or DIR)
+
+A suite scenario (``marl-edit generate``) is a folder with ``scenario.json``, ``edit_log.json``
+and ``final.scn.safetensors``. Replay:
+
+1. rebuilds the base scenario from the recorded pool (``env_config``, ``base_index``) and applies
+   the edit log to it (``edits.log.replay``): the result must equal ``final.scn.safetensors``
+   bit for bit (``check_log``; off skips the pool);
+2. drives the final scenario closed loop with the planner (the recorded spec unless
+   ``--planner`` names another) in the recorded traffic mode (``sim.rollout``), as the editing
+   env drove it;
+3. compares collided, at fault, the first collision step and the agent hit with the recording.
+   With the recorded planner they must all agree (``reproduced``); with another planner the
+   outcome is reported, not compared.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+from typing import Annotated
+
+import tyro
+
+from marl_edit.config import ConfigError
+from marl_edit.errors import MarlEditError
+
+SCENARIO_FILE = "scenario.json"
+REQUIRED = (
+    "base_id",
+    "base_index",
+    "planner",
+    "traffic",
+    "collided",
+    "at_fault",
+    "invalid",
+    "first_collision",
+    "collided_with",
+    "env_config",
+)
+"""Fields of ``scenario.json`` that replay reads."""
+OUTCOME = ("collided", "at_fault", "first_collision", "collided_with")
+"""The outcome fields that must agree with the recorded planner."""
+
+
+class SuiteError(MarlEditError):
+    """A suite folder or file cannot be replayed; the message names it and the field."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """Re-drive suite scenarios and check that the recorded outcomes reproduce."""
+
+    path: Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="SCENARIO_OR_SUITE")] = ""
+    """A suite scenario folder (with scenario.json), or a folder of them (DIR or DIR/suite)."""
+    planner: str | None = None
+    """Planner spec; None = the one each scenario was generated against."""
+    check_log: bool = True
+    """Also replay each edit log on its base scenario and require the final scenario bit for
+    bit (loads the recorded pool)."""
+    device: str = "cpu"
+
+
+def scenario_folders(path: Path) -> list[Path]:
+    """The scenario folders ``path`` names: itself, its children, or ``path/suite``'s."""
+    if (path / SCENARIO_FILE).is_file():
+        return [path]
+    for root in (path, path / "suite"):
+        found = sorted(p for p in root.glob("*") if (p / SCENARIO_FILE).is_file())
+        if found:
+            return found
+    if not path.exists():
+        raise SuiteError(f"path: no such folder {path}")
+    raise SuiteError(f"path: {path} holds no suite scenario ({SCENARIO_FILE} folders)")
+
+
+def read_info(folder: Path) -> dict:
+    """``scenario.json`` of a suite scenario, checked for the fields replay reads."""
+    f = folder / SCENARIO_FILE
+    try:
+        info = json.loads(f.read_text())
+    except (OSError, ValueError) as e:
+        raise SuiteError(f"{f}: not readable JSON ({e})") from None
+    if not isinstance(info, dict):
+        raise SuiteError(f"{f}: top level must be a mapping")
+    missing = [k for k in REQUIRED if k not in info]
+    if missing:
+        raise SuiteError(
+            f"{f}: field {missing[0]!r} is missing (written by an older marl-edit generate?)"
+        )
+    return info
+
+
+def _pool(env_config: dict, where: Path, cache: dict):
+    from marl_edit.config import build
+    from marl_edit.env import EnvConfig, load_pool
+
+    try:
+        cfg = build(EnvConfig, env_config, f"{where}: env_config")
+    except ConfigError as e:
+        raise SuiteError(str(e)) from None
+    key = json.dumps(
+        {k: env_config.get(k) for k in ("pool", "pool_size", "pool_seed", "max_agents")},
+        sort_keys=True,
+        default=str,
+    )
+    if key not in cache:
+        cache[key] = (load_pool(cfg), cfg)
+    return cache[key]
+
+
+def replay_one(folder: Path, cfg: Config, planners: dict, pools: dict) -> dict:
+    """Replay one suite scenario (module docstring); returns its row."""
+    import torch
+
+    from marl_edit.edits.log import EditLog
+    from marl_edit.edits.log import replay as replay_log
+    from marl_edit.planners import load
+    from marl_edit.scenario import io as scenario_io
+    from marl_edit.scenario.scenario import FIELDS
+    from marl_edit.sim.rollout import rollout
+    from marl_edit.sim.traffic import TrafficMode
+
+    info = read_info(folder)
+    final_file = folder / "final.scn.safetensors"
+    final = scenario_io.load(final_file, cfg.device)
+    log_ok = None
+    if cfg.check_log:
+        log_file = folder / "edit_log.json"
+        try:
+            log = EditLog.from_json(log_file.read_text())
+        except (OSError, ValueError) as e:
+            raise SuiteError(f"{log_file}: not a readable edit log ({e})") from None
+        pool, env_cfg = _pool(info["env_config"], folder / SCENARIO_FILE, pools)
+        base = pool.scenarios.index([int(info["base_index"])])
+        if base.scenario_id and base.scenario_id[0] != info["base_id"]:
+            raise SuiteError(
+                f"{folder / SCENARIO_FILE}: base_index {info['base_index']} is "
+                f"{base.scenario_id[0]!r} in the pool, not base_id {info['base_id']!r}"
+            )
+        again = replay_log(base, log, env_cfg.edits)
+        log_ok = all(
+            torch.equal(getattr(again, k), getattr(final, k).to(getattr(again, k).device))
+            for k in FIELDS
+        )
+    spec = cfg.planner if cfg.planner is not None else str(info["planner"])
+    if spec not in planners:
+        planners[spec] = load(spec, cfg.device)
+    planner = planners[spec]
+    try:
+        traffic = TrafficMode(info["traffic"])
+    except ValueError:
+        raise SuiteError(
+            f"{folder / SCENARIO_FILE}: field 'traffic' is {info['traffic']!r}, expected one of "
+            f"{[m.value for m in TrafficMode]}"
+        ) from None
+    with torch.no_grad():
+        out = rollout(final, planner, traffic=traffic)
+    invalid = bool(out.invalid[0])
+    got = {
+        "collided": bool(out.collided[0]) and not invalid,
+        "at_fault": bool(out.collided_at_fault[0]) and not invalid,
+        "first_collision": int(out.first_collision[0]),
+        "collided_with": int(out.collided_with[0]),
+    }
+    same_planner = spec == str(info["planner"])
+    row = {
+        "scenario": folder.name,
+        "planner": spec,
+        "recorded": {k: info[k] for k in OUTCOME},
+        "replayed": got,
+        "invalid": invalid,
+        "log_replays": log_ok,
+        "compared": same_planner,
+    }
+    row["reproduced"] = (
+        (all(got[k] == info[k] for k in OUTCOME) and invalid == bool(info["invalid"]))
+        if same_planner
+        else None
+    )
+    return row
+
+
+def run(cfg: Config) -> dict:
+    """Replay every scenario ``cfg.path`` names; returns the summary."""
+    from marl_edit.jobs import checks
+
+    checks.require_device(cfg.device)
+    if not cfg.path.strip():
+        raise ConfigError("path: give a suite scenario folder or a suite folder")
+    folders = scenario_folders(Path(cfg.path).expanduser())
+    for f in folders:  # every file readable before any drive
+        read_info(f)
+    t0 = time.perf_counter()
+    planners: dict = {}
+    if cfg.planner is not None:
+        from marl_edit.planners import load
+
+        planners[cfg.planner] = load(cfg.planner, cfg.device)  # a bad spec fails first
+    pools: dict = {}
+    rows = [replay_one(f, cfg, planners, pools) for f in folders]
+    compared = [r for r in rows if r["compared"]]
+    return {
+        "path": str(cfg.path),
+        "scenarios": len(rows),
+        "compared": len(compared),
+        "reproduced": sum(bool(r["reproduced"]) for r in compared),
+        "all_reproduced": all(r["reproduced"] for r in compared) if compared else None,
+        "logs_checked": sum(r["log_replays"] is not None for r in rows),
+        "logs_replay": sum(bool(r["log_replays"]) for r in rows),
+        "collisions": sum(r["replayed"]["collided"] for r in rows),
+        "at_fault": sum(r["replayed"]["at_fault"] for r in rows),
+        "invalid_episodes": sum(r["invalid"] for r in rows),
+        "seconds": round(time.perf_counter() - t0, 2),
+        "rows": rows,
+    }
+
+
+def report(s: dict) -> str:
+    """The summary as text: one line per scenario, then the totals."""
+    lines = []
+    for r in s["rows"]:
+        g = r["replayed"]
+        what = "collision" if g["collided"] else "no collision"
+        if g["collided"]:
+            hit = g["collided_with"]
+            hit = f"agent {hit}" if hit > 0 else f"region {-hit - 1}"
+            what += f" at step {g['first_collision']} with {hit}"
+            what += " (at fault)" if g["at_fault"] else ""
+        if r["invalid"]:
+            what = "INVALID drive (the planner failed)"
+        check = {True: "reproduced", False: "DIFFERS from the recording", None: "not compared"}
+        log = {True: "; edit log replays", False: "; edit log DIFFERS", None: ""}[r["log_replays"]]
+        lines.append(f"{r['scenario']}: {r['planner']}: {what}; {check[r['reproduced']]}{log}")
+    lines.append(
+        f"replay: {s['scenarios']} scenarios, {s['collisions']} collisions ({s['at_fault']} at "
+        f"fault, {s['invalid_episodes']} invalid); {s['reproduced']}/{s['compared']} reproduced "
+        f"with their recorded planner; {s['logs_replay']}/{s['logs_checked']} edit logs replay; "
+        f"{s['seconds']} s"
+    )
+    return "\n".join(lines)
