@@ -40,6 +40,7 @@ from marl_edit.jobs import (
     recordings,
     replay,
     simulate,
+    stress,
     train,
 )
 
@@ -106,6 +107,7 @@ JOBS: dict[str, Job] = {
     "play": Job(play.Config, play.run, play.report, default_config=play.DEFAULT_CONFIG),
     "generate": Job(generate.Config, generate.run, generate.report),
     "replay": Job(replay.Config, replay.run, replay.report),
+    "stress": Job(stress.Config, stress.run, stress.report),
     "train": Job(train.Config, train.run, train.report, default_config=train.DEFAULT_CONFIG),
     "view": Job(recordings.ViewConfig, recordings.run_view, recordings.report_view),
     "recordings summarize": Job(

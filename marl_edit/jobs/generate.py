@@ -108,13 +108,42 @@ def build(cfg_checkpoint: str, scenarios, num_envs, seed, device, planner, recor
     return env, actor, ck, spec
 
 
+def suite_entry(env, res, b: int, k: int, *, planner, checkpoint, greedy, ret, recording) -> dict:
+    """``scenario.json`` of finished row ``b`` (row ``k`` of ``res.final_scenario``) of an
+    ``EditorVecEnv`` step result: the base, the env config and traffic (they rebuild and
+    re-drive it: ``marl-edit replay``), the outcome and the recording (module docstring)."""
+    from marl_edit.env.core import EDIT_INDEX_BITS
+
+    log, drive = res.finished_logs[b], res.final_rollout
+    return {
+        "base_id": log.base_id,
+        "pool": str(env.cfg.pool_spec),
+        "base_index": int(res.base_index[b]),
+        "episode_seed": int(res.seed[b]) >> EDIT_INDEX_BITS,
+        "planner": planner,
+        "checkpoint": str(checkpoint),
+        "greedy": greedy,
+        "collided": bool(res.collided[b]),
+        "at_fault": bool(res.collided_at_fault[b]),
+        "invalid": bool(res.invalid[b]),
+        "traffic": env.core.traffic.value,
+        "first_collision": int(drive.first_collision[k]) if drive is not None else -1,
+        "collided_with": int(drive.collided_with[k]) if drive is not None else 0,
+        "env_config": to_dict(env.cfg),
+        "n_safe_before": int(res.n_safe_base[b]),
+        "n_safe_after": int(res.n_safe[b]),
+        "return": round(ret, 6),
+        "edits": len(log.records),
+        "recording": str(recording) if recording is not None else None,
+    }
+
+
 def run(cfg: Config) -> dict:
     """Generate ``cfg.n`` episodes; returns the summary."""
     import torch
     from tqdm import tqdm
 
     from marl_edit.edits.base import Op
-    from marl_edit.env.core import EDIT_INDEX_BITS
     from marl_edit.files import atomic_text
     from marl_edit.scenario import io as scenario_io
 
@@ -164,28 +193,17 @@ def run(cfg: Config) -> dict:
                 folder = suite / f"{i:04d}_{sanitise(log.base_id)}"
                 folder.mkdir()
                 rec_file = env.last_recordings.get(b)
-                drive = res.final_rollout
-                info = {
-                    "base_id": log.base_id,
-                    "pool": str(env.cfg.pool_spec),
-                    "base_index": int(res.base_index[b]),
-                    "episode_seed": int(res.seed[b]) >> EDIT_INDEX_BITS,
-                    "planner": planner,
-                    "checkpoint": str(checkpoint_path(cfg.checkpoint)),
-                    "greedy": cfg.greedy,
-                    "collided": bool(res.collided[b]),
-                    "at_fault": bool(res.collided_at_fault[b]),
-                    "invalid": bool(res.invalid[b]),
-                    "traffic": env.core.traffic.value,
-                    "first_collision": int(drive.first_collision[k]) if drive is not None else -1,
-                    "collided_with": int(drive.collided_with[k]) if drive is not None else 0,
-                    "env_config": to_dict(env.cfg),
-                    "n_safe_before": int(res.n_safe_base[b]),
-                    "n_safe_after": int(res.n_safe[b]),
-                    "return": round(float(returns[b]), 6),
-                    "edits": len(log.records),
-                    "recording": str(rec_file) if rec_file is not None else None,
-                }
+                info = suite_entry(
+                    env,
+                    res,
+                    b,
+                    k,
+                    planner=planner,
+                    checkpoint=checkpoint_path(cfg.checkpoint),
+                    greedy=cfg.greedy,
+                    ret=float(returns[b]),
+                    recording=rec_file,
+                )
                 atomic_text(folder / "edit_log.json", log.to_json())
                 scenario_io.save(res.final_scenario.index([k]), folder / "final.scn.safetensors")
                 atomic_text(folder / "scenario.json", json.dumps(info, indent=1))

@@ -1,0 +1,142 @@
+"""marl-edit stress: the shipped editor against the IDM planner on a few episodes: the report's
+fields and ranges, a suite that replays exactly, the same numbers for the same seed, no
+overwriting, a failing plug-in planner counted as invalid episodes, a partial report on Ctrl-C."""
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from marl_edit.cli import main
+
+PLUGINS = Path(__file__).resolve().parents[1] / "planners" / "plugins"
+PNG = b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """Small runs on one CPU thread (the machine's other cores are busy)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def stress(out, *extra):
+    return ["stress", "--out", str(out), "--quiet", "--json", *extra]
+
+
+def numbers(s: dict) -> dict:
+    """The report without its wall times and the run's own paths."""
+    return {k: v for k, v in s.items() if k not in ("seconds", "config", "out")}
+
+
+def check_rates(r: dict, drives: int) -> None:
+    assert r["drives"] == drives and r["valid"] + r["invalid"] == drives
+    for key in ("collision", "at_fault"):
+        rate, (lo, hi) = r[f"{key}_rate"], r[f"{key}_ci95"]
+        assert 0.0 <= lo <= rate <= hi <= 1.0
+    assert r["at_fault"] <= r["collisions"] <= r["valid"]
+
+
+@pytest.fixture(scope="module")
+def run_a(tmp_path_factory):
+    out = tmp_path_factory.mktemp("stress") / "a"
+    assert main(stress(out, "--episodes", "6", "--num-envs", "6")) == 0
+    return out
+
+
+def test_report_fields_ranges_and_files(run_a):
+    s = json.loads((run_a / "report.json").read_text())
+    assert s["episodes"] == s["episodes_requested"] == 6 and s["interrupted"] is False
+    assert s["planner"] == "idm" and s["pool"] == "highway" and s["traffic"] == "replay"
+    check_rates(s["stressed"], 6)
+    check_rates(s["base"], s["pool_size"])
+    check_rates(s["base_drawn"], 6)
+    assert s["invalid_episodes"] == 0
+    assert s["planner_rollouts"]["base"] == s["pool_size"]
+    assert s["planner_rollouts"]["stressed"] >= 6
+    fails = [e for e in s["episode_rows"] if e["collided"]]
+    assert s["suite_scenarios"] == len(fails) == s["stressed"]["collisions"]
+    assert sum(s["contacts"]["stressed"].values()) == len(fails)
+    if fails:
+        assert 0.0 <= s["solvable_share"] <= 1.0
+        ttc = s["time_to_collision_s"]
+        assert 0.0 < min(e["time_to_collision_s"] for e in fails) <= ttc["mean"]
+        assert 0.0 < ttc["median"] <= max(e["time_to_collision_s"] for e in fails)
+        w = s["worst"][0]
+        assert (run_a / w["suite"] / "scenario.json").is_file()
+        assert (run_a / w["recording"]).is_file()  # collisions are recorded by default
+    for q in ("speed", "accel", "jerk"):
+        assert 0.0 <= s["realism"]["jsd"][q] <= 1.0
+    for key in ("base", "stressed"):
+        assert 0.0 <= s["realism"]["rule_violations"][key]["any"] <= 1.0
+    edits = sum(e["edits"] for e in s["episode_rows"])
+    assert sum(v["chosen"] for v in s["operations"].values()) == edits
+    assert all(v["accepted"] <= v["chosen"] for v in s["operations"].values())
+    assert (run_a / "report.md").read_text().startswith("# marl-edit stress")
+    assert (run_a / "summary.png").read_bytes()[:8] == PNG
+
+
+def test_suite_replays_exactly(run_a, capsys):
+    if not any((run_a / "suite").iterdir()):
+        pytest.skip("no collision in this tiny run")
+    capsys.readouterr()
+    assert main(["replay", str(run_a), "--json"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    assert r["all_reproduced"] is True and r["logs_replay"] == r["logs_checked"] == r["scenarios"]
+
+
+def test_same_seed_same_numbers_and_no_overwrite(run_a, tmp_path, capsys):
+    assert main(stress(tmp_path / "b", "--episodes", "6", "--num-envs", "6")) == 0
+    a = json.loads((run_a / "report.json").read_text())
+    b = json.loads((tmp_path / "b" / "report.json").read_text())
+    assert numbers(a) == numbers(b)
+    capsys.readouterr()
+    before = (run_a / "report.json").read_bytes()
+    assert main(stress(run_a, "--episodes", "6")) == 2
+    assert "exists already" in capsys.readouterr().err
+    assert (run_a / "report.json").read_bytes() == before
+
+
+def test_a_failing_plugin_planner_gives_invalid_episodes_not_a_crash(tmp_path, capsys):
+    spec = f"{PLUGINS / 'wrong_shape.py'}:WrongShape"
+    out = tmp_path / "w"
+    argv = stress(out, "--planner", spec, "--episodes", "3", "--num-envs", "3")
+    assert main([*argv, "recording.mode=off"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s["planner"] == spec and s["invalid_episodes"] == 3
+    assert s["stressed"]["invalid"] == 3 and s["stressed"]["collision_rate"] is None
+    assert s["base"]["invalid"] == s["base"]["drives"] == s["pool_size"]
+    assert s["suite_scenarios"] == 0 and not any((out / "suite").iterdir())
+    assert "n/a" in (out / "report.md").read_text()
+
+
+def test_ctrl_c_leaves_a_valid_partial_report(tmp_path, monkeypatch, capsys):
+    from marl_edit.env import EditorVecEnv
+
+    step = EditorVecEnv.step
+    calls = []
+
+    def interrupted_step(self, actions):
+        calls.append(1)
+        if len(calls) == 8:  # two envs: after about 2 finished episodes
+            raise KeyboardInterrupt
+        return step(self, actions)
+
+    monkeypatch.setattr(EditorVecEnv, "step", interrupted_step)
+    out = tmp_path / "i"
+    assert main(stress(out, "--episodes", "20", "--num-envs", "2")) == 130
+    s = json.loads((out / "report.json").read_text())
+    assert s["interrupted"] is True and 1 <= s["episodes"] < 20
+    assert len(s["episode_rows"]) == s["episodes"]
+    assert "INTERRUPTED" in (out / "report.md").read_text()
+    folders = list((out / "suite").iterdir())
+    assert len(folders) == s["suite_scenarios"]
+    assert all((f / "scenario.json").is_file() and not f.name.startswith(".") for f in folders)
+    monkeypatch.setattr(EditorVecEnv, "step", step)
+    if folders:
+        capsys.readouterr()
+        assert main(["replay", str(out), "--json"]) == 0
+        assert json.loads(capsys.readouterr().out)["all_reproduced"] is True
