@@ -10,7 +10,7 @@
 Usage::
 
     python tools/eval_planner_il.py [--weights marl_edit/assets/planner_il.pt] [--threads 1]
-        [--batch 128] [--max-windows 0] [--traffic replay replay-idm] [--planners il idm log]
+        [--batch 128] [--max-windows 0] [--traffic replay replay-idm] [--planners il idm log ppo]
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ import torch
 from marl_edit.jobs import pretrain_planner_il as J
 from marl_edit.jobs.pretrain_forecast import ngsim_heldout
 from marl_edit.metrics import wilson_interval
-from marl_edit.planners import IDMPlanner, LogFollowingPlanner
+from marl_edit.planners import IDMPlanner, LogFollowingPlanner, load
 from marl_edit.planners import imitation as IL
 from marl_edit.scenario import Scenario
 from marl_edit.sim import TrafficMode, rollout
@@ -85,6 +85,7 @@ def main() -> None:
         "il": lambda: IL.ILPlanner(model),
         "idm": IDMPlanner,
         "log": LogFollowingPlanner,
+        "ppo": lambda: load("ppo"),
     }
     print(
         "\nclosed loop on the unedited windows (to the window's end), rate [95 % Wilson] (count):"
