@@ -105,6 +105,11 @@ def _field(data: dict, key: str, kind, path: Path):
     return v
 
 
+def _tuples(v):
+    """Lists (as a file stores the config's tuples) back to tuples, nested."""
+    return tuple(_tuples(x) for x in v) if isinstance(v, list | tuple) else v
+
+
 def load_weights(path: str | os.PathLike) -> dict:
     """The checked content of a weights file (module docstring); errors name file and field."""
     path = Path(path)
@@ -124,14 +129,7 @@ def load_weights(path: str | os.PathLike) -> dict:
     _field(data, "state_dict", dict, path)
     obs = _field(data, "observation", dict, path)
     try:
-        kin = KinematicsConfig(
-            **{
-                k: tuple(map(tuple, v))
-                if k == "features_range" and v
-                else (tuple(v) if isinstance(v, list) else v)
-                for k, v in obs.items()
-            }
-        )
+        kin = KinematicsConfig(**{k: _tuples(v) for k, v in obs.items()})
     except (TypeError, ValueError) as e:
         raise PlannerWeightsError(f"{path}: field 'observation': {e}") from None
     if obs_dim != kin.vehicles_count * len(kin.features):
