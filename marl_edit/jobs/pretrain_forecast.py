@@ -336,63 +336,98 @@ def evaluate(model: Forecaster, windows: Scenario, cfg: Config) -> dict:
     }
 
 
-def train(cfg: Config, data: Data, out: Path, log=print) -> tuple[Forecaster, list[dict], float]:
-    """Train (or resume) to ``cfg.epochs``; returns (model, history, seconds this run)."""
-    device = torch.device(cfg.device)
-    model = build_model(cfg).to(device)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
-    gen = torch.Generator().manual_seed(cfg.seed + 1)
-    fp = checkpoint.fingerprint(cfg, exclude=NOT_FINGERPRINTED)
-    ck_path = out / f"checkpoint-{NAME}.pt"
+def fit_epochs(
+    cfg, *, name: str, model, opt, gen, windows: Scenario, batch_loss, fingerprint: dict, out, log
+) -> tuple[list[dict], float]:
+    """Train ``model`` to ``cfg.epochs`` epochs over ``windows``, resuming from
+    ``out/checkpoint-<name>.pt`` when it is there; returns (history, seconds this run).
+
+    Each epoch: every param group's lr = :func:`cosine_lr` x its ``"scale"`` (default 1); the
+    windows in an order drawn from ``gen``, ``cfg.batch_size`` at a time;
+    ``batch_loss(part) -> (loss, {part: float})`` or None to skip a batch without targets; Adam
+    with ``cfg.grad_clip``; then a checkpoint (the model, the optimizer, ``gen``, the history)."""
+    ck_path = out / f"checkpoint-{name}.pt"
     start, history = 0, []
     if ck_path.is_file():
-        ck = checkpoint.load(ck_path, name=NAME, fingerprint=fp)
+        ck = checkpoint.load(ck_path, name=name, fingerprint=fingerprint)
         ck.restore(model, opt, {"batches": gen})
         start, history = ck.epoch, list(ck.extra.get("history", []))
-        log(f"{NAME}: resumed from {ck_path} at epoch {start}")
+        log(f"{name}: resumed from {ck_path} at epoch {start}")
     t0 = time.perf_counter()
-    W = data.train.batch_size
+    W = windows.batch_size
+    model.train()
     for epoch in range(start, cfg.epochs):
         for g in opt.param_groups:
-            g["lr"] = cosine_lr(cfg, epoch)
+            g["lr"] = cosine_lr(cfg, epoch) * g.get("scale", 1.0)
         order = torch.randperm(W, generator=gen)
-        tot = {"loss": 0.0, "reg": 0.0, "cls": 0.0}
+        tot: dict[str, float] = {"loss": 0.0}
         steps = 0
         te = time.perf_counter()
         for lo in range(0, W, cfg.batch_size):
-            part = data.train.index(order[lo : lo + cfg.batch_size])
-            obs = to_device(crop(observation(part)), device)
-            tg = future_targets(obs, cfg.forecast)
-            if not tg.target.any():
+            out_loss = batch_loss(windows.index(order[lo : lo + cfg.batch_size]))
+            if out_loss is None:
                 continue
-            loss, parts = model.loss(encoder_view(obs, cfg), tg)
+            loss, parts = out_loss
             opt.zero_grad(set_to_none=True)
             loss.backward()
             if cfg.grad_clip:
                 torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
             opt.step()
             tot["loss"] += float(loss.detach())
-            tot["reg"] += parts["reg"]
-            tot["cls"] += parts["cls"]
+            for k, v in parts.items():
+                tot[k] = tot.get(k, 0.0) + v
             steps += 1
         row = {"epoch": epoch + 1, **{k: round(v / max(steps, 1), 5) for k, v in tot.items()}}
         row["seconds"] = round(time.perf_counter() - te, 2)
         history.append(row)
         checkpoint.save(
             ck_path,
-            name=NAME,
+            name=name,
             epoch=epoch + 1,
-            fingerprint=fp,
+            fingerprint=fingerprint,
             model=model,
             optimizer=opt,
             generators={"batches": gen},
             extra={"history": history},
         )
+        extra = ", ".join(f"{k} {row[k]:.4f}" for k in tot if k != "loss")
         log(
-            f"{NAME}: epoch {epoch + 1}/{cfg.epochs} loss {row['loss']:.4f} "
-            f"(reg {row['reg']:.4f}, cls {row['cls']:.4f}) {row['seconds']:.1f} s"
+            f"{name}: epoch {epoch + 1}/{cfg.epochs} loss {row['loss']:.4f}"
+            + (f" ({extra})" if extra else "")
+            + f" {row['seconds']:.1f} s"
         )
-    return model, history, time.perf_counter() - t0
+    return history, time.perf_counter() - t0
+
+
+def train(cfg: Config, data: Data, out: Path, log=print) -> tuple[Forecaster, list[dict], float]:
+    """Train (or resume) to ``cfg.epochs``; returns (model, history, seconds this run)."""
+    device = torch.device(cfg.device)
+    model = build_model(cfg).to(device)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    gen = torch.Generator().manual_seed(cfg.seed + 1)
+
+    def batch_loss(part):
+        obs = to_device(crop(observation(part)), device)
+        tg = future_targets(obs, cfg.forecast)
+        if not tg.target.any():
+            return None
+        loss, parts = model.loss(encoder_view(obs, cfg), tg)
+        return loss, {"reg": parts["reg"], "cls": parts["cls"]}
+
+    fp = checkpoint.fingerprint(cfg, exclude=NOT_FINGERPRINTED)
+    history, seconds = fit_epochs(
+        cfg,
+        name=NAME,
+        model=model,
+        opt=opt,
+        gen=gen,
+        windows=data.train,
+        batch_loss=batch_loss,
+        fingerprint=fp,
+        out=out,
+        log=log,
+    )
+    return model, history, seconds
 
 
 def run(cfg: Config) -> dict:

@@ -52,8 +52,8 @@ from marl_edit.jobs import checks
 from marl_edit.jobs.pretrain_forecast import (
     Data,
     WindowData,
-    cosine_lr,
     crop,
+    fit_epochs,
     load_data,
     to_device,
 )
@@ -303,55 +303,31 @@ def train(cfg: Config, data: Data, out: Path, log=print):
         model.encoder.requires_grad_(False)
     opt = torch.optim.Adam(groups, lr=cfg.lr)
     gen = torch.Generator().manual_seed(cfg.seed + 1)
+
+    def batch_loss(part):
+        obs, target, valid = samples(part, cfg, gen)
+        if not bool(valid.any()):
+            return None
+        obs = to_device(crop(obs), device)
+        pred = model(obs)
+        return waypoint_loss(
+            pred, target.to(device, pred.dtype), valid.to(device), cfg.huber_delta
+        ), {}
+
     fp = checkpoint.fingerprint(cfg, exclude=NOT_FINGERPRINTED)
-    ck_path = out / f"checkpoint-{NAME}.pt"
-    start, history = 0, []
-    if ck_path.is_file():
-        ck = checkpoint.load(ck_path, name=NAME, fingerprint=fp)
-        ck.restore(model, opt, {"batches": gen})
-        start, history = ck.epoch, list(ck.extra.get("history", []))
-        log(f"{NAME}: resumed from {ck_path} at epoch {start}")
-    t0 = time.perf_counter()
-    W = data.train.batch_size
-    model.train()
-    for epoch in range(start, cfg.epochs):
-        for g in opt.param_groups:
-            g["lr"] = cosine_lr(cfg, epoch) * g["scale"]
-        order = torch.randperm(W, generator=gen)
-        tot, steps = 0.0, 0
-        te = time.perf_counter()
-        for lo in range(0, W, cfg.batch_size):
-            part = data.train.index(order[lo : lo + cfg.batch_size])
-            obs, target, valid = samples(part, cfg, gen)
-            if not bool(valid.any()):
-                continue
-            obs = to_device(crop(obs), device)
-            pred = model(obs)
-            loss = waypoint_loss(
-                pred, target.to(device, pred.dtype), valid.to(device), cfg.huber_delta
-            )
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            if cfg.grad_clip:
-                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-            opt.step()
-            tot += float(loss.detach())
-            steps += 1
-        row = {"epoch": epoch + 1, "loss": round(tot / max(steps, 1), 5)}
-        row["seconds"] = round(time.perf_counter() - te, 2)
-        history.append(row)
-        checkpoint.save(
-            ck_path,
-            name=NAME,
-            epoch=epoch + 1,
-            fingerprint=fp,
-            model=model,
-            optimizer=opt,
-            generators={"batches": gen},
-            extra={"history": history},
-        )
-        log(f"{NAME}: epoch {epoch + 1}/{cfg.epochs} loss {row['loss']:.4f} {row['seconds']:.1f} s")
-    return model, history, time.perf_counter() - t0
+    history, seconds = fit_epochs(
+        cfg,
+        name=NAME,
+        model=model,
+        opt=opt,
+        gen=gen,
+        windows=data.train,
+        batch_loss=batch_loss,
+        fingerprint=fp,
+        out=out,
+        log=log,
+    )
+    return model, history, seconds
 
 
 def run(cfg: Config) -> dict:
