@@ -131,3 +131,15 @@ def load_torch(path: str | os.PathLike, what: str, error: type[Exception] = File
         if isinstance(e, pickle.UnpicklingError):
             why = "not a torch file of plain tensors and containers (loaded with weights_only=True)"
         raise error(f"{path}: not a readable {what} file ({type(e).__name__}: {why})") from None
+
+
+def check_finite_tensors(
+    mapping, where: str | os.PathLike, field: str, error: type[Exception] = FileFormatError
+) -> None:
+    """Every value of ``mapping`` (a state dict) is a finite tensor; raises ``error`` naming
+    ``where`` (a file) and ``field.<key>``."""
+    import torch
+
+    for k, v in mapping.items():
+        if not torch.is_tensor(v) or (v.is_floating_point() and not bool(torch.isfinite(v).all())):
+            raise error(f"{where}: field '{field}.{k}' is not a finite tensor")

@@ -48,7 +48,13 @@ from torch import nn
 from marl_edit.config import ConfigError, build, to_dict
 from marl_edit.config.fields import check_int, check_number
 from marl_edit.errors import MarlEditError
-from marl_edit.files import FileFormatError, atomic_torch_save, check_header, load_torch
+from marl_edit.files import (
+    FileFormatError,
+    atomic_torch_save,
+    check_finite_tensors,
+    check_header,
+    load_torch,
+)
 from marl_edit.geometry import lanes as L
 from marl_edit.geometry import to_local, to_world
 from marl_edit.geometry.angles import wrap_angle
@@ -239,6 +245,7 @@ def load_weights(path: str | os.PathLike, device: str | torch.device = "cpu") ->
     for key in ("config", "encoder_config", "state_dict"):
         if not isinstance(data.get(key), dict):
             raise ILWeightsError(f"{path}: field '{key}' is missing or not a mapping")
+    check_finite_tensors(data["state_dict"], path, "state_dict", ILWeightsError)
     try:
         cfg = build(ILConfig, data["config"], "config")
         enc_cfg = build(VectorNetConfig, data["encoder_config"], "encoder_config")

@@ -27,7 +27,13 @@ from pathlib import Path
 import torch
 
 from marl_edit.errors import MarlEditError
-from marl_edit.files import FileFormatError, atomic_torch_save, check_header, load_torch
+from marl_edit.files import (
+    FileFormatError,
+    atomic_torch_save,
+    check_finite_tensors,
+    check_header,
+    load_torch,
+)
 from marl_edit.geometry.lanes import LaneGeometry
 from marl_edit.scenario import Scenario
 from marl_edit.sim.controllers import MetaAction
@@ -137,9 +143,7 @@ def load_weights(path: str | os.PathLike) -> dict:
             f"{path}: field 'obs_dim' is {obs_dim}, but the observation has "
             f"{kin.vehicles_count} x {len(kin.features)} entries"
         )
-    for k, v in data["state_dict"].items():
-        if not torch.is_tensor(v) or not bool(torch.isfinite(v).all()):
-            raise PlannerWeightsError(f"{path}: field 'state_dict.{k}' is not a finite tensor")
+    check_finite_tensors(data["state_dict"], path, "state_dict", PlannerWeightsError)
     return {**data, "observation": kin}
 
 

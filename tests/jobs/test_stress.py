@@ -60,14 +60,14 @@ def test_report_fields_ranges_and_files(run_a):
     fails = [e for e in s["episode_rows"] if e["collided"]]
     assert s["suite_scenarios"] == len(fails) == s["stressed"]["collisions"]
     assert sum(s["contacts"]["stressed"].values()) == len(fails)
-    if fails:
-        assert 0.0 <= s["solvable_share"] <= 1.0
-        ttc = s["time_to_collision_s"]
-        assert 0.0 < min(e["time_to_collision_s"] for e in fails) <= ttc["mean"]
-        assert 0.0 < ttc["median"] <= max(e["time_to_collision_s"] for e in fails)
-        w = s["worst"][0]
-        assert (run_a / w["suite"] / "scenario.json").is_file()
-        assert (run_a / w["recording"]).is_file()  # collisions are recorded by default
+    assert fails  # the shipped editor makes the IDM planner collide in this seeded run
+    assert 0.0 <= s["solvable_share"] <= 1.0
+    ttc = s["time_to_collision_s"]
+    assert 0.0 < min(e["time_to_collision_s"] for e in fails) <= ttc["mean"]
+    assert 0.0 < ttc["median"] <= max(e["time_to_collision_s"] for e in fails)
+    w = s["worst"][0]
+    assert (run_a / w["suite"] / "scenario.json").is_file()
+    assert (run_a / w["recording"]).is_file()  # collisions are recorded by default
     for q in ("speed", "accel", "jerk"):
         assert 0.0 <= s["realism"]["jsd"][q] <= 1.0
     for key in ("base", "stressed"):
@@ -80,8 +80,7 @@ def test_report_fields_ranges_and_files(run_a):
 
 
 def test_suite_replays_exactly(run_a, capsys):
-    if not any((run_a / "suite").iterdir()):
-        pytest.skip("no collision in this tiny run")
+    assert any((run_a / "suite").iterdir())  # the seeded tiny run has collisions
     capsys.readouterr()
     assert main(["replay", str(run_a), "--json"]) == 0
     r = json.loads(capsys.readouterr().out)

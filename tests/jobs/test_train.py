@@ -117,10 +117,7 @@ def test_shipped_editor_loads_when_present(capsys):
     from marl_edit.jobs.generate import default_checkpoint
 
     path = default_checkpoint()
-    if not path.is_file():
-        pytest.skip(
-            f"no shipped editor at {path} (marl-edit train --config configs/editor_highway.yaml --install)"
-        )
+    assert path.is_file(), f"the package ships {path}"
     ck = editor_weights.load(path)
     assert path.stat().st_size < 5_000_000 and ck["planner"] == "idm"
     assert ck["env"]["pool"] == "highway"

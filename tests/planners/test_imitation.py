@@ -136,10 +136,7 @@ def test_reference_trajectory_starts_at_the_av():
 
 
 def test_shipped_weights_load_weights_only_and_drive():
-    if not IL.SHIPPED_WEIGHTS.is_file():
-        pytest.skip(
-            f"{IL.SHIPPED_WEIGHTS} not written yet (marl-edit pretrain planner-il --install)"
-        )
+    assert IL.SHIPPED_WEIGHTS.is_file(), "the package ships planner_il.pt"
     assert IL.SHIPPED_WEIGHTS.stat().st_size < 2_000_000
     torch.load(IL.SHIPPED_WEIGHTS, weights_only=True)
     planner = load("il")
@@ -159,3 +156,15 @@ def test_drives_ngsim_train_windows():
     out = rollout(sc, planner, 20)
     assert out.ego.shape == (8, 21, 4) and torch.isfinite(out.ego).all()
     assert torch.isfinite(out.ego_action).all()
+
+
+def test_a_nan_weight_names_the_file_and_tensor(tmp_path):
+    path = IL.save_weights(tiny_model(), tmp_path / "il.pt")
+    data = torch.load(path, weights_only=True)
+    key = next(k for k, v in data["state_dict"].items() if v.is_floating_point())
+    data["state_dict"][key] = torch.full_like(data["state_dict"][key], float("nan"))
+    torch.save(data, path)
+    with pytest.raises(
+        IL.ILWeightsError, match=rf"il.pt: field 'state_dict.{key}' is not a finite"
+    ):
+        IL.load_weights(path)
