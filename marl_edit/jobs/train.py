@@ -110,6 +110,12 @@ class Config:
     """Output folder; None = ``$MARL_EDIT_CACHE/train/<pool>``."""
     resume: str | None = None
     """An editor checkpoint to continue from (iteration count, optimizer, random state)."""
+    init: str | None = None
+    """An editor checkpoint whose weights start this run (fine-tuning): its actor, and its
+    critic where it holds one (a shipped, slimmed editor does not: the critic starts fresh);
+    iteration 0, a fresh optimizer, this config's seeds. ``default`` = the shipped editor. Its
+    policy must be built like ``policy`` (a mismatch names the field); its env may differ
+    (another pool, another planner: that is what fine-tuning is for)."""
     device: str = "cpu"
     """cpu | cuda | cuda:N (the env and the policy)."""
     threads: int = 0
@@ -132,6 +138,8 @@ class Config:
         check_int("seed", self.seed, 0)
         check_int("save_interval", self.save_interval, 1)
         check_int("threads", self.threads, 0)
+        if self.init is not None and self.resume is not None:
+            raise ConfigError("init and resume: give one (init starts at iteration 0, resume continues)")
         if self.env.num_envs * self.ppo.num_steps_per_env < self.ppo.num_mini_batches:
             raise ConfigError(
                 f"ppo.num_mini_batches ({self.ppo.num_mini_batches}) exceeds the rollout "
@@ -254,6 +262,7 @@ def run(cfg: Config) -> dict:
             f"{out / 'editor.pt'} to continue it, or another output folder (nothing is overwritten)"
         )
     resume = editor_weights.load(cfg.resume) if cfg.resume is not None else None
+    init = _init_weights(cfg)
     if resume is not None and resume["env"] != to_dict(cfg.env):
         from marl_edit.checkpoint import first_difference
 
@@ -276,10 +285,36 @@ def run(cfg: Config) -> dict:
     quiet.callback(lambda: sink is sys.stderr or sink.close())
     quiet.enter_context(contextlib.redirect_stdout(sink))
     with quiet:
-        return _train(cfg, env, resume, out, OnPolicyRunner)
+        return _train(cfg, env, resume, out, OnPolicyRunner, init)
 
 
-def _train(cfg, env, resume, out, OnPolicyRunner) -> dict:
+def _init_weights(cfg: Config) -> dict | None:
+    """The checked checkpoint of ``cfg.init`` (None without one): its actor must have been
+    built by ``cfg.policy``'s architecture."""
+    if cfg.init is None:
+        return None
+    from marl_edit.checkpoint import first_difference
+    from marl_edit.jobs import editor_weights
+    from marl_edit.jobs.generate import checkpoint_path
+
+    path = checkpoint_path(cfg.init)
+    if not path.is_file():
+        raise ConfigError(f"init: no such file {path}")
+    ck = editor_weights.load(path)
+    mine, theirs = to_dict(cfg.policy), dict(ck["policy"])
+    for key in ("hidden_dims", "encoder"):  # what shapes the weights (encoder_path may differ)
+        if key == "encoder" and (mine.get("encoder_path") or theirs.get("encoder_path")):
+            continue  # a pretrained encoder file fixes the encoder: the state dict checks it
+        if mine.get(key) != theirs.get(key):
+            diff = first_difference({key: theirs.get(key)}, {key: mine.get(key)})
+            raise ConfigError(
+                f"init {path}: its editor was built with another policy (field 'policy.{diff}')"
+            )
+    ck["path"] = str(path)
+    return ck
+
+
+def _train(cfg, env, resume, out, OnPolicyRunner, init=None) -> dict:
     import torch
 
     from marl_edit.jobs import editor_weights
@@ -300,6 +335,13 @@ def _train(cfg, env, resume, out, OnPolicyRunner) -> dict:
         torch.set_rng_state(resume["rng"]["torch"])
         env.core.generator.set_state(resume["rng"]["env"])
         env.reset()
+    if init is not None:
+        try:
+            runner.alg.actor.load_state_dict(init["actor"], strict=True)
+            if init["critic"]:
+                runner.alg.critic.load_state_dict(init["critic"], strict=True)
+        except RuntimeError as e:
+            raise ConfigError(f"init {init['path']}: its weights do not fit this policy: {e}") from None
 
     stats = EpisodeStats()
     step = env.step
@@ -366,6 +408,7 @@ def _train(cfg, env, resume, out, OnPolicyRunner) -> dict:
         "iterations": cfg.iterations,
         "last_iteration": runner.current_learning_iteration,
         "resumed_from": resume["iteration"] if resume is not None else None,
+        "init": init["path"] if init is not None else None,
         "num_envs": cfg.env.num_envs,
         "edits": cfg.iterations * cfg.env.num_envs * cfg.ppo.num_steps_per_env,
         "last": {k: last.get(k) for k in ("episodes", *EpisodeStats.KEYS[1:])},

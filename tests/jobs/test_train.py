@@ -123,3 +123,31 @@ def test_shipped_editor_loads_when_present(capsys):
     assert ck["env"]["pool"] == "highway"
     assert main(["play", "--editor", "default", "--episodes", "1", "--quiet", "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["editor"] == "default"
+
+
+def test_init_starts_from_a_checkpoints_weights_at_iteration_zero(tmp_path, capsys):
+    a, out_a = run_train(tmp_path, capsys, "a")
+    wa = torch.load(out_a / "editor.pt", weights_only=True)
+    r, out_r = run_train(tmp_path, capsys, "i", f"init={out_a / 'editor.pt'}", "iterations=1")
+    assert r["init"] == str(out_a / "editor.pt") and r["resumed_from"] is None
+    ck = torch.load(out_r / "editor.pt", weights_only=True)
+    assert ck["iteration"] == 0
+    # one PPO iteration moved the weights, but from A's (not from a fresh draw): close to A's
+    fresh, out_f = run_train(tmp_path, capsys, "f", "iterations=1")
+    wf = torch.load(out_f / "editor.pt", weights_only=True)["actor"]
+    k = next(k for k in wa["actor"] if k.endswith("param_head.weight"))
+    d_init = (ck["actor"][k] - wa["actor"][k]).abs().max()
+    d_fresh = (wf[k] - wa["actor"][k]).abs().max()
+    assert not torch.equal(ck["actor"][k], wa["actor"][k]) and d_init < d_fresh, (d_init, d_fresh)
+
+
+def test_init_with_another_policy_or_with_resume_is_one_line(tmp_path, capsys):
+    _, out = run_train(tmp_path, capsys, "a")
+    argv = ["train", "--config", CI, f"output={tmp_path / 'x'}", f"init={out / 'editor.pt'}"]
+    assert main([*argv, "policy.hidden_dims=[8]"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "policy.hidden_dims" in err[0]
+    assert main([*argv, f"resume={out / 'editor.pt'}"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "init and resume" in err[0]
+    assert not (tmp_path / "x" / "editor.pt").exists()
