@@ -1,17 +1,24 @@
 """``marl-edit stress``: stress-test a planner with a trained editor against its unedited base rate.
 
-    marl-edit stress [--planner SPEC] [--scenarios POOL] [--episodes N] [--seed S] [--out DIR]
+    marl-edit stress [--planner SPEC] [--scenarios POOL] [--episodes N] [--budget ROLLOUTS]
+                     [--finetune ITERS] [--seed S] [--out DIR] [--workers N] [--ray local|ADDRESS]
 
 1. **Base rate.** The planner drives every base scenario of the editor's pool (or of
    ``--scenarios``) closed loop, unedited, in the env's traffic mode (``sim.rollout``, batched):
    collision and at-fault rates with 95 % Wilson intervals, invalid drives (the planner failed,
    :class:`~marl_edit.planners.CheckedPlanner`) counted apart.
-2. **Stressed.** The editor of ``checkpoint`` (``default`` = the shipped one) runs ``episodes``
-   editing episodes in a batched ``EditorVecEnv`` (as ``marl-edit generate`` does); the planner
-   drives each final scene. Every *failing* episode (a collision on a valid drive) is written to
+2. **Fine-tuning** (``finetune`` > 0): PPO from the editor's weights against this planner on this
+   pool (``marl-edit train`` with ``init``, into ``DIR/finetune/``); its planner rollouts count.
+3. **Stressed.** The editor of ``checkpoint`` (``default`` = the shipped one, ``random`` = the
+   uniform-random baseline) runs ``episodes`` editing episodes (cut to what ``budget`` leaves) in
+   chunks of ``num_envs``: a batched ``EditorVecEnv`` of one episode per row, seeded by
+   (seed, chunk) alone (:func:`chunk_seed`), so a chunk's episodes are the same wherever it runs:
+   here, in ``workers`` local processes or as Ray tasks; the merged report equals a one-process
+   run's. One planner rollout per episode: a row whose episode is done idles (refused edits) and
+   is never driven again. The planner drives each final scene. Every *failing* episode (a collision on a valid drive) is written to
    ``DIR/suite/<NNNN>_<base id>/`` (NNNN = the episode number, as in its recording's name) in
    ``marl-edit generate``'s format, so ``marl-edit replay DIR`` re-drives and checks them.
-3. **Report.** ``DIR/report.json`` and ``DIR/report.md``: at-fault and all-collision rates with
+4. **Report.** ``DIR/report.json`` and ``DIR/report.md``: at-fault and all-collision rates with
    95 % intervals, stressed and base (and the base rate over the bases the episodes drew);
    contact types; the solvable share of the collisions (some anchor still safe after the edits,
    n_safe > 0); time to collision ((first_collision + 1) * dt after t_now: the overlap is first
@@ -22,13 +29,14 @@
    collision, then the fewest safe anchors) with their suite folder and recording.
    ``DIR/summary.png``: the rates with their intervals, the edit histogram and the worst case's
    bird's-eye view (``DIR/worst.png``, the recording's PNG view when it was recorded).
-4. Recordings (``DIR/recordings``) follow ``recording`` (default: the episodes with a collision).
+5. Recordings (``DIR/recordings``) follow ``recording`` (default: the episodes with a collision).
 
 Every draw is seeded by ``seed`` (the env's base draws and edit seeds, the policy's samples):
 the same command gives the same report except the wall times (``seconds``). Ctrl-C writes the
 report of the episodes done so far (``"interrupted": true``) and exits with code 130; the suite
-holds only complete scenario folders. An ``--out`` that holds a ``report.json`` or a ``suite/``
-is refused: nothing is overwritten.
+holds only complete scenario folders (a chunk's files are written by this process only, as its
+episodes arrive). An ``--out`` that holds a ``report.json``, a ``suite/`` or a ``finetune/`` is
+refused: nothing is overwritten.
 """
 
 from __future__ import annotations
@@ -45,10 +53,12 @@ from marl_edit.config import ConfigError, to_dict
 from marl_edit.config.fields import check_int
 from marl_edit.jobs import checks
 from marl_edit.jobs.choices import RecordConfig, check_planner
-from marl_edit.record.policy import RecordMode, sanitise
+from marl_edit.record.policy import RecordingPolicy, RecordMode, sanitise
 
 BASE_CHUNK = 64
 """Base scenarios driven per batched rollout."""
+RANDOM = "random"
+"""``checkpoint`` value: a uniform-random editor (the baseline at the same rollout budget)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -63,15 +73,33 @@ class Config:
     """Stressed editing episodes."""
     seed: int = 0
     """Base draws, edit seeds and the policy's samples."""
-    out: str = "stress-out"
+    out: str | None = None
     """Output folder (``report.json``, ``report.md``, ``summary.png``, ``suite/``,
-    ``recordings/``); refused if it holds a report or a suite."""
+    ``recordings/``); refused if it holds a report or a suite. None: a new
+    ``recordings/stress/<YYYYmmdd-HHMMSS>/``."""
     checkpoint: str = "default"
-    """An editor checkpoint (``marl-edit train``), or ``default`` (the shipped editor)."""
+    """An editor checkpoint (``marl-edit train``), ``default`` (the shipped editor) or ``random``
+    (uniform-random edits in the shipped editor's env: the baseline)."""
     greedy: bool = False
     """The policy's mode instead of samples."""
+    budget: int | None = None
+    """Planner rollouts the whole run may use (base + fine-tuning + stressed episodes, one
+    rollout each); the stressed episodes are cut to fit. None: ``episodes`` decides."""
+    finetune: int = 0
+    """PPO iterations fine-tuning the editor on this planner and pool first (``marl-edit
+    train`` with ``init``; written to ``out/finetune``); 0: the editor as given."""
+    finetune_envs: int = 32
+    """Editing envs of the fine-tuning."""
     num_envs: int = 32
-    """Episodes run at once."""
+    """Episodes run at once: a chunk. Episode i belongs to chunk i // num_envs, whose draws are
+    seeded by (seed, chunk) alone: the numbers depend on seed and num_envs, not on workers."""
+    workers: int = 1
+    """Local processes running the chunks (1: this process)."""
+    ray: str | None = None
+    """Run the chunks as Ray tasks: ``local`` starts a local cluster of ``workers`` CPUs, an
+    address (``host:6379``, ``ray://host:10001``) joins a running one (``marl-edit[ray]``)."""
+    threads: int = 0
+    """torch CPU threads per process (0: torch's default here; its share per worker)."""
     worst: int = 5
     """Worst scenarios listed in the report."""
     device: str = "cpu"
@@ -85,7 +113,17 @@ class Config:
         check_int("num_envs", self.num_envs, 1)
         check_int("seed", self.seed, 0)
         check_int("worst", self.worst, 0)
-        if not str(self.out).strip():
+        check_int("finetune", self.finetune, 0)
+        check_int("finetune_envs", self.finetune_envs, 1)
+        check_int("workers", self.workers, 1)
+        check_int("threads", self.threads, 0)
+        if self.budget is not None:
+            check_int("budget", self.budget, 1)
+        if self.ray is not None and not str(self.ray).strip():
+            raise ConfigError("ray: give 'local' or a cluster address")
+        if self.checkpoint == RANDOM and self.finetune:
+            raise ConfigError("finetune: the random editor has no weights to fine-tune")
+        if self.out is not None and not str(self.out).strip():
             raise ConfigError("out: give a folder")
 
 
@@ -207,36 +245,49 @@ def realism(base, finals) -> dict:
 
 # ----------------------------------------------------------------------------- the job
 def run(cfg: Config) -> dict:
-    """Base rate, stressed episodes, suite and report (module docstring); returns the summary.
-    A KeyboardInterrupt writes the partial report, then propagates (the CLI exits 130)."""
+    """Base rate, optional fine-tuning, stressed episodes, suite and report (module docstring);
+    returns the summary. A KeyboardInterrupt writes the partial report, then propagates (the
+    CLI exits 130)."""
+    from marl_edit.jobs import generate
     from marl_edit.planners import load
 
     checks.require_device(cfg.device)
-    out = checks.writable("out", Path(cfg.out).expanduser(), folder=True)
-    for name in ("report.json", "suite"):
+    from marl_edit.env.recording import timestamp
+    from marl_edit.record.policy import default_folder
+
+    where = (
+        Path(cfg.out).expanduser() if cfg.out is not None else default_folder("stress", timestamp())
+    )
+    out = checks.writable("out", where, folder=True)
+    for name in ("report.json", "suite", "finetune"):
         if (out / name).exists():
             raise ConfigError(
                 f"out: {out / name} exists already; give a new folder (nothing is overwritten)"
             )
-    from marl_edit.jobs import generate
+    ray = _ray_module(cfg)  # a missing extra fails before anything runs
+    if cfg.threads:
+        import torch
 
-    rec = cfg.recording
+        torch.set_num_threads(cfg.threads)
     t0 = time.perf_counter()
-    env, actor, ck, spec = generate.build(
-        cfg.checkpoint,
+    # the probe: the pool, its traffic and the planner as the chunks will see them
+    env, _, ck, spec = generate.build(
+        _editor_file(cfg.checkpoint),
         cfg.scenarios,
-        min(cfg.num_envs, cfg.episodes),
+        1,
         cfg.seed,
         cfg.device,
         cfg.planner,
-        rec.policy,
-        rec.dir if rec.dir is not None else out / "recordings",
+        RecordingPolicy(),
+        None,
     )
     (out / "suite").mkdir(parents=True)
     state = _State(cfg, env, spec, out, t0, ck)
     try:
         state.run_base(load(spec, cfg.device))
-        state.run_stressed(actor)
+        if cfg.finetune:
+            state.run_finetune()
+        state.run_stressed(ray)
     except KeyboardInterrupt:
         state.interrupted = True
         state.write()
@@ -244,18 +295,56 @@ def run(cfg: Config) -> dict:
     return state.write()
 
 
+def _editor_file(checkpoint: str) -> str:
+    """The checkpoint whose env config (and, unless ``random``, actor) the episodes use."""
+    return "default" if checkpoint == RANDOM else checkpoint
+
+
+def _ray_module(cfg: Config):
+    """``ray`` when the run shards over a cluster, else None; a missing extra is one line."""
+    if cfg.ray is None:
+        return None
+    try:
+        import ray
+    except ImportError:
+        raise ConfigError(
+            "ray: the Ray extra is not installed; pip install 'marl-edit[ray]' (or drop --ray)"
+        ) from None
+    return ray
+
+
+def chunk_seed(seed: int, chunk: int) -> int:
+    """Seed of chunk ``chunk`` of a run seeded ``seed``: its env draws and policy samples."""
+    import numpy as np
+
+    return int(np.random.SeedSequence([seed, chunk]).generate_state(1, np.uint32)[0])
+
+
+def plan_chunks(episodes: int, size: int) -> list[tuple[int, int, int]]:
+    """(chunk, first episode, episodes) of a run: episode i is in chunk i // size."""
+    return [(j, s, min(size, episodes - s)) for j, s in enumerate(range(0, episodes, size))]
+
+
 class _State:
     """What a stress run has gathered so far (a partial run writes it as it stands)."""
 
     def __init__(self, cfg: Config, env, spec: str, out: Path, t0: float, ck: dict):
+        from marl_edit.edits.base import Op
+
         self.cfg, self.env, self.spec, self.out, self.t0, self.ck = cfg, env, spec, out, t0, ck
+        self.editor = cfg.checkpoint
+        """The editor the episodes run: ``cfg.checkpoint``, or the fine-tuned one."""
         self.base: list[dict] = []
-        self.episodes: list[dict] = []
-        self.finals: list = []
-        self.ops: dict[str, list[int]] = {}
+        self.episodes: dict[int, dict] = {}
+        self.finals: dict[int, object] = {}
+        self.ops: dict[str, list[int]] = {o.name.lower(): [0, 0] for o in Op}
         self.interrupted = False
-        self.seconds = {"base": 0.0, "stressed": 0.0}
-        self.rollouts = {"base": 0, "stressed": 0}
+        self.planned = 0
+        self.finetune: dict | None = None
+        self.seconds = {"base": 0.0, "finetune": 0.0, "stressed": 0.0}
+        self.rollouts = {"base": 0, "finetune": 0, "stressed": 0}
+        rec = cfg.recording
+        self.record_dir = Path(rec.dir if rec.dir is not None else out / "recordings")
 
     # ------------------------------------------------------------------------- phases
     def run_base(self, planner) -> None:
@@ -264,94 +353,133 @@ class _State:
         self.rollouts["base"] = len(self.base)
         self.seconds["base"] = round(time.perf_counter() - t, 2)
 
-    def run_stressed(self, actor) -> None:
-        import torch
+    def run_finetune(self) -> None:
+        """PPO on this planner and pool from the editor's weights (``marl-edit train`` with
+        ``init``); the episodes then use ``out/finetune/editor.pt``."""
+        from marl_edit.config import build as build_config
+        from marl_edit.jobs import train
+        from marl_edit.jobs.editor_weights import PolicyConfig
+        from marl_edit.jobs.generate import checkpoint_path
+
+        cfg = self.cfg
+        if cfg.checkpoint == RANDOM:
+            raise ConfigError("finetune: the random editor has no weights to fine-tune")
+        env_cfg = dataclasses.replace(
+            self.env.cfg, num_envs=cfg.finetune_envs, seed=cfg.seed, keep_logs=True
+        )
+        t = time.perf_counter()
+        s = train.run(
+            train.Config(
+                iterations=cfg.finetune,
+                planner=self.spec,
+                seed=cfg.seed,
+                save_interval=cfg.finetune,
+                output=str(self.out / "finetune"),
+                init=str(checkpoint_path(cfg.checkpoint)),
+                device=cfg.device,
+                progress=not cfg.quiet,
+                env=env_cfg,
+                policy=build_config(PolicyConfig, self.ck["policy"], "editor checkpoint: policy"),
+            )
+        )
+        self.seconds["finetune"] = round(time.perf_counter() - t, 2)
+        self.rollouts["finetune"] = int(sum(h["episodes"] for h in s["history"]))
+        self.editor = s["editor"]
+        self.finetune = {
+            "iterations": cfg.finetune,
+            "editor": self._rel(s["editor"]),
+            "tensorboard": self._rel(s["tensorboard"]),
+            "first": s["first"],
+            "last": s["last"],
+        }
+
+    def stressed_episodes(self) -> int:
+        """The episodes to run: ``episodes``, cut to what ``budget`` leaves."""
+        cfg = self.cfg
+        if cfg.budget is None:
+            return cfg.episodes
+        left = cfg.budget - self.rollouts["base"] - self.rollouts["finetune"]
+        if left < 1:
+            raise ConfigError(
+                f"budget: {cfg.budget} planner rollouts leave none for stressed episodes "
+                f"(base {self.rollouts['base']}, finetune {self.rollouts['finetune']})"
+            )
+        return min(cfg.episodes, left)
+
+    def tasks(self, ray_cluster: bool) -> list[dict]:
+        from marl_edit.jobs.generate import checkpoint_path
+
+        cfg = self.cfg
+        path = str(checkpoint_path(_editor_file(self.editor)))
+        blob = Path(path).read_bytes() if ray_cluster else None  # other nodes: no shared disk
+        threads = cfg.threads or max(1, _threads() // max(1, cfg.workers))
+        return [
+            {
+                "cfg": cfg,
+                "chunk": j,
+                "start": s,
+                "n": n,
+                "seed": chunk_seed(cfg.seed, j),
+                "checkpoint": path,
+                "checkpoint_bytes": blob,
+                "random": cfg.checkpoint == RANDOM,
+                "planner": self.spec,
+                "record_dir": str(self.record_dir),
+                "threads": threads if (cfg.workers > 1 or ray_cluster) else 0,
+            }
+            for j, s, n in plan_chunks(self.planned, cfg.num_envs)
+        ]
+
+    def run_stressed(self, ray) -> None:
         from tqdm import tqdm
 
-        from marl_edit.edits.base import Op
-        from marl_edit.jobs.editor_eval import actor_editor
-
-        self.ops = {o.name.lower(): [0, 0] for o in Op}
-        env, cfg = self.env, self.cfg
-        editor = actor_editor(actor, cfg.greedy)
-        g = torch.Generator().manual_seed(cfg.seed)
-        obs = env.get_observations()
-        returns = torch.zeros(env.num_envs, dtype=torch.float64)
+        cfg = self.cfg
+        self.planned = self.stressed_episodes()
+        tasks = self.tasks(ray is not None)
         t = time.perf_counter()
-        bar = tqdm(total=cfg.episodes, desc="stress", unit="ep", file=sys.stderr, disable=cfg.quiet)
+        bar = tqdm(total=self.planned, desc="stress", unit="ep", file=sys.stderr, disable=cfg.quiet)
         try:
-            while len(self.episodes) < cfg.episodes:
-                obs, reward, _, _ = env.step(editor(obs, g))
-                res = env.last_result
-                returns += reward.double()
-                self.rollouts["stressed"] += int(res.finished.numel())
-                for k, b in enumerate(res.finished.tolist()):
-                    if len(self.episodes) >= cfg.episodes:  # beyond N: not counted, not kept
-                        extra = env.last_recordings.get(b)
-                        if extra is not None:
-                            Path(extra).unlink(missing_ok=True)
-                        continue
-                    self._episode(res, k, b, float(returns[b]))
+            if ray is not None:
+                events = _on_ray(ray, cfg, tasks)
+            elif cfg.workers > 1:
+                events = _on_processes(cfg.workers, tasks)
+            else:
+                events = (e for task in tasks for e in iter_chunk(task))
+            for kind, value in events:
+                self.consume(kind, value)
+                if kind == "episode":
                     bar.update(1)
-                returns[res.finished] = 0.0
                 self.seconds["stressed"] = round(time.perf_counter() - t, 2)
         finally:
             bar.close()
             self.seconds["stressed"] = round(time.perf_counter() - t, 2)
 
-    def _episode(self, res, k: int, b: int, ret: float) -> None:
-        """Count finished row ``b`` (row ``k`` of the finals); write it to the suite if it failed."""
-        from marl_edit.edits.base import Op
-        from marl_edit.jobs.generate import suite_entry
-
-        env, i = self.env, len(self.episodes)
-        log = res.finished_logs[b]
-        final = res.final_scenario.index([k])
-        drive = res.final_rollout
-        row = {"episode": i, "base_id": log.base_id, "base_index": int(res.base_index[b])}
-        if drive is not None:
-            row.update(_drive_row(drive, k, final.dt))
-        else:  # use_collision off: no drive
-            row.update(collided=False, at_fault=False, invalid=False, first_collision=-1)
-            row.update(collided_with=0, contact="none", time_to_collision_s=None)
-        rec_file = env.last_recordings.get(b)
-        row.update(
-            n_safe_before=int(res.n_safe_base[b]),
-            n_safe_after=int(res.n_safe[b]),
-            edits=len(log.records),
-            accepted_edits=sum(bool(r.accepted) for r in log.records),
-            base_collided=self.base[row["base_index"]]["collided"] if self.base else None,
-            suite=None,
-            recording=self._rel(rec_file),
-        )
-        for r in log.records:
-            name = Op(r.op).name.lower() if 0 <= r.op < len(Op) else "invalid"
+    def consume(self, kind: str, value) -> None:
+        """One event of a chunk: ("rollouts", k) or ("episode", its row, files and final)."""
+        if kind == "rollouts":
+            self.rollouts["stressed"] += int(value)
+            return
+        ep = value
+        row = ep["row"]
+        i = row["episode"]
+        row["base_collided"] = self.base[row["base_index"]]["collided"] if self.base else None
+        for name, accepted in ep["ops"]:
             counts = self.ops.setdefault(name, [0, 0])
             counts[0] += 1
-            counts[1] += bool(r.accepted)
-        if row["collided"] and not row["invalid"]:
-            info = suite_entry(
-                env,
-                res,
-                b,
-                k,
-                planner=self.spec,
-                checkpoint=self._checkpoint(),
-                greedy=self.cfg.greedy,
-                ret=ret,
-                recording=rec_file,
-            )
-            info.update(episode=i, contact=row["contact"])
-            name = f"{i:04d}_{sanitise(log.base_id)}"
-            _write_scenario(self.out / "suite", name, info, log, final)
+            counts[1] += bool(accepted)
+        if ep["recording"] is not None:
+            name, data = ep["recording"]
+            self.record_dir.mkdir(parents=True, exist_ok=True)
+            from marl_edit.files import atomic_with
+
+            atomic_with(self.record_dir / name, lambda tmp: Path(tmp).write_bytes(data))
+            row["recording"] = self._rel(self.record_dir / name)
+        if ep["suite"] is not None:
+            name, files = ep["suite"]
+            _write_scenario(self.out / "suite", name, files)
             row["suite"] = f"suite/{name}"
-        self.finals.append(final)
-        self.episodes.append(row)
-
-    def _checkpoint(self) -> Path:
-        from marl_edit.jobs.generate import checkpoint_path
-
-        return checkpoint_path(self.cfg.checkpoint)
+        self.finals[i] = ep["final"]
+        self.episodes[i] = row
 
     def _rel(self, path) -> str | None:
         """``path`` relative to the out folder where it lies there (deterministic names)."""
@@ -365,9 +493,11 @@ class _State:
 
     # ------------------------------------------------------------------------- report
     def summary(self) -> dict:
+        from marl_edit.jobs.generate import checkpoint_path
         from marl_edit.scenario import Scenario
 
-        eps, cfg = self.episodes, self.cfg
+        cfg = self.cfg
+        eps = [self.episodes[i] for i in sorted(self.episodes)]
         fails = [e for e in eps if e["collided"] and not e["invalid"]]
         ttc = sorted(e["time_to_collision_s"] for e in fails)
         worst = sorted(
@@ -380,19 +510,23 @@ class _State:
             ),
         )[: cfg.worst]
         drawn = [self.base[e["base_index"]] for e in eps] if self.base else []
-        finals = Scenario.stack(self.finals) if self.finals else None
+        finals = Scenario.stack([self.finals[i] for i in sorted(self.finals)]) if eps else None
         pool = self.env.core.pool
+        random_editor = cfg.checkpoint == RANDOM
         return {
             "interrupted": self.interrupted,
             "planner": self.spec,
-            "checkpoint": str(self._checkpoint()),
-            "trained_iterations": self.ck["iteration"],
+            "editor": RANDOM if random_editor else "trained",
+            "checkpoint": str(checkpoint_path(_editor_file(cfg.checkpoint))),
+            "trained_iterations": None if random_editor else self.ck["iteration"],
+            "finetune": self.finetune,
             "pool": str(self.env.cfg.pool_spec),
             "pool_size": pool.size,
             "traffic": self.env.core.traffic.value,
             "greedy": cfg.greedy,
             "seed": cfg.seed,
             "episodes_requested": cfg.episodes,
+            "episodes_planned": self.planned,
             "episodes": len(eps),
             "invalid_episodes": sum(e["invalid"] for e in eps),
             "stressed": rates(eps),
@@ -410,14 +544,26 @@ class _State:
             "mean_edits": _rate(sum(e["edits"] for e in eps), len(eps)),
             "realism": realism(pool.scenarios, finals),
             "operations": {k: {"chosen": c, "accepted": a} for k, (c, a) in self.ops.items()},
-            "planner_rollouts": {**self.rollouts, "total": sum(self.rollouts.values())},
+            "planner_rollouts": {
+                **self.rollouts,
+                "total": sum(self.rollouts.values()),
+                "budget": cfg.budget,
+            },
             "worst": [_worst_row(e) for e in worst],
             "suite": "suite",
             "suite_scenarios": len(fails),
             "recordings": [e["recording"] for e in eps if e["recording"]],
             "episode_rows": eps,
+            "scale_out": {
+                "workers": cfg.workers,
+                "ray": cfg.ray,
+                "chunks": len(plan_chunks(self.planned, cfg.num_envs)) if self.planned else 0,
+            },
             "out": str(self.out),
-            "seconds": {**self.seconds, "total": round(time.perf_counter() - self.t0, 2)},
+            "seconds": {
+                **self.seconds,
+                "total": round(time.perf_counter() - self.t0, 2),
+            },
             "config": to_dict(cfg),
         }
 
@@ -436,6 +582,190 @@ class _State:
         return s
 
 
+# ----------------------------------------------------------------------------- chunks
+def _threads() -> int:
+    import torch
+
+    return torch.get_num_threads()
+
+
+def iter_chunk(task: dict):
+    """Run one chunk: ``task["n"]`` editing episodes, one per env row, seeded by the chunk's
+    seed alone. Yields ("rollouts", k) per env step (the planner drives of the step) and
+    ("episode", {...}) per finished episode: its report row, edit operations, final scenario,
+    suite files and recording bytes. Nothing is written outside a temporary folder: the caller
+    (this process, a worker's parent or a Ray driver) writes what it keeps.
+
+    A row whose episode is done makes refused edits (meta-action -1) until the chunk ends: it
+    can only end again ``max_edits`` steps after its reset, later than every first episode, so
+    no planner drive is spent on an episode beyond the chunk."""
+    import tempfile
+
+    import torch
+
+    from marl_edit.edits.action import NUM_PARAMS
+    from marl_edit.jobs import generate
+    from marl_edit.jobs.editor_eval import actor_editor, random_editor
+
+    cfg, n, start = task["cfg"], task["n"], task["start"]
+    if task["threads"]:
+        torch.set_num_threads(task["threads"])
+    with tempfile.TemporaryDirectory(prefix="marl-edit-stress-") as tmp:
+        tmp = Path(tmp)
+        ckpt = task["checkpoint"]
+        if task["checkpoint_bytes"] is not None:
+            ckpt = str(tmp / "editor.pt")
+            Path(ckpt).write_bytes(task["checkpoint_bytes"])
+        rec = cfg.recording
+        env, actor, _, spec = generate.build(
+            ckpt,
+            cfg.scenarios,
+            n,
+            task["seed"],
+            cfg.device,
+            task["planner"],
+            rec.policy,
+            tmp / "recordings",
+        )
+        env.episodes_finished = start
+        editor = random_editor(NUM_PARAMS) if task["random"] else actor_editor(actor, cfg.greedy)
+        g = torch.Generator().manual_seed(task["seed"])
+        obs = env.get_observations()
+        done = torch.zeros(n, dtype=torch.bool)
+        returns = torch.zeros(n, dtype=torch.float64)
+        got = 0
+        while got < n:
+            act = editor(obs, g).clone()  # a normal tensor (the actor answers in inference mode)
+            act[done.to(act.device), 0] = -1.0
+            obs, reward, _, _ = env.step(act)
+            res = env.last_result
+            returns += reward.double().cpu()
+            rows = res.finished.tolist()
+            yield ("rollouts", len(rows) if res.final_rollout is not None else 0)
+            for k, b in enumerate(rows):
+                if done[b]:  # cannot happen (docstring); a wrong count is worse than a stop
+                    raise RuntimeError(f"stress chunk {task['chunk']}: row {b} ended twice")
+                yield (
+                    "episode",
+                    _episode(task, env, res, k, b, start + got + k, float(returns[b]), tmp),
+                )
+                done[b] = True
+                returns[b] = 0.0
+            got += len(rows)
+
+
+def _episode(task: dict, env, res, k: int, b: int, i: int, ret: float, scratch: Path) -> dict:
+    """Episode ``i`` (finished row ``b``, row ``k`` of the finals) as plain data (``scratch``:
+    a private folder for the scenario file's bytes)."""
+    from marl_edit.edits.base import Op
+    from marl_edit.jobs.generate import suite_entry
+    from marl_edit.scenario import io as scenario_io
+
+    cfg = task["cfg"]
+    log = res.finished_logs[b]
+    final = res.final_scenario.index([k]).to("cpu")
+    drive = res.final_rollout
+    row = {"episode": i, "base_id": log.base_id, "base_index": int(res.base_index[b])}
+    if drive is not None:
+        row.update(_drive_row(drive, k, final.dt))
+    else:  # use_collision off: no drive
+        row.update(collided=False, at_fault=False, invalid=False, first_collision=-1)
+        row.update(collided_with=0, contact="none", time_to_collision_s=None)
+    rec_file = env.last_recordings.get(b)
+    final_rec = Path(task["record_dir"]) / rec_file.name if rec_file is not None else None
+    row.update(
+        n_safe_before=int(res.n_safe_base[b]),
+        n_safe_after=int(res.n_safe[b]),
+        edits=len(log.records),
+        accepted_edits=sum(bool(r.accepted) for r in log.records),
+        base_collided=None,
+        suite=None,
+        recording=None,
+    )
+    ops = [
+        (Op(r.op).name.lower() if 0 <= r.op < len(Op) else "invalid", bool(r.accepted))
+        for r in log.records
+    ]
+    suite = None
+    if row["collided"] and not row["invalid"]:
+        info = suite_entry(
+            env,
+            res,
+            b,
+            k,
+            planner=task["planner"],
+            checkpoint=RANDOM if task["random"] else task["checkpoint"],
+            greedy=cfg.greedy,
+            ret=ret,
+            recording=final_rec,
+        )
+        info.update(episode=i, contact=row["contact"])
+        scn = scratch / f"{i}.scn.safetensors"
+        scenario_io.save(final, scn)
+        files = {
+            "edit_log.json": log.to_json().encode(),
+            "final.scn.safetensors": scn.read_bytes(),
+            "scenario.json": json.dumps(info, indent=1).encode(),
+        }
+        scn.unlink()
+        suite = (f"{i:04d}_{sanitise(log.base_id)}", files)
+    recording = (rec_file.name, rec_file.read_bytes()) if rec_file is not None else None
+    return {"row": row, "ops": ops, "final": final, "suite": suite, "recording": recording}
+
+
+def _init_worker() -> None:
+    """A worker process: Ctrl-C is the parent's to handle (it terminates the pool)."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _chunk_events(task: dict) -> list:
+    """All events of one chunk (what a worker process or a Ray task returns)."""
+    return list(iter_chunk(task))
+
+
+def _on_processes(workers: int, tasks: list[dict]):
+    """The chunks' events from ``workers`` local processes, chunk by chunk as they finish."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")  # no forked torch / OpenMP state
+    pool = ctx.Pool(min(workers, len(tasks)) or 1, initializer=_init_worker)
+    try:
+        for events in pool.imap_unordered(_chunk_events, tasks):
+            yield from events
+        pool.close()
+    finally:
+        pool.terminate()
+        pool.join()
+
+
+def _on_ray(ray, cfg: Config, tasks: list[dict]):
+    """The chunks' events from Ray tasks (one CPU each), chunk by chunk as they finish, on a
+    local cluster started here (``cfg.ray == "local"``, ``cfg.workers`` CPUs) or the cluster
+    at ``cfg.ray``."""
+    started = not ray.is_initialized()
+    if started:
+        kwargs = {"include_dashboard": False, "log_to_driver": False}
+        if cfg.ray == "local":
+            ray.init(num_cpus=cfg.workers, **kwargs)
+        else:
+            ray.init(address=cfg.ray, **kwargs)
+    try:
+        remote = ray.remote(num_cpus=1)(_chunk_events)
+        refs = [remote.remote(t) for t in tasks]
+        while refs:
+            ready, refs = ray.wait(refs, num_returns=1)
+            yield from ray.get(ready[0])
+    except KeyboardInterrupt:
+        for ref in refs:
+            ray.cancel(ref, force=True)
+        raise
+    finally:
+        if started:
+            ray.shutdown()
+
+
 def _median(xs: list[float]) -> float:
     n = len(xs)
     return xs[n // 2] if n % 2 else (xs[n // 2 - 1] + xs[n // 2]) / 2
@@ -447,18 +777,17 @@ def _worst_row(e: dict) -> dict:
     return {k: e[k] for k in keys}
 
 
-def _write_scenario(suite: Path, name: str, info: dict, log, final) -> None:
-    """One suite folder in ``marl-edit generate``'s format, written under a hidden name and
-    renamed into place: an interrupted write leaves no partial scenario folder."""
-    from marl_edit.files import atomic_text
-    from marl_edit.scenario import io as scenario_io
+def _write_scenario(suite: Path, name: str, files: dict[str, bytes]) -> None:
+    """One suite folder in ``marl-edit generate``'s format (``files``: name -> bytes), written
+    under a hidden name and renamed into place: an interrupted write leaves no partial
+    scenario folder."""
+    from marl_edit.files import atomic_with
 
     tmp = suite / f".{name}.partial"
     try:
         tmp.mkdir()
-        atomic_text(tmp / "edit_log.json", log.to_json())
-        scenario_io.save(final, tmp / "final.scn.safetensors")
-        atomic_text(tmp / "scenario.json", json.dumps(info, indent=1))
+        for fname, data in files.items():
+            atomic_with(tmp / fname, lambda t, data=data: Path(t).write_bytes(data))
         tmp.rename(suite / name)
     finally:
         if tmp.exists():
@@ -473,13 +802,21 @@ def _fmt_rate(r: dict, key: str) -> str:
     return f"{rate:.3f} ({ci[0]:.3f}-{ci[1]:.3f})"
 
 
+def _editor_line(s: dict) -> str:
+    if s["editor"] == RANDOM:
+        return "Editor: uniform-random edits (the baseline)"
+    line = f"Editor `{s['checkpoint']}` ({s['trained_iterations'] + 1} iterations trained"
+    if s["finetune"]:
+        line += f", fine-tuned {s['finetune']['iterations']} on this planner: `{s['finetune']['editor']}`"
+    return line + (", greedy)" if s["greedy"] else ")")
+
+
 def markdown(s: dict) -> str:
     """``report.md``: the summary as Markdown tables."""
     lines = [
         f"# marl-edit stress: {s['planner']} on {s['pool']}",
         "",
-        f"Editor `{s['checkpoint']}` ({s['trained_iterations'] + 1} iterations trained"
-        f"{', greedy' if s['greedy'] else ''}), traffic `{s['traffic']}`, seed {s['seed']}: "
+        f"{_editor_line(s)}, traffic `{s['traffic']}`, seed {s['seed']}: "
         f"{s['episodes']} / {s['episodes_requested']} stressed episodes"
         f"{' (INTERRUPTED: partial report)' if s['interrupted'] else ''}, "
         f"{s['base']['drives']} base scenarios.",
@@ -563,8 +900,16 @@ def markdown(s: dict) -> str:
         "## Cost",
         "",
         f"- planner rollouts: {pr['total']} ({pr['stressed']} stressed episodes driven, "
-        f"{pr['base']} base)",
-        f"- wall time [s]: {sec['total']} (base {sec['base']}, stressed {sec['stressed']})",
+        f"{pr['base']} base, {pr['finetune']} fine-tuning)"
+        + (f" of a budget of {pr['budget']}" if pr["budget"] is not None else ""),
+        f"- {s['scale_out']['chunks']} chunks on "
+        + (
+            f"Ray ({s['scale_out']['ray']})"
+            if s["scale_out"]["ray"]
+            else f"{s['scale_out']['workers']} process(es)"
+        ),
+        f"- wall time [s]: {sec['total']} (base {sec['base']}, fine-tuning {sec['finetune']}, "
+        f"stressed {sec['stressed']})",
         f"- suite: {s['suite_scenarios']} scenarios in `suite/` (`marl-edit replay {s['out']}`); "
         f"{len(s['recordings'])} recordings",
         "",

@@ -139,3 +139,103 @@ def test_ctrl_c_leaves_a_valid_partial_report(tmp_path, monkeypatch, capsys):
         capsys.readouterr()
         assert main(["replay", str(out), "--json"]) == 0
         assert json.loads(capsys.readouterr().out)["all_reproduced"] is True
+
+
+def scale_free(s: dict) -> dict:
+    """The numbers of a report, without what says where and how it ran."""
+    return {k: v for k, v in numbers(s).items() if k != "scale_out"}
+
+
+@pytest.fixture(scope="module")
+def run_chunks(tmp_path_factory):
+    """12 episodes in 3 chunks of 4, in this process."""
+    out = tmp_path_factory.mktemp("stress") / "c"
+    assert main(stress(out, "--episodes", "12", "--num-envs", "4")) == 0
+    return out
+
+
+def test_two_worker_processes_give_the_one_process_report(run_chunks, tmp_path):
+    out = tmp_path / "w2"
+    assert main(stress(out, "--episodes", "12", "--num-envs", "4", "--workers", "2")) == 0
+    a = json.loads((run_chunks / "report.json").read_text())
+    b = json.loads((out / "report.json").read_text())
+    assert b["scale_out"] == {"workers": 2, "ray": None, "chunks": 3}
+    assert scale_free(a) == scale_free(b)
+    assert a["planner_rollouts"]["stressed"] == 12  # one drive per episode, none wasted
+    names = sorted(p.name for p in (run_chunks / "suite").iterdir())
+    assert names == sorted(p.name for p in (out / "suite").iterdir()) and names
+    from safetensors.torch import load_file
+
+    for n in names:
+        a_dir, b_dir = run_chunks / "suite" / n, out / "suite" / n
+        assert (a_dir / "edit_log.json").read_bytes() == (b_dir / "edit_log.json").read_bytes()
+        ta = load_file(a_dir / "final.scn.safetensors")  # (the header's key order may differ)
+        tb = load_file(b_dir / "final.scn.safetensors")
+        assert ta.keys() == tb.keys() and all(torch.equal(ta[k], tb[k]) for k in ta)
+    assert sorted(p.name for p in (out / "recordings").iterdir()) == sorted(
+        p.name for p in (run_chunks / "recordings").iterdir()
+    )
+
+
+def test_a_two_worker_local_ray_gives_the_one_process_report(run_chunks, tmp_path, capsys):
+    pytest.importorskip("ray", reason="the marl-edit[ray] extra is not installed")
+    out = tmp_path / "ray"
+    argv = stress(out, "--episodes", "12", "--num-envs", "4", "--workers", "2", "--ray", "local")
+    assert main(argv) == 0
+    a = json.loads((run_chunks / "report.json").read_text())
+    b = json.loads((out / "report.json").read_text())
+    assert b["scale_out"] == {"workers": 2, "ray": "local", "chunks": 3}
+    assert scale_free(a) == scale_free(b)
+    capsys.readouterr()
+    assert main(["replay", str(out), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["all_reproduced"] is True
+
+
+def test_without_the_ray_extra_ray_is_one_line(tmp_path, monkeypatch, capsys):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "ray", None)  # import ray -> ImportError
+    out = tmp_path / "r"
+    assert main(stress(out, "--episodes", "2", "--ray", "local")) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "marl-edit[ray]" in err[0]
+    assert not (out / "report.json").exists()
+
+
+def test_a_budget_caps_the_planner_rollouts(tmp_path, capsys):
+    out = tmp_path / "b"
+    assert main(stress(out, "--episodes", "50", "--num-envs", "4", "--budget", "70")) == 0
+    s = json.loads(capsys.readouterr().out)
+    pr = s["planner_rollouts"]
+    assert pr["base"] == s["pool_size"] == 64 and pr["budget"] == 70
+    assert s["episodes"] == s["episodes_planned"] == 6 and pr["total"] == 70
+    assert main(stress(tmp_path / "b2", "--budget", "10")) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "budget" in err[0] and "base 64" in err[0]
+
+
+def test_the_random_editor_baseline_runs_in_the_same_env(tmp_path, capsys):
+    out = tmp_path / "rand"
+    assert main(stress(out, "--episodes", "8", "--num-envs", "4", "--checkpoint", "random")) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s["editor"] == "random" and s["trained_iterations"] is None and s["episodes"] == 8
+    assert s["pool"] == "highway" and s["planner_rollouts"]["stressed"] == 8
+    assert "uniform-random" in (out / "report.md").read_text()
+    assert main(stress(tmp_path / "r2", "--checkpoint", "random", "--finetune", "2")) == 2
+    assert "random editor" in capsys.readouterr().err
+
+
+def test_finetune_trains_on_this_planner_and_counts_its_rollouts(tmp_path, capsys):
+    out = tmp_path / "ft"
+    argv = stress(out, "--episodes", "4", "--num-envs", "4", "--finetune", "1")
+    assert main([*argv, "--finetune-envs", "4"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    ft = s["finetune"]
+    assert ft["iterations"] == 1 and (out / ft["editor"]).is_file()
+    ck = torch.load(out / ft["editor"], weights_only=True)
+    assert ck["iteration"] == 0 and ck["planner"] == "idm"
+    assert s["planner_rollouts"]["finetune"] == ft["last"]["episodes"] > 0
+    assert s["planner_rollouts"]["total"] == 64 + s["planner_rollouts"]["finetune"] + 4
+    if s["suite_scenarios"]:
+        assert main(["replay", str(out), "--json"]) == 0
+        assert json.loads(capsys.readouterr().out)["all_reproduced"] is True
