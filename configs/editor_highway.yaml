@@ -1,5 +1,12 @@
 # marl-edit train: the editor learns (rsl-rl PPO) on the highway-env highway pool, IDM planner frozen.
-iterations: 80
+# Stage 2 of the shipped editor: it starts from stage 1 (configs/editor_highway_explore.yaml,
+# which learns where IDM is vulnerable without the solvability rules) and keeps only failures
+# the AV could have avoided: no parked car inside its stopping distance, no collision reward
+# without a safe anchor, no perturbed car off the road (the defaults below).
+#   marl-edit train --config configs/editor_highway_explore.yaml output=OUT1
+#   marl-edit train --config configs/editor_highway.yaml init=OUT1/editor.pt --install
+iterations: 60
+init: null              # stage 1's editor.pt (give init=...); null starts from scratch
 planner: idm
 seed: 0
 save_interval: 25
@@ -17,6 +24,8 @@ env:
   seed: 0
   edits:
     enabled: [0, 1, 2, 3, 4]   # PERTURB, ADD, RECONFIGURE, UNDRIVABLE, TERMINATE
+    perturb: {check_road: true}    # an edited car must stay on the road where its log did
+    undrivable: {av_brake: 7.0}    # no parked car inside the AV's 0.7 g stopping distance
   reward:
     w_plaus: 0.1           # per edit: 6 plausible edits must not outweigh one collision
     r_ok: 0.1
@@ -24,6 +33,7 @@ env:
     w_commonsense: 0.5
     w_risk: 1.0
     w_col: 2.0             # the at-fault collision of the final drive: the goal
+    col_if_solvable: true  # ... only where some anchor stayed safe (the AV could have avoided it)
     use_plausibility: true
     use_risk: true
     use_collision: true

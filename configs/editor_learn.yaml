@@ -12,6 +12,8 @@ env:
   reward:
     use_collision: false   # the final rollout is the slow term; the test compares the risk term
     use_plausibility: false
+    r_ok: 0.0              # the risk term alone: the editor learns what the test measures
+    r_bad: 0.0
 ppo:
   num_steps_per_env: 8
   num_learning_epochs: 2

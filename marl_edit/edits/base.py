@@ -59,6 +59,9 @@ class Reason(enum.IntEnum):
     """The selected agent is not a vehicle (a pedestrian, a static object)."""
     TERMINATED = 12
     """The episode already ended; nothing is edited."""
+    IN_STOPPING_DISTANCE = 13
+    """Undrivable: the box lies in the AV's path nearer than it can stop (braking at
+    ``UndrivableConfig.av_brake`` from its speed at t_now): a crash nobody could avoid."""
 
 
 @dataclasses.dataclass(frozen=True)

@@ -50,13 +50,14 @@ controls meet the logged history, or where a clamp starts) overshoots by up to ~
 and the heading it differentiates is psi + beta, which moves when the steer does. As a safety net
 (``check_rule``) the rule itself is run on the agent's edited track and on its log: a step it
 flags on the edit but not on the log rejects the row (KINEMATIC_LIMIT; 4 % of random parameter
-draws on the NGSIM windows above, none on smooth tracks). ``seed``, ``geometry`` and ``model``
-are not used (the edit is deterministic and needs no map).
+draws on the NGSIM windows above, none on smooth tracks). ``seed`` and ``model`` are not used
+(the edit is deterministic); the map serves only ``check_road``.
 
 Checks, first failing reason per row: BAD_NUMBER, BAD_INDEX / AV_SELECTED / EMPTY_SLOT
 (:func:`~marl_edit.edits.base.check_pointer`), NOT_VEHICLE, EMPTY_SLOT again where the agent is
 not valid at t_now (it is not in the scene "now": there is no start state to integrate from),
-KINEMATIC_LIMIT. A rejected row is its input row bit for bit.
+KINEMATIC_LIMIT, OFF_ROAD (``check_road``: the edited box leaves the drivable area at a step
+where the logged one did not). A rejected row is its input row bit for bit.
 """
 
 from __future__ import annotations
@@ -102,6 +103,10 @@ class PerturbConfig:
     """Logged steps shorter than this keep the wheels straight: their direction is noise [m]."""
     check_rule: bool = True
     """Reject (KINEMATIC_LIMIT) an edit the rule flags at a step where it does not flag the log."""
+    check_road: bool = True
+    """Reject (OFF_ROAD) an edit whose box leaves the drivable area (a corner beyond
+    ``geometry.lanes.OFFROAD_MARGIN``) at a future step where the logged box is on it: a car
+    driven off the road is neither plausible nor the planner's problem."""
 
     def __post_init__(self):
         name = type(self).__name__
@@ -119,8 +124,9 @@ class PerturbConfig:
             f"{name}.limits.min_speed_for_steer", lim.min_speed_for_steer, low=0.0, strict=False
         )
         check_number(f"{name}.min_move", self.min_move, low=0.0, strict=False)
-        if not isinstance(self.check_rule, bool):
-            raise ConfigError(f"{name}.check_rule must be a bool, got {self.check_rule!r}")
+        for f in ("check_rule", "check_road"):
+            if not isinstance(getattr(self, f), bool):
+                raise ConfigError(f"{name}.{f} must be a bool, got {getattr(self, f)!r}")
 
 
 def logged_path(
@@ -258,9 +264,10 @@ def apply(
 ) -> EditResult:
     """Perturb agent ``agent[b]``'s future in each row (module docstring).
 
-    agent [B] long, params [B, NUM_PARAMS]; ``seed``, ``geometry`` and ``model`` are not used.
+    agent [B] long, params [B, NUM_PARAMS]; ``seed`` and ``model`` are not used; ``geometry``
+    (the rows' lanes, built from the scenario if None) serves ``check_road``.
     """
-    del seed, geometry, model
+    del seed, model
     sc = scenario
     B, N, T = sc.agent_valid.shape
     t0, dev, dtype = sc.t_now, sc.device, sc.dtype
@@ -323,4 +330,12 @@ def apply(
     if cfg.check_rule:
         bad = new_infeasible_steps(edited, sc, idx, lim).any(-1)
         reason = base.first_reason(reason, base.code(bad, Reason.KINEMATIC_LIMIT))
+    if cfg.check_road and sc.lane_valid.any():
+        geom = geometry if geometry is not None else L.LaneGeometry.from_scenario(sc)
+        margin = L.OFFROAD_MARGIN
+        off_new = L.boxes_off_road(geom, edited.agent_box[ar, idx, t0 + 1 :], margin)  # [B, F]
+        off_old = L.boxes_off_road(geom, sc.agent_box[ar, idx, t0 + 1 :], margin)
+        on_old = sc.agent_valid[ar, idx, t0 + 1 :] & ~off_old  # logged, and on the road
+        left = (off_new & on_old).any(-1)
+        reason = base.first_reason(reason, base.code(left, Reason.OFF_ROAD))
     return base.result(sc, edited, reason, idx)

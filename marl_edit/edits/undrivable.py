@@ -12,7 +12,10 @@ order of :data:`PARAM_NAMES`:
 
 The AV's lane is :func:`~marl_edit.edits.add_agent.av_lane`. Checks, first failing reason per
 row: BAD_NUMBER, NO_FREE_SLOT (every region slot taken), NO_LANE (the scenario has no lane),
-START_OVERLAP (the box overlaps an agent valid at t_now, the AV included). The box is not
+START_OVERLAP (the box overlaps an agent valid at t_now, the AV included), IN_STOPPING_DISTANCE
+(the box overlaps the AV's straight stopping path: its box swept along its heading over
+v^2 / (2 av_brake) from its speed v at t_now; a parked car the AV could not stop for is neither
+plausible nor a failure of the planner). The box is not
 checked against the drivable area or other regions, nor against agents' later steps (blocking a
 car's logged path is what the op is for). ``EditResult.agent`` is -1 in every row.
 """
@@ -51,12 +54,15 @@ class UndrivableConfig:
     """Largest |lateral offset| from the AV's lane centre [m]."""
     max_heading: float = 0.3
     """Largest |heading offset| from the lane heading [rad]."""
+    av_brake: float = 7.0
+    """Deceleration [m/s^2] of the stopping-distance check (0.7 g, an emergency stop on a dry
+    road); 0 switches the check off."""
 
     def __post_init__(self):
         name = type(self).__name__
         for f in ("length", "width"):
             check_number(f"{name}.{f}", getattr(self, f), low=0.0)
-        for f in ("max_behind", "max_ahead", "max_lat", "max_heading"):
+        for f in ("max_behind", "max_ahead", "max_lat", "max_heading", "av_brake"):
             check_number(f"{name}.{f}", getattr(self, f), low=0.0, strict=False)
 
 
@@ -108,11 +114,30 @@ def apply(
 
     hit = overlap_with(box, sc.agent_box[:, :, t0], sc.agent_valid[:, :, t0])[:, 0].any(-1)
     r_overlap = torch.where(hit, torch.full_like(none, Reason.START_OVERLAP), ok)
+    r_stop = ok
+    if cfg.av_brake > 0:
+        path = stopping_path(sc, cfg.av_brake)  # [B, 1, 5]
+        blocked = overlap_with(box, path, sc.agent_valid[:, base.AV, t0, None])[:, 0, 0]
+        r_stop = torch.where(blocked, torch.full_like(none, Reason.IN_STOPPING_DISTANCE), ok)
 
     m = torch.arange(sc.region_valid.shape[1], device=sc.device)[None] == slot[:, None]  # [B, R]
     edited = sc.replace(
         region_box=torch.where(m[..., None], box.to(sc.region_box.dtype), sc.region_box),
         region_valid=sc.region_valid | m,
     )
-    reason = base.first_reason(r_bad, r_slot, r_lane, r_overlap)
+    reason = base.first_reason(r_bad, r_slot, r_lane, r_overlap, r_stop)
     return base.result(sc, edited, reason, none)
+
+
+def stopping_path(sc: Scenario, brake: float) -> torch.Tensor:
+    """The AV's box swept straight along its heading over its stopping distance
+    v^2 / (2 brake) from t_now (v = its speed then, >= 0). [B] -> boxes [B, 1, 5]."""
+    t0 = sc.t_now
+    xy = sc.agent_xy[:, base.AV, t0]
+    yaw = sc.agent_yaw[:, base.AV, t0]
+    v = sc.agent_speed[:, base.AV, t0].clamp(min=0.0)
+    length, width = sc.agent_size[:, base.AV, 0], sc.agent_size[:, base.AV, 1]
+    d = v * v / (2.0 * brake)
+    heading = torch.stack([torch.cos(yaw), torch.sin(yaw)], -1)
+    centre = xy + heading * (0.5 * d)[:, None]
+    return torch.stack([centre[:, 0], centre[:, 1], yaw, length + d, width], -1)[:, None]

@@ -97,6 +97,10 @@ class RewardConfig:
     """Weight of the anchor risk reward (:func:`marl_edit.risk.reward`, in [-1, 1])."""
     w_col: float = 1.0
     """Weight of the planner's at-fault collision (1 if it collided at fault) in the closed loop."""
+    col_if_solvable: bool = True
+    """The collision term counts only where some anchor stayed safe (n_safe > 0; without the
+    risk model every scene counts): a crash the AV could not have avoided is not a failure the
+    editor found, it is the penalised unsolvable case."""
     use_plausibility: bool = True
     use_risk: bool = True
     use_collision: bool = True
@@ -107,7 +111,7 @@ class RewardConfig:
     def __post_init__(self):
         for f in ("w_plaus", "r_ok", "r_bad", "w_commonsense", "w_risk", "w_col"):
             check_number(f"RewardConfig.{f}", getattr(self, f), low=0.0, strict=False)
-        for f in ("use_plausibility", "use_risk", "use_collision"):
+        for f in ("use_plausibility", "use_risk", "use_collision", "col_if_solvable"):
             if not isinstance(getattr(self, f), bool):
                 raise ConfigError(f"RewardConfig.{f} must be a bool, got {getattr(self, f)!r}")
         if not isinstance(self.model, ModelKind):

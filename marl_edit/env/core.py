@@ -16,7 +16,8 @@ reported separately in :attr:`StepResult.terms`:
                    on accepted Add rows, else 0
     risk         = w_risk * risk.reward(AnchorRisk(edited scenario))       on finishing rows
     collision    = w_col * [the planner collides at fault in a closed-loop ``sim.rollout`` of
-                   the edited scenario]                                     on finishing rows
+                   the edited scenario] * [n_safe > 0, with ``col_if_solvable`` and the risk
+                   model: an unavoidable crash earns nothing]               on finishing rows
                    (0 on an *invalid* drive: the planner failed, a plug-in's exception, wrong
                    shape or non-finite action, and drove on braking; ``StepResult.invalid``)
     reward       = the sum of the terms
@@ -336,7 +337,8 @@ class EditorCore:
                 invalid[finished] = out.invalid
                 collided[finished] = out.collided & valid
                 at_fault[finished] = out.collided_at_fault & valid
-                terms["collision"] = rc.w_col * at_fault.float()
+                counted = at_fault & (n_safe != 0) if rc.col_if_solvable else at_fault
+                terms["collision"] = rc.w_col * counted.float()
         reward = sum(terms.values())
 
         step = StepResult(

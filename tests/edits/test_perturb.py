@@ -48,7 +48,11 @@ def scene(dtype: torch.dtype = torch.float32) -> Scenario:
     return sc.replace(agent_xy=xy, agent_yaw=yaw, agent_speed=v).to(dtype=dtype).validate()
 
 
-def run(sc: Scenario, agent, params, cfg: P.PerturbConfig = P.PerturbConfig()):
+MECHANICS = P.PerturbConfig(check_road=False)
+"""The mechanics tests steer cars anywhere (the road check has its own test)."""
+
+
+def run(sc: Scenario, agent, params, cfg: P.PerturbConfig = MECHANICS):
     b = sc.batch_size
     agent = torch.as_tensor(agent, dtype=torch.long).expand(b)
     params = torch.as_tensor(params, dtype=torch.float32).expand(b, P.NUM_PARAMS)
@@ -137,14 +141,14 @@ def test_random_perturbations_never_break_the_limits():
     params = torch.rand(n, P.NUM_PARAMS, generator=g) * 2 - 1
     big = sc.index([0] * n)
     # by construction: without the safety net, still nothing new for the rule to flag
-    cfg = P.PerturbConfig(check_rule=False)
+    cfg = P.PerturbConfig(check_rule=False, check_road=False)
     res = P.apply(big, agent, params, cfg, seed=torch.arange(n))
     out = res.scenario.validate()
     assert res.accepted.all()
     assert not P.new_infeasible_steps(out, big, agent, cfg.limits).any()
     assert not kinematic_infeasibility(out).any.any()  # the log is clean, so is the edit
     # ... so the safety net rejects none of them
-    assert P.apply(big, agent, params, seed=torch.arange(n)).accepted.all()
+    assert P.apply(big, agent, params, MECHANICS, seed=torch.arange(n)).accepted.all()
     # only the selected agent's future changed; it is valid over the whole future
     edited = torch.arange(sc.num_agents)[None] == agent[:, None]  # [n, N]
     for name in ("agent_xy", "agent_yaw", "agent_speed", "agent_valid"):
@@ -234,9 +238,9 @@ def test_row_in_a_batch_equals_the_row_alone():
     agent = torch.tensor([1, 0, 2, 3, 4, 5, PEDESTRIAN])
     params = torch.rand(n, P.NUM_PARAMS, generator=g) * 2 - 1
     params[3, 1] = math.nan
-    res = P.apply(big, agent, params, seed=torch.arange(n))
+    res = P.apply(big, agent, params, MECHANICS, seed=torch.arange(n))
     for b in range(n):
-        one = P.apply(sc, agent[b : b + 1], params[b : b + 1], seed=torch.tensor([b]))
+        one = P.apply(sc, agent[b : b + 1], params[b : b + 1], MECHANICS, seed=torch.tensor([b]))
         assert same(res.scenario.index([b]), one.scenario), b
         assert res.reason[b] == one.reason[0]
     assert res.reason.tolist() == [0, Reason.AV_SELECTED, 0, Reason.BAD_NUMBER, 0, 0, 11]
@@ -253,3 +257,14 @@ def test_edit_moves_with_the_frame():
         moved = run(world, agent, params).scenario
         assert (local.agent_xy - moved.agent_xy).abs().max().item() < 1e-6
         assert (local.agent_speed - moved.agent_speed).abs().max().item() < 1e-9
+
+
+def test_a_car_steered_off_the_road_is_rejected_but_a_lane_change_is_not():
+    sc = scene()
+    on = P.PerturbConfig()
+    off_road = run(sc, 1, [[0.0, 0.0, 0.0, 1.0, 1.0, 1.0]], on)  # hard right for the horizon
+    assert off_road.reason.tolist() == [Reason.OFF_ROAD] and same(off_road.scenario, sc)
+    nudge = run(sc, 1, [[0.0, 0.0, 0.0, 0.05, 0.0, -0.05]], on)  # drifts, stays on the road
+    assert nudge.accepted.tolist() == [True]
+    assert not same(nudge.scenario, sc)
+    assert run(sc, 1, [[0.0, 0.0, 0.0, 1.0, 1.0, 1.0]]).accepted.tolist() == [True]  # check off

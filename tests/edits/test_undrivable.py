@@ -35,7 +35,7 @@ def to_param(x: float, lo: float, hi: float) -> float:
     return 2 * (x - lo) / (hi - lo) - 1
 
 
-def params(lon: float = 30.0, lat: float = 0.0, heading: float = 0.0, cfg=CFG) -> torch.Tensor:
+def params(lon: float = 40.0, lat: float = 0.0, heading: float = 0.0, cfg=CFG) -> torch.Tensor:
     """One row of parameters with physical values. Shape: [1, 3]."""
     row = [
         to_param(lon, -cfg.max_behind, cfg.max_ahead),
@@ -79,17 +79,31 @@ def test_contract_and_config():
 @pytest.mark.parametrize("lat", [0.0, 4.0, -3.0])
 def test_region_on_an_empty_stretch_lands_in_place(lat):
     sc = scene(regions=[(-50.0, 0.0, 0.0, 2.0, 2.0)])  # slot 0 taken, slots 1, 2 free
-    res = run(sc, params(lon=30.0, lat=lat, heading=0.2))
+    res = run(sc, params(lon=40.0, lat=lat, heading=0.2))  # beyond the 28.6 m stopping distance
     assert res.accepted.tolist() == [True] and res.reason.tolist() == [Reason.OK]
     out = res.scenario
     assert out.region_valid[0].tolist() == [True, True, False]
     assert out.region_box[0, 1].tolist() == pytest.approx(
-        [30.0, WIDTH + lat, 0.2, 4.8, 1.9], abs=1e-5
+        [40.0, WIDTH + lat, 0.2, 4.8, 1.9], abs=1e-5
     )
     assert torch.equal(out.region_box[0, [0, 2]], sc.region_box[0, [0, 2]])
     for k in FIELDS:
         if not k.startswith("region_"):
             assert torch.equal(getattr(out, k), getattr(sc, k)), k
+
+
+def test_region_in_the_avs_stopping_distance_is_rejected():
+    # AV at 20 m/s: it stops in 20^2 / (2 * 7) = 28.6 m; its front is 2.4 m ahead of its centre
+    sc = scene()
+    assert_rejected(sc, params(lon=25.0), Reason.IN_STOPPING_DISTANCE)
+    assert_rejected(sc, params(lon=31.0 + 2.3), Reason.IN_STOPPING_DISTANCE)  # rear edge 30.9
+    assert run(sc, params(lon=31.0 + 2.5)).accepted.tolist() == [True]  # rear edge 31.1 m
+    assert run(sc, params(lon=25.0, lat=WIDTH)).accepted.tolist() == [True]  # next lane
+    assert run(sc, params(lon=-8.0)).accepted.tolist() == [True]  # behind it
+    slow = make_scenario([AgentSpec(0.0, WIDTH, speed=5.0)], steps=STEPS, t_now=T_NOW)
+    assert run(slow.pad(regions=3), params(lon=25.0)).accepted.tolist() == [True]  # 1.8 m
+    off = U.UndrivableConfig(av_brake=0.0)
+    assert run(sc, params(lon=25.0, cfg=off), off).accepted.tolist() == [True]
 
 
 def test_region_on_the_av_is_rejected():

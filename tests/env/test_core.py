@@ -233,3 +233,31 @@ def test_fuzz_10000_adversarial_actions_never_raise_or_corrupt(pool):
         assert torch.equal(core.scenario.agent_xy[kept, 0], av[kept])
         assert torch.equal(core.base_index[kept], base[kept])
         av = core.scenario.agent_xy[:, 0].clone()
+
+
+def test_a_crash_no_anchor_escapes_earns_no_collision_reward(pool):
+    """A parked car dropped ~1 m ahead of the AV (stopping check off): every AV crashes at
+    fault with no safe anchor; with col_if_solvable (the default) the collision term is 0."""
+    from marl_edit.edits.apply import EditConfig
+    from marl_edit.edits.undrivable import UndrivableConfig
+
+    edits = EditConfig(undrivable=UndrivableConfig(av_brake=0.0))
+    lon = 2 * (6.0 + 10.0) / 70.0 - 1  # 6 m ahead on [-max_behind, max_ahead] = [-10, 60]
+    params = torch.zeros(NUM_PARAMS)
+    params[0] = lon
+    terms = {}
+    for solvable_only in (True, False):
+        core = make_core(
+            pool, num_envs=4, edits=edits, reward=RewardConfig(col_if_solvable=solvable_only)
+        )
+        out = core.step(action([Op.UNDRIVABLE] * 4, [-1] * 4, params))
+        assert out.accepted.all()
+        out = core.step(action([Op.TERMINATE] * 4, [-1] * 4, torch.zeros(NUM_PARAMS)))
+        assert out.collided_at_fault.all() and (out.n_safe == 0).all()
+        terms[solvable_only] = out.terms["collision"]
+    assert torch.equal(terms[True], torch.zeros(4))
+    assert torch.equal(terms[False], torch.ones(4))  # w_col = 1
+    # with the stopping-distance check on (the default), that placement is refused
+    core = make_core(pool, num_envs=4)
+    out = core.step(action([Op.UNDRIVABLE] * 4, [-1] * 4, params))
+    assert (out.reason == Reason.IN_STOPPING_DISTANCE).all()

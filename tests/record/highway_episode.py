@@ -47,7 +47,10 @@ def play(core: EditorCore, actions=ACTIONS) -> Episode:
     sid = core._base_id(int(core.base_index[0]))
     scenarios, steps, risks = [sc], [], [risk(sc)]
     for op, agent in actions:
-        a = HybridAction(torch.tensor([int(op)]), torch.tensor([agent]), torch.zeros(1, NUM_PARAMS))
+        params = torch.zeros(1, NUM_PARAMS)
+        if op == Op.UNDRIVABLE:  # 25 m ahead, one lane width (4 m) aside: outside the AV's
+            params[0, 1] = 1.0  # stopping path (straight ahead it would be refused)
+        a = HybridAction(torch.tensor([int(op)]), torch.tensor([agent]), params)
         r = core.step(a)
         steps.append(r)
         sc = r.final_scenario if bool(r.done[0]) else core.scenario
