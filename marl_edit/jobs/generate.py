@@ -81,9 +81,22 @@ def checkpoint_path(spec: str) -> Path:
     return default_checkpoint() if spec == "default" else Path(spec).expanduser()
 
 
-def build(cfg_checkpoint: str, scenarios, num_envs, seed, device, planner, record, record_dir):
+def build(
+    cfg_checkpoint: str,
+    scenarios,
+    num_envs,
+    seed,
+    device,
+    planner,
+    record,
+    record_dir,
+    *,
+    pool_size: int | None = None,
+    pool_seed: int | None = None,
+):
     """(EditorVecEnv, actor, checkpoint, planner spec) for a checkpoint: the trained env config,
-    with the pool / batch / seed / device given; ``planner`` None = the checkpoint's."""
+    with the pool (and its size and seed, None = the checkpoint's) / batch / seed / device
+    given; ``planner`` None = the checkpoint's."""
     import torch
 
     from marl_edit.config import build as build_config
@@ -99,6 +112,10 @@ def build(cfg_checkpoint: str, scenarios, num_envs, seed, device, planner, recor
     changes = {"num_envs": num_envs, "seed": seed, "device": device, "keep_logs": True}
     if scenarios is not None:
         changes["pool"] = scenarios
+    if pool_size is not None:
+        changes["pool_size"] = pool_size
+    if pool_seed is not None:
+        changes["pool_seed"] = pool_seed
     env_cfg = dataclasses.replace(env_cfg, **changes)
     spec = planner if planner is not None else str(ck["planner"])
     frozen = load(spec, device)

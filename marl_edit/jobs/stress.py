@@ -69,6 +69,11 @@ class Config:
     """Planner under test (idm | log | ppo | il | package.module:Class | path/to/file.py:Class)."""
     scenarios: str | None = None
     """Pool (highway | merge | intersection | commonroad:PATH); None = the editor's own."""
+    pool_size: int | None = None
+    """Base scenarios in the pool (the base rate's drives); None = the editor's (64)."""
+    pool_seed: int | None = None
+    """The pool's generation / window-draw seed; None = the editor's (its training pool:
+    give another for held-out highway-env scenes)."""
     episodes: int = 128
     """Stressed editing episodes."""
     seed: int = 0
@@ -113,6 +118,10 @@ class Config:
         check_int("num_envs", self.num_envs, 1)
         check_int("seed", self.seed, 0)
         check_int("worst", self.worst, 0)
+        if self.pool_size is not None:
+            check_int("pool_size", self.pool_size, 1)
+        if self.pool_seed is not None:
+            check_int("pool_seed", self.pool_seed, 0)
         check_int("finetune", self.finetune, 0)
         check_int("finetune_envs", self.finetune_envs, 1)
         check_int("workers", self.workers, 1)
@@ -280,6 +289,8 @@ def run(cfg: Config) -> dict:
         cfg.planner,
         RecordingPolicy(),
         None,
+        pool_size=cfg.pool_size,
+        pool_seed=cfg.pool_seed,
     )
     (out / "suite").mkdir(parents=True)
     state = _State(cfg, env, spec, out, t0, ck)
@@ -626,6 +637,8 @@ def iter_chunk(task: dict):
             task["planner"],
             rec.policy,
             tmp / "recordings",
+            pool_size=cfg.pool_size,
+            pool_seed=cfg.pool_seed,
         )
         env.episodes_finished = start
         editor = random_editor(NUM_PARAMS) if task["random"] else actor_editor(actor, cfg.greedy)

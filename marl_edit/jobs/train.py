@@ -139,7 +139,9 @@ class Config:
         check_int("save_interval", self.save_interval, 1)
         check_int("threads", self.threads, 0)
         if self.init is not None and self.resume is not None:
-            raise ConfigError("init and resume: give one (init starts at iteration 0, resume continues)")
+            raise ConfigError(
+                "init and resume: give one (init starts at iteration 0, resume continues)"
+            )
         if self.env.num_envs * self.ppo.num_steps_per_env < self.ppo.num_mini_batches:
             raise ConfigError(
                 f"ppo.num_mini_batches ({self.ppo.num_mini_batches}) exceeds the rollout "
@@ -341,7 +343,9 @@ def _train(cfg, env, resume, out, OnPolicyRunner, init=None) -> dict:
             if init["critic"]:
                 runner.alg.critic.load_state_dict(init["critic"], strict=True)
         except RuntimeError as e:
-            raise ConfigError(f"init {init['path']}: its weights do not fit this policy: {e}") from None
+            raise ConfigError(
+                f"init {init['path']}: its weights do not fit this policy: {e}"
+            ) from None
 
     stats = EpisodeStats()
     step = env.step

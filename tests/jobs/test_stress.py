@@ -99,6 +99,17 @@ def test_same_seed_same_numbers_and_no_overwrite(run_a, tmp_path, capsys):
     assert (run_a / "report.json").read_bytes() == before
 
 
+def test_a_nan_plugin_planner_invalidates_its_rows_only(tmp_path, capsys):
+    spec = f"{PLUGINS / 'nan_rows.py'}:NaNRows"  # NaN on odd rows of each batch
+    argv = stress(tmp_path / "n", "--planner", spec, "--episodes", "4", "--num-envs", "4")
+    assert main([*argv, "recording.mode=off"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s["base"]["invalid"] == s["pool_size"] // 2  # one batch of 64: the 32 odd rows
+    assert s["base"]["valid"] == s["pool_size"] // 2 and s["stressed"]["drives"] == 4
+    assert s["invalid_episodes"] == s["stressed"]["invalid"] == 4 - s["stressed"]["valid"]
+    assert all(e["suite"] is None for e in s["episode_rows"] if e["invalid"])
+
+
 def test_a_failing_plugin_planner_gives_invalid_episodes_not_a_crash(tmp_path, capsys):
     spec = f"{PLUGINS / 'wrong_shape.py'}:WrongShape"
     out = tmp_path / "w"
@@ -236,6 +247,21 @@ def test_finetune_trains_on_this_planner_and_counts_its_rollouts(tmp_path, capsy
     assert ck["iteration"] == 0 and ck["planner"] == "idm"
     assert s["planner_rollouts"]["finetune"] == ft["last"]["episodes"] > 0
     assert s["planner_rollouts"]["total"] == 64 + s["planner_rollouts"]["finetune"] + 4
+    if s["suite_scenarios"]:
+        assert main(["replay", str(out), "--json"]) == 0
+        assert json.loads(capsys.readouterr().out)["all_reproduced"] is True
+
+
+def test_another_pool_seed_and_size_give_held_out_bases_that_replay(tmp_path, capsys):
+    out = tmp_path / "p"
+    argv = stress(out, "--episodes", "4", "--num-envs", "4", "--pool-size", "8")
+    assert main([*argv, "--pool-seed", "1000"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s["pool_size"] == 8 and s["base"]["drives"] == 8
+    assert all(e["base_id"].startswith("highway-env:highway:seed=1000") for e in s["episode_rows"])
+    for f in (out / "suite").iterdir():
+        env = json.loads((f / "scenario.json").read_text())["env_config"]
+        assert env["pool_seed"] == 1000 and env["pool_size"] == 8
     if s["suite_scenarios"]:
         assert main(["replay", str(out), "--json"]) == 0
         assert json.loads(capsys.readouterr().out)["all_reproduced"] is True
