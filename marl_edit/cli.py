@@ -28,6 +28,7 @@ from pathlib import Path
 from marl_edit.config import ConfigError, load_config, parse_override, to_dict
 from marl_edit.errors import MarlEditError
 from marl_edit.jobs import (
+    cotrain,
     data_build,
     generate,
     planner_eval,
@@ -108,6 +109,7 @@ JOBS: dict[str, Job] = {
     "generate": Job(generate.Config, generate.run, generate.report),
     "replay": Job(replay.Config, replay.run, replay.report),
     "stress": Job(stress.Config, stress.run, stress.report),
+    "cotrain": Job(cotrain.Config, cotrain.run, cotrain.report),
     "train": Job(train.Config, train.run, train.report, default_config=train.DEFAULT_CONFIG),
     "view": Job(recordings.ViewConfig, recordings.run_view, recordings.report_view),
     "recordings summarize": Job(
