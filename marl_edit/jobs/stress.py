@@ -292,18 +292,23 @@ def run(cfg: Config) -> dict:
         pool_size=cfg.pool_size,
         pool_seed=cfg.pool_seed,
     )
-    (out / "suite").mkdir(parents=True)
-    state = _State(cfg, env, spec, out, t0, ck)
+    started = ray is not None and _ray_start(ray, cfg)
     try:
-        state.run_base(load(spec, cfg.device))
-        if cfg.finetune:
-            state.run_finetune()
-        state.run_stressed(ray)
-    except KeyboardInterrupt:
-        state.interrupted = True
-        state.write()
-        raise
-    return state.write()
+        (out / "suite").mkdir(parents=True)
+        state = _State(cfg, env, spec, out, t0, ck)
+        try:
+            state.run_base(load(spec, cfg.device))
+            if cfg.finetune:
+                state.run_finetune()
+            state.run_stressed(ray)
+        except KeyboardInterrupt:
+            state.interrupted = True
+            state.write()
+            raise
+        return state.write()
+    finally:
+        if started:
+            ray.shutdown()
 
 
 def _editor_file(checkpoint: str) -> str:
@@ -451,7 +456,7 @@ class _State:
         bar = tqdm(total=self.planned, desc="stress", unit="ep", file=sys.stderr, disable=cfg.quiet)
         try:
             if ray is not None:
-                events = _on_ray(ray, cfg, tasks)
+                events = _on_ray(ray, tasks)
             elif cfg.workers > 1:
                 events = _on_processes(cfg.workers, tasks)
             else:
@@ -753,20 +758,28 @@ def _on_processes(workers: int, tasks: list[dict]):
         pool.join()
 
 
-def _on_ray(ray, cfg: Config, tasks: list[dict]):
-    """The chunks' events from Ray tasks (one CPU each), chunk by chunk as they finish, on a
-    local cluster started here (``cfg.ray == "local"``, ``cfg.workers`` CPUs) or the cluster
-    at ``cfg.ray``."""
-    started = not ray.is_initialized()
-    if started:
-        kwargs = {"include_dashboard": False, "log_to_driver": False}
+def _ray_start(ray, cfg: Config) -> bool:
+    """Start a local Ray cluster of ``cfg.workers`` CPUs (``cfg.ray == "local"``) or join the
+    one at ``cfg.ray``, unless Ray runs already; True if this call started it. A cluster that
+    cannot be reached is one line, before anything is written."""
+    if ray.is_initialized():
+        return False
+    kwargs = {"include_dashboard": False, "log_to_driver": False}
+    try:
         if cfg.ray == "local":
             ray.init(num_cpus=cfg.workers, **kwargs)
         else:
             ray.init(address=cfg.ray, **kwargs)
+    except (ConnectionError, RuntimeError, ValueError) as e:  # no cluster there
+        raise ConfigError(f"ray: cannot start or join a cluster at {cfg.ray!r}: {e}") from None
+    return True
+
+
+def _on_ray(ray, tasks: list[dict]):
+    """The chunks' events from Ray tasks (one CPU each), chunk by chunk as they finish."""
+    remote = ray.remote(num_cpus=1)(_chunk_events)
+    refs = [remote.remote(t) for t in tasks]
     try:
-        remote = ray.remote(num_cpus=1)(_chunk_events)
-        refs = [remote.remote(t) for t in tasks]
         while refs:
             ready, refs = ray.wait(refs, num_returns=1)
             yield from ray.get(ready[0])
@@ -774,9 +787,6 @@ def _on_ray(ray, cfg: Config, tasks: list[dict]):
         for ref in refs:
             ray.cancel(ref, force=True)
         raise
-    finally:
-        if started:
-            ray.shutdown()
 
 
 def _median(xs: list[float]) -> float:
