@@ -1,8 +1,8 @@
 # marl-edit train: the editor learns (rsl-rl PPO) on the highway-env highway pool, IDM planner frozen.
 # Stage 2 of the shipped editor: it starts from stage 1 (configs/editor_highway_explore.yaml,
 # which learns where IDM is vulnerable without the solvability rules) and keeps only failures
-# the AV could have avoided: no parked car inside its stopping distance, no collision reward
-# without a safe anchor, no perturbed car off the road (the defaults below).
+# the AV could have avoided: no edit that leaves it no safe anchor, no parked car inside its
+# stopping distance, no perturbed car off the road (the defaults below).
 #   marl-edit train --config configs/editor_highway_explore.yaml output=OUT1
 #   marl-edit train --config configs/editor_highway.yaml init=OUT1/editor.pt --install
 iterations: 60
@@ -22,6 +22,7 @@ env:
   num_envs: 64
   max_edits: 6
   seed: 0
+  keep_solvable: true      # an edit that leaves the AV no safe anchor is refused
   edits:
     enabled: [0, 1, 2, 3, 4]   # PERTURB, ADD, RECONFIGURE, UNDRIVABLE, TERMINATE
     perturb: {check_road: true}    # an edited car must stay on the road where its log did

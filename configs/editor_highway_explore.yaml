@@ -1,8 +1,8 @@
 # marl-edit train, stage 1 of the shipped editor: it explores where the IDM planner is vulnerable
-# without the solvability rules (a parked car may drop inside the AV's stopping distance, a
-# collision counts with no safe anchor, a perturbed car may leave the road). Stage 2,
-# configs/editor_highway.yaml with init=<this run's editor.pt>, keeps only solvable, on-road
-# failures. This stage alone is the editor the package shipped before those rules.
+# without the solvability rules (a parked car may drop inside the AV's stopping distance, an
+# edit may leave no safe anchor and its collision counts, a perturbed car may leave the road).
+# Stage 2, configs/editor_highway.yaml with init=<this run's editor.pt>, keeps only solvable,
+# on-road failures. This stage alone is the editor the package shipped before those rules.
 iterations: 80
 planner: idm
 seed: 0
@@ -19,6 +19,7 @@ env:
   num_envs: 64
   max_edits: 6
   seed: 0
+  keep_solvable: false     # an edit may leave the AV no safe anchor
   edits:
     enabled: [0, 1, 2, 3, 4]   # PERTURB, ADD, RECONFIGURE, UNDRIVABLE, TERMINATE
     perturb: {check_road: false}

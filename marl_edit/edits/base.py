@@ -62,6 +62,10 @@ class Reason(enum.IntEnum):
     IN_STOPPING_DISTANCE = 13
     """Undrivable: the box lies in the AV's path nearer than it can stop (braking at
     ``UndrivableConfig.av_brake`` from its speed at t_now): a crash nobody could avoid."""
+    NO_SAFE_ANCHOR = 14
+    """The edited scenario leaves the AV no safe anchor where it had one (the environment's
+    ``EnvConfig.keep_solvable`` rule, checked after the edit with the risk model): every
+    scenario the editor makes keeps a known escape, so every failure it finds was avoidable."""
 
 
 @dataclasses.dataclass(frozen=True)

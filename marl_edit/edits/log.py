@@ -155,7 +155,9 @@ def replay_steps(
     base: Scenario, log: EditLog, cfg: EditConfig = EditConfig(), *, model=None
 ) -> list[Scenario]:
     """``base`` (B = 1), then the scenario after each record up to the first Terminate (a
-    rejected edit or Terminate leaves it unchanged): ``1 + len(records)`` scenarios at most."""
+    rejected edit or Terminate leaves it unchanged): ``1 + len(records)`` scenarios at most.
+    A record the environment refused after the edit (``Reason.NO_SAFE_ANCHOR``) is not applied;
+    every other record is re-applied, so a replay also checks that the edits reproduce."""
     if base.batch_size != 1:
         raise InputError(f"replay: the base scenario must have B = 1, got {base.batch_size}")
     scenes = [base]
@@ -163,6 +165,9 @@ def replay_steps(
         if r.op == Op.TERMINATE:
             scenes.append(scenes[-1])
             break
+        if r.reason == Reason.NO_SAFE_ANCHOR:  # refused by the env after the edit: no change
+            scenes.append(scenes[-1])
+            continue
         p = list(r.params)[:NUM_PARAMS] + [0.0] * max(0, NUM_PARAMS - len(r.params))
         action = HybridAction(
             torch.tensor([r.op], dtype=torch.long),

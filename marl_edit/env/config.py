@@ -144,6 +144,11 @@ class EnvConfig:
     traffic: TrafficMode | None = None
     """Traffic of the final closed-loop rollout; None = REPLAY for highway-env pools (their logs
     are IDM traffic already), REPLAY_IDM for real data."""
+    keep_solvable: bool = True
+    """Refuse an edit that leaves the AV no safe anchor where the scene had one
+    (``Reason.NO_SAFE_ANCHOR``; the risk model runs on every accepted edit): every scenario the
+    editor makes keeps an escape, so every failure it finds is one the AV could have avoided.
+    A base scenario that has no safe anchor already is edited as it is."""
     keep_logs: bool = True
     """Keep per-episode :class:`~marl_edit.edits.log.EditLog` (host-side bookkeeping)."""
     cache_dir: str | None = None
@@ -170,8 +175,9 @@ class EnvConfig:
             raise ConfigError(f"EnvConfig.reward must be a RewardConfig, got {self.reward!r}")
         if self.traffic is not None and not isinstance(self.traffic, TrafficMode):
             raise ConfigError(f"EnvConfig.traffic must be a TrafficMode, got {self.traffic!r}")
-        if not isinstance(self.keep_logs, bool):
-            raise ConfigError(f"EnvConfig.keep_logs must be a bool, got {self.keep_logs!r}")
+        for f in ("keep_solvable", "keep_logs"):
+            if not isinstance(getattr(self, f), bool):
+                raise ConfigError(f"EnvConfig.{f} must be a bool, got {getattr(self, f)!r}")
         if self.cache_dir is not None and not isinstance(self.cache_dir, str):
             raise ConfigError(f"EnvConfig.cache_dir must be a string, got {self.cache_dir!r}")
         check_device_name("EnvConfig.device", self.device)

@@ -22,6 +22,10 @@ reported separately in :attr:`StepResult.terms`:
                    shape or non-finite action, and drove on braking; ``StepResult.invalid``)
     reward       = the sum of the terms
 
+With ``EnvConfig.keep_solvable`` (the default) an accepted edit is scored by the risk model at
+once and refused (``Reason.NO_SAFE_ANCHOR``, the row keeps its scenario, feasibility -r_bad) if
+it leaves no safe anchor where the scene had one: the editor cannot make an unavoidable crash.
+
 A row finishes when it plays Terminate (``terminated``) or when its edit counter reaches L_max
 (``time_out``: L_max edits without Terminate). The finishing rows are gathered and scored in one
 batched call each (risk, rollout); then they are replaced by fresh draws from the pool (auto
@@ -43,7 +47,7 @@ import torch
 from marl_edit.edits import add_agent
 from marl_edit.edits.action import HybridAction, action_mask
 from marl_edit.edits.apply import apply_edit
-from marl_edit.edits.base import Op, scatter_rows
+from marl_edit.edits.base import EditResult, Op, Reason, scatter_rows
 from marl_edit.edits.log import EditLog, records_of
 from marl_edit.env.config import EnvConfig
 from marl_edit.env.pool import Pool, load_pool
@@ -237,6 +241,7 @@ class EditorCore:
         self.scenario, self.geometry = self.pool.rows(self.base_index)
         self.edit_count = torch.zeros(B, dtype=torch.long, device=self.device)
         self.n_safe_base = self.pool.n_safe[self.base_index]
+        self.n_safe_now = self.n_safe_base.clone()  # safe anchors now (kept by keep_solvable)
         self.logs: list[EditLog] | None = None
         if self.cfg.keep_logs:
             self.logs = [self._new_log(int(i)) for i in self.base_index.tolist()]
@@ -296,9 +301,10 @@ class EditorCore:
         res = apply_edit(
             self.scenario, action, cfg.edits, seed=seed, geometry=self.geometry, model=self.model
         )
-        sc = res.scenario
         meta = action.meta
         terminated = meta == int(Op.TERMINATE)
+        res = self._keep_solvable(res, terminated)
+        sc = res.scenario
         zero = torch.zeros(B, dtype=torch.float32, device=dev)
         terms = {name: zero for name in TERMS}
 
@@ -367,6 +373,30 @@ class EditorCore:
             self._reset_rows(finished)
         return step
 
+    def _keep_solvable(self, res: EditResult, terminated: torch.Tensor) -> EditResult:
+        """``res`` with the edits refused that leave no safe anchor where there was one
+        (``EnvConfig.keep_solvable``): those rows keep their scenario, reason NO_SAFE_ANCHOR.
+        Updates :attr:`n_safe_now` of the checked rows."""
+        if not self.cfg.keep_solvable:
+            return res
+        rows = (res.accepted & ~terminated & (self.n_safe_now > 0)).nonzero()[:, 0]
+        if not rows.numel():
+            return res
+        anchors = self.pool.anchors.index(self.base_index[rows])
+        n = self.risk(res.scenario.index(rows), anchors).n_safe
+        bad = rows[n == 0]
+        keep = n > 0
+        self.n_safe_now = self.n_safe_now.index_copy(0, rows[keep], n[keep])
+        if not bad.numel():
+            return res
+        reason = res.reason.index_fill(0, bad, int(Reason.NO_SAFE_ANCHOR))
+        return EditResult(
+            scatter_rows(res.scenario, bad, self.scenario.index(bad)),
+            reason == Reason.OK,
+            reason,
+            res.agent.index_fill(0, bad, -1),
+        )
+
     def _log(self, action, seed, res, terms, finished) -> dict[int, EditLog]:
         """Append this step's records to the logs; pop the finished episodes' logs."""
         if self.logs is None:
@@ -384,6 +414,7 @@ class EditorCore:
         self.episode_seed = self.episode_seed.index_copy(0, rows, seeds)
         self.edit_count = self.edit_count.index_fill(0, rows, 0)
         self.n_safe_base = self.pool.n_safe[self.base_index]
+        self.n_safe_now = self.n_safe_now.index_copy(0, rows, self.pool.n_safe[index])
         self.geometry = self.pool.geometry.rows(self.base_index)
         if self.logs is not None:
             for b, i in zip(rows.tolist(), index.tolist(), strict=True):

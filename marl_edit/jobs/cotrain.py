@@ -507,7 +507,7 @@ def _run(cfg: Config, out: Path, fp: dict, ck_path: Path, ck) -> dict:
     t_all = time.perf_counter()
     weights_path, weights = _planner_weights(cfg)
     tcfg = _editor_train_config(cfg)
-    init = train._init_weights(tcfg)  # checks the editor's architecture against ``policy``
+    init = train.init_weights(tcfg)  # checks the editor's architecture against ``policy``
     pcfg = _planner_train_config(cfg, weights)
     period = weights["decision_period"]
 

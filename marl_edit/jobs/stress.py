@@ -45,6 +45,7 @@ import dataclasses
 import json
 import math
 import shutil
+import socket
 import sys
 import time
 from pathlib import Path
@@ -137,7 +138,7 @@ class Config:
 
 
 # ----------------------------------------------------------------------------- statistics
-def _ci(k: int, n: int) -> list[float] | None:
+def ci95(k: int, n: int) -> list[float] | None:
     """95 % Wilson interval of k / n, rounded; None for n = 0."""
     from marl_edit.metrics import wilson_interval
 
@@ -160,10 +161,10 @@ def rates(rows: list[dict]) -> dict:
         "invalid": len(rows) - n,
         "collisions": col,
         "collision_rate": _rate(col, n),
-        "collision_ci95": _ci(col, n),
+        "collision_ci95": ci95(col, n),
         "at_fault": fault,
         "at_fault_rate": _rate(fault, n),
-        "at_fault_ci95": _ci(fault, n),
+        "at_fault_ci95": ci95(fault, n),
     }
 
 
@@ -212,7 +213,7 @@ def base_drives(pool, planner, traffic) -> list[dict]:
     return rows
 
 
-def _tracks(sc):
+def vehicle_tracks(sc):
     """(xy [B, N-1, T, 2], valid [B, N-1, T]) of the vehicles other than the AV."""
     from marl_edit.scenario import AgentType
 
@@ -229,8 +230,8 @@ def realism(base, finals) -> dict:
     out: dict = {"jsd": None, "rule_violations": None}
     if finals is None:
         return out
-    bxy, bvalid = _tracks(base)
-    fxy, fvalid = _tracks(finals)
+    bxy, bvalid = vehicle_tracks(base)
+    fxy, fvalid = vehicle_tracks(finals)
     try:
         edges = fit_motion_edges(bxy, bvalid, base.dt, fitted_on="stress base scenarios")
         jsd = motion_jsd(bxy, bvalid, fxy, fvalid, base.dt, edges)
@@ -769,10 +770,23 @@ def _ray_start(ray, cfg: Config) -> bool:
         if cfg.ray == "local":
             ray.init(num_cpus=cfg.workers, **kwargs)
         else:
+            _probe(cfg.ray)
             ray.init(address=cfg.ray, **kwargs)
     except (ConnectionError, RuntimeError, ValueError) as e:  # no cluster there
         raise ConfigError(f"ray: cannot start or join a cluster at {cfg.ray!r}: {e}") from None
     return True
+
+
+def _probe(address: str, timeout_s: float = 5.0) -> None:
+    """Fail in seconds where nothing listens at a ``[ray://]HOST:PORT`` address (ray.init
+    retries for a minute or more); other forms (``auto``) are Ray's to resolve."""
+    host, sep, port = address.removeprefix("ray://").rpartition(":")
+    if not sep or not host or not port.isdigit():
+        return
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s).close()
+    except OSError as e:
+        raise ConnectionError(f"nothing answers at {host}:{port} ({e})") from None
 
 
 def _on_ray(ray, tasks: list[dict]):

@@ -264,7 +264,7 @@ def run(cfg: Config) -> dict:
             f"{out / 'editor.pt'} to continue it, or another output folder (nothing is overwritten)"
         )
     resume = editor_weights.load(cfg.resume) if cfg.resume is not None else None
-    init = _init_weights(cfg)
+    init = init_weights(cfg)
     if resume is not None and resume["env"] != to_dict(cfg.env):
         from marl_edit.checkpoint import first_difference
 
@@ -290,7 +290,7 @@ def run(cfg: Config) -> dict:
         return _train(cfg, env, resume, out, OnPolicyRunner, init)
 
 
-def _init_weights(cfg: Config) -> dict | None:
+def init_weights(cfg: Config) -> dict | None:
     """The checked checkpoint of ``cfg.init`` (None without one): its actor must have been
     built by ``cfg.policy``'s architecture."""
     if cfg.init is None:

@@ -236,8 +236,9 @@ def test_fuzz_10000_adversarial_actions_never_raise_or_corrupt(pool):
 
 
 def test_a_crash_no_anchor_escapes_earns_no_collision_reward(pool):
-    """A parked car dropped ~1 m ahead of the AV (stopping check off): every AV crashes at
-    fault with no safe anchor; with col_if_solvable (the default) the collision term is 0."""
+    """A parked car dropped ~1 m ahead of the AV (stopping check and keep_solvable off): every
+    AV crashes at fault with no safe anchor; with col_if_solvable (the default) the collision
+    term is 0."""
     from marl_edit.edits.apply import EditConfig
     from marl_edit.edits.undrivable import UndrivableConfig
 
@@ -248,7 +249,11 @@ def test_a_crash_no_anchor_escapes_earns_no_collision_reward(pool):
     terms = {}
     for solvable_only in (True, False):
         core = make_core(
-            pool, num_envs=4, edits=edits, reward=RewardConfig(col_if_solvable=solvable_only)
+            pool,
+            num_envs=4,
+            edits=edits,
+            keep_solvable=False,
+            reward=RewardConfig(col_if_solvable=solvable_only),
         )
         out = core.step(action([Op.UNDRIVABLE] * 4, [-1] * 4, params))
         assert out.accepted.all()
@@ -261,3 +266,43 @@ def test_a_crash_no_anchor_escapes_earns_no_collision_reward(pool):
     core = make_core(pool, num_envs=4)
     out = core.step(action([Op.UNDRIVABLE] * 4, [-1] * 4, params))
     assert (out.reason == Reason.IN_STOPPING_DISTANCE).all()
+
+
+def test_an_edit_that_leaves_no_safe_anchor_is_refused_and_replays_as_refused(pool):
+    """keep_solvable (the default): the parked car ~1 m ahead (stopping check off) leaves no
+    safe anchor, so the env refuses it (NO_SAFE_ANCHOR, scenario kept, -r_bad); the episode
+    ends solvable, and the edit log replays to the unchanged base. A car parked far ahead keeps
+    an escape and is accepted."""
+    from marl_edit.edits.apply import EditConfig
+    from marl_edit.edits.undrivable import UndrivableConfig
+
+    edits = EditConfig(undrivable=UndrivableConfig(av_brake=0.0))
+    core = make_core(pool, num_envs=4, edits=edits)
+    assert (core.n_safe_now > 0).all()
+    before = core.scenario
+    near = torch.zeros(NUM_PARAMS)
+    near[0] = 2 * (6.0 + 10.0) / 70.0 - 1
+    out = core.step(action([Op.UNDRIVABLE] * 4, [-1] * 4, near))
+    assert (out.reason == Reason.NO_SAFE_ANCHOR).all() and not out.accepted.any()
+    assert (out.agent == -1).all()
+    assert torch.equal(out.terms["feasibility"], torch.full((4,), -0.5))
+    for f in FIELDS:
+        a, b = getattr(core.scenario, f), getattr(before, f)
+        assert torch.equal(a, b) if isinstance(a, torch.Tensor) else a == b, f
+    far = torch.zeros(NUM_PARAMS)
+    far[0] = 2 * (30.0 + 10.0) / 70.0 - 1  # 30 m ahead
+    out = core.step(action([Op.UNDRIVABLE] * 4, [-1] * 4, far))
+    assert out.accepted.all() and (core.n_safe_now > 0).all()
+    out = core.step(action([Op.TERMINATE] * 4, [-1] * 4, torch.zeros(NUM_PARAMS)))
+    assert (out.n_safe > 0).all()
+    for k, b in enumerate(out.finished.tolist()):
+        log = out.finished_logs[b]
+        assert [r.reason for r in log.records[:2]] == [Reason.NO_SAFE_ANCHOR, Reason.OK]
+        base = pool.scenarios.index([int(out.base_index[b])])
+        again = replay(base, log, edits, model=core.model)
+        assert same_scenario(again, out.final_scenario.index([k]))
+        assert int(again.region_valid.sum()) == int(base.region_valid.sum()) + 1  # the far car
+    # with the rule off, the near car is accepted and the scene is left unsolvable
+    core = make_core(pool, num_envs=4, edits=edits, keep_solvable=False)
+    out = core.step(action([Op.UNDRIVABLE] * 4, [-1] * 4, near))
+    assert out.accepted.all()

@@ -216,7 +216,7 @@ def test_ctrl_c_during_a_recorded_play_leaves_every_finished_file_readable(tmp_p
     import time
 
     out = tmp_path / "rec"
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", "PYTHONFAULTHANDLER": "1"}
     cmd = [sys.executable, "-m", "marl_edit.cli", "play", "--episodes", "500", "--quiet"]
     proc = subprocess.Popen(
         [*cmd, "--record", str(out), "env.pool_size=8"],
@@ -232,7 +232,16 @@ def test_ctrl_c_during_a_recorded_play_leaves_every_finished_file_readable(tmp_p
             time.sleep(0.2)
         assert len(list(out.glob("*.rrd"))) >= 3, "no recordings appeared"
         proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=120)
+        try:
+            _, err = proc.communicate(timeout=120)
+        except subprocess.TimeoutExpired:
+            # not an exit: say where the child is stuck (faulthandler dumps every thread on
+            # SIGABRT), or that it exited and something else holds its pipes open
+            alive = proc.poll() is None
+            if alive:
+                proc.send_signal(signal.SIGABRT)
+            _, err = proc.communicate(timeout=30)
+            pytest.fail(f"no exit 120 s after SIGINT (alive: {alive}); stderr:\n{err[-6000:]}")
     finally:
         if proc.poll() is None:
             proc.kill()

@@ -61,6 +61,11 @@ def test_report_fields_ranges_and_files(run_a):
     assert s["suite_scenarios"] == len(fails) == s["stressed"]["collisions"]
     assert sum(s["contacts"]["stressed"].values()) == len(fails)
     assert fails  # the shipped editor makes the IDM planner collide in this seeded run
+    # keep_solvable: no edit may leave the AV without a safe anchor, so every failure found
+    # on a base that had one keeps one (a solvable share of 1)
+    assert all(e["n_safe_after"] > 0 for e in fails if e["n_safe_before"] > 0)
+    if all(e["n_safe_before"] > 0 for e in fails):
+        assert s["solvable_share"] == 1.0
     assert 0.0 <= s["solvable_share"] <= 1.0
     ttc = s["time_to_collision_s"]
     assert 0.0 < min(e["time_to_collision_s"] for e in fails) <= ttc["mean"]
@@ -211,6 +216,23 @@ def test_without_the_ray_extra_ray_is_one_line(tmp_path, monkeypatch, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "marl-edit[ray]" in err[0]
     assert not (out / "report.json").exists()
+
+
+def test_a_ray_address_where_nothing_listens_is_one_line_in_seconds(tmp_path, capsys):
+    import socket
+    import time
+
+    pytest.importorskip("ray", reason="the marl-edit[ray] extra is not installed")
+    with socket.socket() as s:  # a port that was free a moment ago: nothing listens there
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    out = tmp_path / "r"
+    t0 = time.monotonic()
+    assert main(stress(out, "--episodes", "2", "--ray", f"127.0.0.1:{port}")) == 2
+    assert time.monotonic() - t0 < 30  # ray.init alone retries for a minute or more
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"127.0.0.1:{port}" in err[0] and "cannot start or join" in err[0]
+    assert not out.exists()
 
 
 def test_a_budget_caps_the_planner_rollouts(tmp_path, capsys):
