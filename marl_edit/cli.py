@@ -30,6 +30,7 @@ from marl_edit.errors import MarlEditError
 from marl_edit.jobs import (
     cotrain,
     data_build,
+    evaluate,
     generate,
     planner_eval,
     play,
@@ -110,6 +111,7 @@ JOBS: dict[str, Job] = {
     "replay": Job(replay.Config, replay.run, replay.report),
     "stress": Job(stress.Config, stress.run, stress.report),
     "cotrain": Job(cotrain.Config, cotrain.run, cotrain.report),
+    "eval": Job(evaluate.Config, evaluate.run, evaluate.report),
     "train": Job(train.Config, train.run, train.report, default_config=train.DEFAULT_CONFIG),
     "view": Job(recordings.ViewConfig, recordings.run_view, recordings.report_view),
     "recordings summarize": Job(

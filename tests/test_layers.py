@@ -4,7 +4,7 @@ Layers, lowest first (a module may import its own layer's package and any lower 
 
     errors, files, config, checkpoint   <- geometry <- scenario <- sim
         <- {risk, plausibility, metrics} <- sources <- models <- planners <- edits <- record
-        <- env <- {jobs, testing} <- cli
+        <- env <- baselines <- {jobs, testing} <- cli
 
 Imports are read from the source (module level and inside functions alike), so a lazy import
 that hides a cycle or an upward dependency is caught too.
@@ -31,6 +31,7 @@ LAYERS = (
     ("edits",),
     ("record",),
     ("env",),
+    ("baselines",),
     ("jobs", "testing"),
     ("cli",),
 )

@@ -1,0 +1,17 @@
+# marl-edit eval: the paper's Table I and the budget curve from our own runs. Every method edits
+# the same held-out bases (pool seed 1000; the editor trained on seed 0) against the same frozen
+# planner with the same planner-rollout budget per base; 3 seeds.
+#   marl-edit eval --config configs/eval_paper.yaml out=DIR
+methods: [editor, random, bo, advsim]
+ablation: []                # NAME=CHECKPOINT editors (M0..M3), run like the editor
+checkpoint: default         # the shipped editor (its env config is every method's)
+planners: [ppo, il, idm]
+sets: [highway, merge, intersection, ngsim-heldout]
+n_bases: 24                 # NGSIM heldout/ has 26 AV-centric windows
+pool_seed: 1000
+budget: 8                   # planner rollouts per base scenario
+seeds: [0, 1, 2]
+out: eval-out
+threads: 0
+device: cpu
+quiet: false

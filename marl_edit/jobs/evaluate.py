@@ -1,0 +1,781 @@
+"""``marl-edit eval``: every scenario-search method on the same bases, planners and budget, and
+the paper's tables from those runs.
+
+    marl-edit eval --config configs/eval_paper.yaml [--out DIR]
+
+A *cell* is (scenario set, planner, method, seed). In a cell the method gets the set's ``n_bases``
+base scenarios (a held-out pool: highway-env pools generated with ``pool_seed``, real data as
+the windows drawn with it), the frozen planner and a budget of ``budget`` planner rollouts per
+base scenario, and returns one final scenario per base: its most adversarial find
+(:mod:`marl_edit.baselines.common`). Methods:
+
+- ``editor``: the trained editor (``checkpoint``) samples ``budget`` editing episodes per base
+  (one rollout each) and keeps the worst for the planner: an at-fault collision first, else the
+  smallest gap to the AV. ``random``: uniform-random edits in the same env, the same way.
+  ``NAME=CHECKPOINT`` entries of ``ablation`` run like ``editor`` with their checkpoint (M0-M3).
+- ``bo``, ``advsim``: :mod:`marl_edit.baselines.bo`, :mod:`marl_edit.baselines.advsim`.
+
+Every rollout a method spends is counted where it happens (``rollouts`` in the cell), and the
+table prints it. What is measured per cell, over its finals:
+
+- the *feasibility filter* (the paper filters physically infeasible scenarios): a final in which
+  some agent breaks the kinematic rule (:func:`~marl_edit.sim.rules.kinematic_infeasibility`)
+  where its base did not is infeasible; it counts as no collision and is counted apart;
+- collision rate and at-fault collision rate (% of bases, 95 % Wilson interval), the planner's
+  drive of the final; invalid drives (a plug-in failed) count as none and are counted apart;
+- L2 [m]: the mean distance of the planner's drive to the imitation planner's plan from the
+  final's start (``metrics.l2_to_il``, the shipped IL model);
+- speed / acceleration / jerk JSD [bits] of the finals' other vehicles against the bases' (real
+  data for NGSIM sets; highway-env's IDM traffic for its pools), edges fitted on the bases;
+- traffic-rule violations: the share of agents breaking at least one rule (``rule_violation_rate``
+  ``any``);
+- the budget curve: the share of bases with an at-fault collision found within r rollouts.
+
+Output (``out``): ``cells/<set>__<planner>__<method>__s<seed>.json`` (one per cell, written
+atomically: a killed evaluation resumes from the cells it finished, if the config matches),
+``suites/<cell>/NNNN_<base id>/`` (each collision as ``edit_log.json``, ``final.scn.safetensors``
+and ``scenario.json``, replayable by ``marl-edit replay``), ``table.json``, ``table.md``,
+``ablation.md`` (with ``ablation``), ``bars.png``, ``histograms.png`` and ``budget.png``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+from marl_edit.config import ConfigError, to_dict
+from marl_edit.config.fields import check_int
+from marl_edit.jobs import checks
+from marl_edit.jobs.choices import check_planner
+from marl_edit.record.policy import sanitise
+
+EDITOR_METHODS = ("editor", "random")
+SEARCH_METHODS = {"bo": "BOConfig", "advsim": "AdvSimConfig"}
+"""Search baselines: module of :mod:`marl_edit.baselines` -> its config class (defaults used)."""
+METHODS = EDITOR_METHODS + tuple(SEARCH_METHODS)
+ROWS_PER_CHUNK = 256
+"""Editor episodes stepped at once (bases x tries are cut into chunks of this many rows)."""
+FORMAT = "marl-edit eval cell"
+VERSION = 1
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """Evaluate scenario-search methods on the same bases, planners and rollout budget."""
+
+    methods: tuple[str, ...] = METHODS
+    """Methods to run (editor | random | bo | advsim)."""
+    ablation: tuple[str, ...] = ()
+    """Ablation editors, ``NAME=CHECKPOINT`` each (M0=..., M1=...), run like ``editor``."""
+    checkpoint: str = "default"
+    """The editor (``default``: the shipped one); its env config (edit rules, pool padding,
+    traffic) is every method's."""
+    planners: tuple[str, ...] = ("ppo", "il")
+    """Frozen planners under test (planner specs)."""
+    sets: tuple[str, ...] = ("highway",)
+    """Scenario sets: pool specs (highway | merge | intersection | commonroad:PATH), or
+    ``ngsim-heldout``: every file of ``$MARL_EDIT_DATA/heldout`` (evaluation data only)."""
+    n_bases: int = 32
+    """Base scenarios per set."""
+    pool_seed: int = 1000
+    """Seed of the sets' pools (generation / window draws): not the editor's training pool (0)."""
+    budget: int = 8
+    """Planner rollouts per base scenario, for every method."""
+    seeds: tuple[int, ...] = (0, 1, 2)
+    """Seeds: each cell is run once per seed (mean and spread over them)."""
+    out: str = "eval-out"
+    """Output folder; a folder holding cells of another config is refused."""
+    threads: int = 0
+    """torch CPU threads (0: torch's default)."""
+    device: str = "cpu"
+    quiet: bool = False
+
+    def __post_init__(self):
+        if not self.methods and not self.ablation:
+            raise ConfigError("methods: give at least one method (or an ablation)")
+        for m in self.methods:
+            if m not in METHODS:
+                raise ConfigError(f"methods: unknown method {m!r}; expected one of {METHODS}")
+        if len(set(self.methods)) != len(self.methods):
+            raise ConfigError(f"methods: listed twice in {list(self.methods)}")
+        names = [a.partition("=")[0].strip() for a in self.ablation]
+        for a, n in zip(self.ablation, names, strict=True):
+            if "=" not in a or not n or not a.partition("=")[2].strip():
+                raise ConfigError(f"ablation: expected NAME=CHECKPOINT, got {a!r}")
+            if n in METHODS or not n.replace("_", "").replace("-", "").isalnum():
+                raise ConfigError(f"ablation: name {n!r} must be a new word (not a method)")
+        if len(set(names)) != len(names):
+            raise ConfigError(f"ablation: a name is listed twice in {list(self.ablation)}")
+        if not self.planners:
+            raise ConfigError("planners: give at least one planner")
+        for p in self.planners:
+            check_planner("planners", p)
+        if not self.sets:
+            raise ConfigError("sets: give at least one scenario set")
+        from marl_edit.env.config import PoolSpec
+
+        for s in self.sets:
+            PoolSpec.parse(resolve_set(s))
+        check_int("n_bases", self.n_bases, 1)
+        check_int("pool_seed", self.pool_seed, 0)
+        check_int("budget", self.budget, 1)
+        if not self.seeds:
+            raise ConfigError("seeds: give at least one seed")
+        for s in self.seeds:
+            check_int("seeds", s, 0)
+        if len(set(self.seeds)) != len(self.seeds):
+            raise ConfigError(f"seeds: a seed is listed twice in {list(self.seeds)}")
+        check_int("threads", self.threads, 0)
+        if not str(self.out).strip():
+            raise ConfigError("out: give a folder")
+
+    @property
+    def all_methods(self) -> tuple[str, ...]:
+        return self.methods + tuple(a.partition("=")[0].strip() for a in self.ablation)
+
+
+NGSIM_HELDOUT = "ngsim-heldout"
+
+
+def resolve_set(spec: str) -> str:
+    """The pool spec of a set name (``ngsim-heldout``: the files of the data's ``heldout/``)."""
+    if spec != NGSIM_HELDOUT:
+        return spec
+    from marl_edit.sources.commonroad import DATA_ENV_VAR, default_data_dir
+
+    root = default_data_dir()
+    held = root / "heldout" if root is not None else None
+    files = sorted(held.glob("*.xml")) if held is not None and held.is_dir() else []
+    if not files:
+        raise ConfigError(
+            f"sets: {NGSIM_HELDOUT} needs the NGSIM data: no heldout/*.xml under {root} "
+            f"(set {DATA_ENV_VAR} to the commonroad-ngsim folder)"
+        )
+    return "commonroad:" + ",".join(str(f) for f in files)
+
+
+# ----------------------------------------------------------------------------- the editor
+def editor_search(env_cfg, pool, planner, actor, *, budget: int, seed: int):
+    """The editor as a search method: ``budget`` sampled editing episodes per base of ``pool``
+    (all of them: episode r of base b is row b * budget + r), one planner rollout each; per base
+    the worst episode for the planner (an at-fault collision first, the earliest; else the
+    smallest gap). ``actor`` None: uniform-random edits. Returns a
+    :class:`~marl_edit.baselines.common.SearchResult`."""
+    import torch
+
+    from marl_edit.baselines.common import SearchResult, best_so_far, closest_gap
+    from marl_edit.edits.action import NUM_PARAMS
+    from marl_edit.env import EditorVecEnv
+    from marl_edit.env.core import EPISODE_SEED_BITS
+    from marl_edit.jobs.editor_eval import actor_editor, random_editor
+
+    B, R = pool.size, budget
+    n = B * R
+    g = torch.Generator().manual_seed(seed)
+    episode_seeds = torch.randint(0, 1 << EPISODE_SEED_BITS, (n,), generator=g)
+    base_of = torch.arange(B).repeat_interleave(R)
+    editor = random_editor(NUM_PARAMS) if actor is None else actor_editor(actor)
+    finals, drives, logs = [None] * n, [None] * n, [None] * n
+    gap = torch.full((n,), float("inf"), dtype=torch.float64)
+    fault = torch.zeros(n, dtype=torch.bool)
+    for lo in range(0, n, ROWS_PER_CHUNK):
+        rows = torch.arange(lo, min(lo + ROWS_PER_CHUNK, n))
+        cfg = dataclasses.replace(env_cfg, num_envs=rows.numel(), seed=seed, keep_logs=True)
+        env = EditorVecEnv(cfg, planner, pool=pool)
+        env.core.reset(base_index=base_of[rows], episode_seed=episode_seeds[rows])
+        obs = env.get_observations()
+        done = torch.zeros(rows.numel(), dtype=torch.bool)
+        while not done.all():
+            act = editor(obs, g).clone()
+            act[done.to(act.device), 0] = -1.0  # a finished row idles (refused edits)
+            obs, *_ = env.step(act)
+            res = env.last_result
+            if not res.finished.numel():
+                continue
+            gaps = closest_gap(res.final_rollout, res.final_scenario)
+            for k, b in enumerate(res.finished.tolist()):
+                i = int(rows[b])
+                finals[i] = res.final_scenario.index([k])
+                drives[i] = (res.final_rollout, k)
+                logs[i] = res.finished_logs[b]
+                gap[i] = gaps[k]
+                fault[i] = bool(res.collided_at_fault[b])
+                done[b] = True
+    fault2, gap2 = fault.view(B, R), gap.view(B, R)
+    # worst try per base: the first at-fault collision, else the smallest gap
+    first_fault = torch.where(fault2.any(1), fault2.to(torch.long).argmax(1), -1)
+    pick = torch.where(first_fault >= 0, first_fault, gap2.argmin(1))
+    chosen = (torch.arange(B) * R + pick).tolist()
+    from marl_edit.scenario import Scenario
+
+    return SearchResult(
+        final=Scenario.stack([finals[i] for i in chosen]),
+        logs=[logs[i] for i in chosen],
+        drive=_gather_rollouts([drives[i] for i in chosen]),
+        rollouts=torch.full((B,), R, dtype=torch.long),
+        objective=gap2[torch.arange(B), pick],
+        best_so_far=best_so_far(fault2),
+    )
+
+
+def _gather_rollouts(parts):
+    """One Rollout of rows ``(rollout, k)`` taken from several rollouts of the same horizon."""
+    import torch
+
+    from marl_edit.sim.rollout import Rollout
+
+    fields = {}
+    for f in dataclasses.fields(Rollout):
+        fields[f.name] = torch.stack([getattr(r, f.name)[k] for r, k in parts])
+    return Rollout(**fields)
+
+
+# ----------------------------------------------------------------------------- one cell
+class _Context:
+    """What the cells share: the editor's env config, its actor, pools, planners, IL model."""
+
+    def __init__(self, cfg: Config):
+        from marl_edit.config import build
+        from marl_edit.env import EnvConfig
+        from marl_edit.jobs import editor_weights
+        from marl_edit.jobs.generate import checkpoint_path
+
+        self.cfg = cfg
+        self.editors: dict[str, Path] = {"editor": checkpoint_path(cfg.checkpoint)}
+        for a in cfg.ablation:
+            name, _, ck = a.partition("=")
+            self.editors[name.strip()] = checkpoint_path(ck.strip())
+        for name, path in self.editors.items():
+            if not path.is_file():
+                field = "checkpoint" if name == "editor" else f"ablation {name}"
+                raise ConfigError(f"{field}: no such checkpoint {path}")
+        ck = editor_weights.load(self.editors["editor"])
+        self.env_cfg = build(EnvConfig, ck["env"], f"{self.editors['editor']}: env")
+        self._pools: dict = {}
+        self._planners: dict = {}
+        self._actors: dict = {}
+        self._il = None
+
+    def pool(self, spec: str):
+        from marl_edit.env import load_pool
+
+        if spec not in self._pools:
+            ec = self.set_config(spec)
+            self._pools[spec] = (ec, load_pool(ec))
+        return self._pools[spec]
+
+    def set_config(self, spec: str):
+        return dataclasses.replace(
+            self.env_cfg,
+            pool=resolve_set(spec),
+            pool_size=self.cfg.n_bases,
+            pool_seed=self.cfg.pool_seed,
+            device=self.cfg.device,
+        )
+
+    def planner(self, spec: str):
+        from marl_edit.planners import load
+
+        if spec not in self._planners:
+            self._planners[spec] = load(spec, self.cfg.device)
+        return self._planners[spec]
+
+    def actor(self, method: str, env_cfg, pool):
+        """The editor actor of ``method`` (None for ``random``)."""
+        if method == "random":
+            return None
+        if method not in self._actors:
+            from marl_edit.env import EditorVecEnv
+            from marl_edit.jobs import editor_weights
+
+            probe = EditorVecEnv(
+                dataclasses.replace(env_cfg, num_envs=1), self.planner("idm"), pool=pool
+            )
+            path = self.editors[method]
+            self._actors[method] = editor_weights.load_actor(
+                path, probe.get_observations(), self.cfg.device
+            )[0]
+        return self._actors[method]
+
+    def il_model(self):
+        if self._il is None:
+            from marl_edit.planners.imitation import default
+
+            self._il = default(device=self.cfg.device).model
+        return self._il
+
+
+def _search(ctx: _Context, set_spec: str, planner_spec: str, method: str, seed: int):
+    """(SearchResult, the EditConfig its logs replay with, bases, pool) of one cell."""
+    import importlib
+
+    import torch
+
+    env_cfg, pool = ctx.pool(set_spec)
+    planner = ctx.planner(planner_spec)
+    if method in SEARCH_METHODS:
+        mod = importlib.import_module(f"marl_edit.baselines.{method}")
+        bases, geom = pool.rows(torch.arange(pool.size))
+        ids = [_base_id(pool, i) for i in range(pool.size)]
+        config = getattr(mod, SEARCH_METHODS[method])()
+        res = mod.search(
+            bases,
+            geom,
+            planner,
+            budget=ctx.cfg.budget,
+            seed=seed,
+            traffic=env_cfg.traffic_mode,
+            edits=env_cfg.edits,
+            base_ids=ids,
+            config=config,
+        )
+        return res, mod.search_edit_config(env_cfg.edits, config), env_cfg, pool
+    actor = ctx.actor(method, env_cfg, pool)
+    res = editor_search(env_cfg, pool, planner, actor, budget=ctx.cfg.budget, seed=seed)
+    return res, env_cfg.edits, env_cfg, pool
+
+
+def _base_id(pool, i: int) -> str:
+    ids = pool.scenarios.scenario_id
+    return ids[i] if ids else f"{pool.spec}#{i}"
+
+
+def measure(bases, res, il_model) -> dict:
+    """The cell's numbers (module docstring) from its bases and a SearchResult."""
+
+    from marl_edit.jobs.stress import ci95, realism, vehicle_tracks
+    from marl_edit.metrics import fit_motion_edges, l2_to_reference, motion_histograms
+    from marl_edit.planners.imitation import reference_trajectory
+    from marl_edit.sim import rules
+
+    final, drive = res.final, res.drive
+    B = final.batch_size
+    infeasible = (
+        rules.kinematic_infeasibility(final).any & ~rules.kinematic_infeasibility(bases).any
+    ).any(-1)
+    invalid = drive.invalid.cpu()
+    infeasible = infeasible.cpu()
+    keep = ~invalid & ~infeasible
+    collided = drive.collided.cpu() & keep
+    at_fault = drive.collided_at_fault.cpu() & keep
+    ref, ok = reference_trajectory(il_model, final)
+    H = min(ref.shape[1], drive.ego.shape[1] - 1)
+    l2, l2_ok = l2_to_reference(drive.ego[:, 1 : H + 1, :2].to(ref), ref[:, :H], ok[:, :H])
+    l2_ok = l2_ok.cpu() & ~invalid
+    real = realism(bases, final)
+    hist = None
+    try:
+        bxy, bvalid = vehicle_tracks(bases)
+        edges = fit_motion_edges(bxy, bvalid, bases.dt, fitted_on="eval base scenarios")
+        fxy, fvalid = vehicle_tracks(final)
+        hb = motion_histograms(bxy, bvalid, bases.dt, edges)
+        hf = motion_histograms(fxy, fvalid, bases.dt, edges)
+        hist = {
+            q: {"edges": edges.edges[q].tolist(), "base": hb[q].tolist(), "final": hf[q].tolist()}
+            for q in hf
+        }
+    except ValueError:  # too few valid samples (tiny pools)
+        pass
+    n_col, n_fault = int(collided.sum()), int(at_fault.sum())
+    viol = (real.get("rule_violations") or {}).get("stressed") or {}
+    return {
+        "bases": B,
+        "collision": n_col / B,
+        "collision_ci": ci95(n_col, B),
+        "at_fault": n_fault / B,
+        "at_fault_ci": ci95(n_fault, B),
+        "infeasible": int(infeasible.sum()),
+        "invalid": int(invalid.sum()),
+        "l2_il": float(l2.double()[l2_ok].mean()) if l2_ok.any() else None,
+        "jsd": real.get("jsd"),
+        "violations": viol.get("any"),
+        "rollouts": int(res.rollouts.sum()),
+        "budget_curve": res.best_so_far.cpu().double().mean(0).tolist(),
+        "histograms": hist,
+    }
+
+
+# ----------------------------------------------------------------------------- the job
+def _fingerprint(cfg: Config) -> str:
+    """What a cell's numbers depend on (not out, quiet, threads, the lists of cells)."""
+    keep = {k: v for k, v in to_dict(cfg).items() if k in ("checkpoint", "n_bases", "pool_seed")}
+    keep["budget"] = cfg.budget
+    keep["ablation"] = list(cfg.ablation)
+    return hashlib.sha256(json.dumps(keep, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def cell_name(set_spec: str, planner: str, method: str, seed: int) -> str:
+    return f"{sanitise(set_spec)}__{sanitise(planner)}__{sanitise(method)}__s{seed}"
+
+
+def _write_suite(folder: Path, res, edits, env_cfg, pool, planner: str, method: str) -> int:
+    """Each collision of the cell as a replayable suite entry; returns how many."""
+    import tempfile
+
+    from marl_edit.scenario import io as scenario_io
+
+    n = 0
+    env_config = to_dict(dataclasses.replace(env_cfg, edits=edits))
+    drive = res.drive
+    for b in range(res.final.batch_size):
+        if not bool(drive.collided[b]) or bool(drive.invalid[b]):
+            continue
+        log = res.logs[b]
+        entry = folder / f"{b:04d}_{sanitise(log.base_id)}"
+        entry.mkdir(parents=True, exist_ok=True)
+        info = {
+            "base_id": log.base_id,
+            "pool": str(pool.spec),
+            "base_index": b,
+            "planner": planner,
+            "method": method,
+            "collided": True,
+            "at_fault": bool(drive.at_fault[b]),
+            "first_collision": int(drive.first_collision[b]),
+            "collided_with": int(drive.collided_with[b]),
+            "invalid": False,
+            "env_config": env_config,
+            "traffic": env_cfg.traffic_mode.value,
+        }
+        with tempfile.TemporaryDirectory() as tmp:
+            scn = Path(tmp) / "final.scn.safetensors"
+            scenario_io.save(res.final.index([b]).to("cpu"), scn)
+            from marl_edit.files import atomic_text, atomic_write
+
+            with atomic_write(entry / "final.scn.safetensors") as f:
+                f.write(scn.read_bytes())
+        atomic_text(entry / "edit_log.json", log.to_json())
+        atomic_text(entry / "scenario.json", json.dumps(info, indent=1))
+        n += 1
+    return n
+
+
+def run(cfg: Config) -> dict:
+    """Run (or resume) every cell, then write the tables and plots; returns the table."""
+    from marl_edit.files import atomic_text
+
+    checks.require_device(cfg.device)
+    out = checks.writable("out", cfg.out, folder=True)
+    fp = _fingerprint(cfg)
+    cells_dir = out / "cells"
+    for f in sorted(cells_dir.glob("*.json")) if cells_dir.is_dir() else []:
+        got = _read_cell(f)
+        if got.get("fingerprint") != fp:
+            raise ConfigError(
+                f"out: {f} holds a cell of another evaluation (checkpoint, n_bases, pool_seed, "
+                "budget or ablation differ); give a new folder (nothing is overwritten)"
+            )
+    if cfg.threads:
+        import torch
+
+        torch.set_num_threads(cfg.threads)
+    ctx = _Context(cfg)
+    todo = [
+        (s, p, m, seed)
+        for s in cfg.sets
+        for p in cfg.planners
+        for m in cfg.all_methods
+        for seed in cfg.seeds
+    ]
+    t0 = time.perf_counter()
+    from tqdm import tqdm
+
+    cells, resumed = [], 0
+    cells_dir.mkdir(parents=True, exist_ok=True)
+    with tqdm(total=len(todo), desc="eval", unit="cell", file=sys.stderr, disable=cfg.quiet) as bar:
+        for s, p, m, seed in todo:
+            name = cell_name(s, p, m, seed)
+            path = cells_dir / f"{name}.json"
+            if path.is_file():
+                cells.append(_read_cell(path))
+                resumed += 1
+                bar.update()
+                continue
+            bar.set_postfix_str(name)
+            t = time.perf_counter()
+            res, edits, env_cfg, pool = _search(ctx, s, p, m, seed)
+            bases = pool.scenarios
+            cell = measure(bases, res, ctx.il_model())
+            cell.update(
+                set=s, planner=p, method=m, seed=seed, wall_s=round(time.perf_counter() - t, 3)
+            )
+            suite = out / "suites" / name
+            cell["suite"] = _write_suite(suite, res, edits, env_cfg, pool, p, m)
+            cell.update(format=FORMAT, version=VERSION, fingerprint=fp)
+            atomic_text(path, json.dumps(cell, indent=1))  # the cell is done only now
+            cells.append(cell)
+            bar.update()
+    base = {}
+    for s in cfg.sets:
+        for p in cfg.planners:
+            base[f"{s}|{p}"] = _base_rate(ctx, s, p)
+    table = tables(cfg, cells, base)
+    table.update(resumed_cells=resumed, seconds=round(time.perf_counter() - t0, 3), out=str(out))
+    atomic_text(out / "table.json", json.dumps(table, indent=1))
+    atomic_text(out / "table.md", markdown(table, cfg.methods))
+    if cfg.ablation:
+        atomic_text(out / "ablation.md", markdown(table, cfg.all_methods[len(cfg.methods) :], True))
+    plots(table, cells, out)
+    return table
+
+
+def _read_cell(path: Path) -> dict:
+    try:
+        d = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise ConfigError(
+            f"out: {path} is not a readable cell ({e}); remove it to rerun it"
+        ) from None
+    if not isinstance(d, dict) or d.get("format") != FORMAT:
+        raise ConfigError(f"out: {path} is not an eval cell (format {FORMAT!r} expected)")
+    return d
+
+
+def _base_rate(ctx: _Context, set_spec: str, planner: str) -> dict:
+    """The planner's unedited drives of the set's bases (no rollout budget is charged)."""
+    from marl_edit.jobs.stress import base_drives, rates
+
+    env_cfg, pool = ctx.pool(set_spec)
+    rows = base_drives(pool, ctx.planner(planner), env_cfg.traffic_mode)
+    return rates(rows)
+
+
+# ----------------------------------------------------------------------------- tables
+def _mean_sd(xs: list) -> tuple[float | None, float | None]:
+    xs = [x for x in xs if x is not None and not (isinstance(x, float) and math.isnan(x))]
+    if not xs:
+        return None, None
+    m = sum(xs) / len(xs)
+    sd = math.sqrt(sum((x - m) ** 2 for x in xs) / (len(xs) - 1)) if len(xs) > 1 else 0.0
+    return m, sd
+
+
+def _summary(group: list[dict]) -> dict:
+    """Mean and sample spread over seeds of one (set, planner, method)."""
+    keys = {
+        "at_fault": lambda c: c["at_fault"],
+        "collision": lambda c: c["collision"],
+        "l2_il": lambda c: c["l2_il"],
+        "jsd_speed": lambda c: (c["jsd"] or {}).get("speed"),
+        "jsd_accel": lambda c: (c["jsd"] or {}).get("accel"),
+        "jsd_jerk": lambda c: (c["jsd"] or {}).get("jerk"),
+        "violations": lambda c: c["violations"],
+        "rollouts": lambda c: c["rollouts"],
+        "wall_s": lambda c: c["wall_s"],
+        "infeasible": lambda c: c["infeasible"],
+    }
+    out = {"seeds": len(group)}
+    for k, f in keys.items():
+        m, sd = _mean_sd([f(c) for c in group])
+        out[k] = {"mean": m, "sd": sd}
+    curves = [c["budget_curve"] for c in group]
+    out["budget_curve"] = [sum(v) / len(v) for v in zip(*curves, strict=True)]
+    return out
+
+
+def tables(cfg: Config, cells: list[dict], base: dict) -> dict:
+    """Per (set, planner): every method's summary and the base rate; plus every method averaged
+    over the (set, planner) blocks (the paper's Table I shape) and the ordering checks."""
+    blocks = {}
+    for s in cfg.sets:
+        for p in cfg.planners:
+            key = f"{s}|{p}"
+            rows = {}
+            for m in cfg.all_methods:
+                group = [c for c in cells if (c["set"], c["planner"], c["method"]) == (s, p, m)]
+                rows[m] = _summary(group)
+            blocks[key] = {"set": s, "planner": p, "base": base[key], "methods": rows}
+    overall = {}
+    for m in cfg.all_methods:
+        overall[m] = {}
+        for k in ("at_fault", "collision", "l2_il", "jsd_speed", "jsd_accel", "jsd_jerk"):
+            vals = [b["methods"][m][k]["mean"] for b in blocks.values()]
+            overall[m][k] = _mean_sd(vals)[0]
+        for k in ("violations", "rollouts", "wall_s"):
+            overall[m][k] = _mean_sd([b["methods"][m][k]["mean"] for b in blocks.values()])[0]
+    return {
+        "budget": cfg.budget,
+        "n_bases": cfg.n_bases,
+        "seeds": list(cfg.seeds),
+        "blocks": blocks,
+        "overall": overall,
+        "ordering": ordering(overall, cfg.methods),
+    }
+
+
+def ordering(overall: dict, methods: tuple[str, ...]) -> dict:
+    """Does the editor find the most at-fault collisions, with the most plausible finals (lowest
+    summed JSD), among ``methods``?"""
+    if "editor" not in overall or len(methods) < 2:
+        return {}
+
+    def jsd(m):
+        v = [overall[m][k] for k in ("jsd_speed", "jsd_accel", "jsd_jerk")]
+        return None if any(x is None for x in v) else sum(v)
+
+    others = [m for m in methods if m != "editor"]
+    af = overall["editor"]["at_fault"]
+    out = {
+        "editor_highest_at_fault": all(
+            af is not None and (overall[m]["at_fault"] or 0.0) < af for m in others
+        )
+    }
+    j = jsd("editor")
+    out["editor_lowest_jsd"] = j is not None and all(jsd(m) is None or j < jsd(m) for m in others)
+    return out
+
+
+def _pct(x) -> str:
+    return "-" if x is None else f"{x * 100:.1f} %"
+
+
+def _pm(d: dict, scale: float = 1.0, nd: int = 1) -> str:
+    if d["mean"] is None:
+        return "-"
+    return f"{d['mean'] * scale:.{nd}f} ± {d['sd'] * scale:.{nd}f}"
+
+
+def markdown(t: dict, methods, ablation: bool = False) -> str:
+    """``table.md`` (or ``ablation.md``): one block per (set, planner), then the average."""
+    head = (
+        "| method | at-fault % | collision % | L2 to IL [m] | JSD v | JSD a | JSD j "
+        "| violations % | infeasible | rollouts | wall s |"
+    )
+    sep = "|" + "---|" * 11
+    title = "Ablation" if ablation else "Scenario search"
+    lines = [
+        f"# {title}: {t['n_bases']} bases per set, {t['budget']} planner rollouts per base, "
+        f"seeds {t['seeds']} (mean ± sd over seeds)",
+        "",
+    ]
+    for b in t["blocks"].values():
+        base = b["base"]
+        lines += [
+            f"## {b['set']}, planner {b['planner']}",
+            "",
+            f"Unedited bases: at fault {_pct(base['at_fault_rate'])} ({base['at_fault']}/"
+            f"{base['valid']}), all collisions {_pct(base['collision_rate'])}.",
+            "",
+            head,
+            sep,
+        ]
+        for m in methods:
+            r = b["methods"][m]
+            lines.append(
+                f"| {m} | {_pm(r['at_fault'], 100)} | {_pm(r['collision'], 100)} "
+                f"| {_pm(r['l2_il'], 1, 2)} | {_pm(r['jsd_speed'], 1, 3)} "
+                f"| {_pm(r['jsd_accel'], 1, 3)} | {_pm(r['jsd_jerk'], 1, 3)} "
+                f"| {_pm(r['violations'], 100)} | {_pm(r['infeasible'], 1, 1)} "
+                f"| {_pm(r['rollouts'], 1, 0)} | {_pm(r['wall_s'], 1, 1)} |"
+            )
+        lines.append("")
+    lines += ["## Average over the blocks", "", head, sep]
+
+    def f(x, scale=1.0, nd=1):
+        return "-" if x is None else f"{x * scale:.{nd}f}"
+
+    for m in methods:
+        o = t["overall"][m]
+        lines.append(
+            f"| {m} | {f(o['at_fault'], 100)} | {f(o['collision'], 100)} | {f(o['l2_il'], 1, 2)} "
+            f"| {f(o['jsd_speed'], 1, 3)} | {f(o['jsd_accel'], 1, 3)} | {f(o['jsd_jerk'], 1, 3)} "
+            f"| {f(o['violations'], 100)} | - | {f(o['rollouts'], 1, 0)} | {f(o['wall_s'], 1, 1)} |"
+        )
+    if not ablation and t["ordering"]:
+        o = t["ordering"]
+        lines += [
+            "",
+            f"- editor has the highest at-fault rate: {'yes' if o['editor_highest_at_fault'] else 'no'}",
+            f"- editor has the lowest summed JSD: {'yes' if o['editor_lowest_jsd'] else 'no'}",
+        ]
+    return "\n".join(lines) + "\n"
+
+
+# ----------------------------------------------------------------------------- plots
+def plots(t: dict, cells: list[dict], out: Path) -> None:
+    """``bars.png`` (at-fault % with spread per block and method), ``budget.png`` (at-fault
+    share vs rollouts per base) and ``histograms.png`` (speed / accel / jerk of each method's
+    finals against the bases, the first seed of the first planner per set)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from marl_edit.files import atomic_with
+
+    methods = list(next(iter(t["blocks"].values()))["methods"])
+    blocks = list(t["blocks"].values())
+    fig, ax = plt.subplots(figsize=(max(6, 1.6 * len(blocks) * len(methods) / 3), 4))
+    w = 0.8 / len(methods)
+    for j, m in enumerate(methods):
+        xs = [i + j * w for i in range(len(blocks))]
+        ys = [(b["methods"][m]["at_fault"]["mean"] or 0) * 100 for b in blocks]
+        es = [(b["methods"][m]["at_fault"]["sd"] or 0) * 100 for b in blocks]
+        ax.bar(xs, ys, w, yerr=es, capsize=3, label=m)
+    ax.set_xticks([i + 0.4 - w / 2 for i in range(len(blocks))])
+    ax.set_xticklabels([f"{b['set']}\n{b['planner']}" for b in blocks], fontsize=8)
+    ax.set_ylabel("at-fault collisions [% of bases]")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    atomic_with(out / "bars.png", lambda p: fig.savefig(p, format="png", dpi=110))
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for m in methods:
+        curves = [b["methods"][m]["budget_curve"] for b in blocks]
+        mean = [sum(v) / len(v) * 100 for v in zip(*curves, strict=True)]
+        ax.plot(range(1, len(mean) + 1), mean, marker="o", label=m)
+    ax.set_xlabel("planner rollouts per base")
+    ax.set_ylabel("bases with an at-fault collision found [%]")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    atomic_with(out / "budget.png", lambda p: fig.savefig(p, format="png", dpi=110))
+    plt.close(fig)
+
+    sets = list(dict.fromkeys(b["set"] for b in blocks))
+    qs = ("speed", "accel", "jerk")
+    fig, axes = plt.subplots(len(sets), 3, figsize=(12, 3 * len(sets)), squeeze=False)
+    for i, s in enumerate(sets):
+        first = [c for c in cells if c["set"] == s and c["histograms"]]
+        for k, q in enumerate(qs):
+            ax = axes[i][k]
+            drawn_base = False
+            for m in methods:
+                cs = [c for c in first if c["method"] == m]
+                if not cs:
+                    continue
+                h = cs[0]["histograms"][q]
+                e = h["edges"]
+                mids = [(a + b) / 2 for a, b in zip(e[:-1], e[1:], strict=True)]
+                if not drawn_base:
+                    ax.plot(mids, _norm(h["base"]), "k--", label="bases")
+                    drawn_base = True
+                ax.plot(mids, _norm(h["final"]), label=m)
+            ax.set_title(f"{s}: {q}", fontsize=9)
+            ax.set_yscale("log")
+            if i == 0 and k == 0:
+                ax.legend(fontsize=7)
+    fig.tight_layout()
+    atomic_with(out / "histograms.png", lambda p: fig.savefig(p, format="png", dpi=100))
+    plt.close(fig)
+
+
+def _norm(h: list) -> list:
+    tot = sum(h) or 1
+    return [max(x / tot, 1e-6) for x in h]
+
+
+def report(t: dict) -> str:
+    lines = [
+        f"eval: {len(t['blocks'])} blocks, budget {t['budget']}, {t['seconds']} s "
+        f"({t['resumed_cells']} cells resumed); {t['out']}/table.md"
+    ]
+    for m, o in t["overall"].items():
+        af = "-" if o["at_fault"] is None else f"{o['at_fault'] * 100:.1f} %"
+        lines.append(f"  {m:<10} at fault {af}, rollouts {o['rollouts']}")
+    return "\n".join(lines)

@@ -1,0 +1,113 @@
+"""``marl-edit eval``: configs/eval_ci.yaml end to end, resume, refusal, replayable suites."""
+
+import json
+from pathlib import Path
+
+import pytest
+
+from marl_edit.cli import main
+from marl_edit.config import ConfigError
+from marl_edit.jobs import evaluate
+
+CI = str(Path(__file__).resolve().parents[2] / "configs" / "eval_ci.yaml")
+
+
+@pytest.fixture(scope="module")
+def ci_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("eval") / "ci"
+    assert main(["eval", "--config", CI, f"out={out}", "--json"]) == 0
+    return out
+
+
+def _cells(out: Path) -> dict[str, dict]:
+    return {f.stem: json.loads(f.read_text()) for f in sorted((out / "cells").glob("*.json"))}
+
+
+def test_eval_ci_writes_every_file_and_every_cell_has_numbers(ci_run):
+    cfg = evaluate.Config(**{k: v for k, v in _yaml(CI).items() if k != "out"})
+    for f in ("table.json", "table.md", "bars.png", "budget.png", "histograms.png"):
+        assert (ci_run / f).stat().st_size > 0, f
+    cells = _cells(ci_run)
+    assert len(cells) == len(cfg.sets) * len(cfg.planners) * len(cfg.methods) * len(cfg.seeds)
+    assert {c["method"] for c in cells.values()} == set(cfg.methods)
+    limit = cfg.n_bases * cfg.budget
+    for name, c in cells.items():
+        for k in ("at_fault", "collision", "l2_il", "violations"):
+            assert isinstance(c[k], float) and c[k] == c[k], (name, k)
+        assert all(isinstance(v, float) for v in c["jsd"].values()), name
+        assert 1 <= c["rollouts"] <= limit, name  # measured, within the budget
+        if c["method"] in evaluate.EDITOR_METHODS:
+            assert c["rollouts"] == limit  # one episode per rollout, budget episodes per base
+        assert len(c["budget_curve"]) == cfg.budget
+        assert c["budget_curve"] == sorted(c["budget_curve"])  # found-so-far never drops
+        assert c["budget_curve"][-1] >= c["at_fault"] - 1e-9 or c["infeasible"] or c["invalid"]
+    table = json.loads((ci_run / "table.json").read_text())
+    md = (ci_run / "table.md").read_text()
+    for m in cfg.methods:
+        assert f"| {m} |" in md
+        assert table["overall"][m]["rollouts"] is not None
+
+
+def test_every_suite_collision_replays_exactly(ci_run, capsys):
+    suites = sorted(p for p in (ci_run / "suites").iterdir() if any(p.iterdir()))
+    cells = _cells(ci_run)
+    assert sum(c["suite"] for c in cells.values()) == sum(len(list(p.iterdir())) for p in suites)
+    for p in suites:
+        capsys.readouterr()
+        assert main(["replay", str(p), "--json"]) == 0
+        assert json.loads(capsys.readouterr().out)["all_reproduced"] is True, p
+
+
+def test_a_killed_evaluation_resumes_from_its_finished_cells(ci_run, tmp_path):
+    import shutil
+
+    out = tmp_path / "again"
+    shutil.copytree(ci_run, out)
+    before = _cells(out)
+    victim = sorted(before)[0]
+    (out / "cells" / f"{victim}.json").unlink()
+    shutil.rmtree(out / "suites" / victim, ignore_errors=True)
+    (out / "table.json").unlink()
+    assert main(["eval", "--config", CI, f"out={out}", "--json"]) == 0
+    table = json.loads((out / "table.json").read_text())
+    assert table["resumed_cells"] == len(before) - 1
+    after = _cells(out)
+    assert set(after) == set(before)
+    drop = ("wall_s",)
+    assert {k: v for k, v in after[victim].items() if k not in drop} == {
+        k: v for k, v in before[victim].items() if k not in drop
+    }  # the rerun cell gives the same numbers (one seed, one result)
+
+
+def test_a_folder_of_another_evaluation_is_refused_and_left_alone(ci_run, capsys):
+    before = {f: f.read_bytes() for f in (ci_run / "cells").glob("*.json")}
+    capsys.readouterr()
+    assert main(["eval", "--config", CI, f"out={ci_run}", "budget=3"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "another evaluation" in err[0]
+    assert {f: f.read_bytes() for f in (ci_run / "cells").glob("*.json")} == before
+
+
+@pytest.mark.parametrize(
+    "bad, field",
+    [
+        ({"methods": ("editor", "nope")}, "methods"),
+        ({"methods": ("editor", "editor")}, "methods"),
+        ({"ablation": ("M0",)}, "ablation"),
+        ({"ablation": ("editor=x.pt",)}, "ablation"),
+        ({"budget": 0}, "budget"),
+        ({"seeds": ()}, "seeds"),
+        ({"sets": ("nowhere",)}, "pool"),
+        ({"planners": ("no_such_planner",)}, "planners"),
+    ],
+)
+def test_bad_config_values_are_named(bad, field):
+    with pytest.raises(ConfigError, match=field):
+        evaluate.Config(**bad)
+
+
+def _yaml(path: str) -> dict:
+    import yaml
+
+    d = yaml.safe_load(Path(path).read_text())
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
