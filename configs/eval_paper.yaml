@@ -1,9 +1,14 @@
 # marl-edit eval: the paper's Table I and the budget curve from our own runs. Every method edits
 # the same held-out bases (pool seed 1000; the editor trained on seed 0) against the same frozen
 # planner with the same planner-rollout budget per base; 3 seeds.
+#   python tools/train_ablation.py --jobs 2       # the M0-M3 editors (~20 min per rung on one idle core)
 #   marl-edit eval --config configs/eval_paper.yaml out=DIR
 methods: [editor, random, bo, advsim]
-ablation: []                # NAME=CHECKPOINT editors (M0..M3), run like the editor
+ablation:                   # NAME=CHECKPOINT editors, run like the editor (tools/train_ablation.py)
+  - M0=tools/out/ablation/M0/editor.pt     # Perturb only, no risk model
+  - M1=tools/out/ablation/M1/editor.pt     # + AddAgent
+  - M2=tools/out/ablation/M2/editor.pt     # + Reconfigure
+  - M3=tools/out/ablation/M3/editor.pt     # + risk model (the editor = M3 + Undrivable)
 checkpoint: default         # the shipped editor (its env config is every method's)
 planners: [ppo, il, idm]
 sets: [highway, merge, intersection, ngsim-heldout]

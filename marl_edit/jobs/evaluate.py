@@ -254,8 +254,18 @@ class _Context:
             if not path.is_file():
                 field = "checkpoint" if name == "editor" else f"ablation {name}"
                 raise ConfigError(f"{field}: no such checkpoint {path}")
-        ck = editor_weights.load(self.editors["editor"])
-        self.env_cfg = build(EnvConfig, ck["env"], f"{self.editors['editor']}: env")
+        self.env_cfgs = {}  # each editor's own env config (its operations, rules, reward)
+        for name, path in self.editors.items():
+            ck = editor_weights.load(path)
+            self.env_cfgs[name] = build(EnvConfig, ck["env"], f"{path}: env")
+        self.env_cfg = self.env_cfgs["editor"]
+        for name, ec in self.env_cfgs.items():
+            for f in ("max_agents", "max_regions"):  # the shared pools' padding
+                if getattr(ec, f) != getattr(self.env_cfg, f):
+                    raise ConfigError(
+                        f"ablation {name}: its env {f} = {getattr(ec, f)} differs from the "
+                        f"editor's {getattr(self.env_cfg, f)}; the methods must share the bases"
+                    )
         self._pools: dict = {}
         self._planners: dict = {}
         self._actors: dict = {}
@@ -269,9 +279,10 @@ class _Context:
             self._pools[spec] = (ec, load_pool(ec))
         return self._pools[spec]
 
-    def set_config(self, spec: str):
+    def set_config(self, spec: str, method: str = "editor"):
+        """The env config of ``method`` (an editor's own, else the editor's) on set ``spec``."""
         return dataclasses.replace(
-            self.env_cfg,
+            self.env_cfgs.get(method, self.env_cfg),
             pool=resolve_set(spec),
             pool_size=self.cfg.n_bases,
             pool_seed=self.cfg.pool_seed,
@@ -335,6 +346,7 @@ def _search(ctx: _Context, set_spec: str, planner_spec: str, method: str, seed: 
             config=config,
         )
         return res, mod.search_edit_config(env_cfg.edits, config), env_cfg, pool
+    env_cfg = ctx.set_config(set_spec, method)
     actor = ctx.actor(method, env_cfg, pool)
     res = editor_search(env_cfg, pool, planner, actor, budget=ctx.cfg.budget, seed=seed)
     return res, env_cfg.edits, env_cfg, pool
