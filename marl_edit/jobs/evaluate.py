@@ -531,7 +531,9 @@ def run(cfg: Config) -> dict:
     atomic_text(out / "table.json", json.dumps(table, indent=1))
     atomic_text(out / "table.md", markdown(table, cfg.methods))
     if cfg.ablation:
-        atomic_text(out / "ablation.md", markdown(table, cfg.all_methods[len(cfg.methods) :], True))
+        rungs = cfg.all_methods[len(cfg.methods) :]
+        rungs += ("editor",) if "editor" in cfg.methods else ()  # the full method last
+        atomic_text(out / "ablation.md", markdown(table, rungs, True))
     plots(table, cells, out)
     return table
 

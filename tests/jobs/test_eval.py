@@ -111,3 +111,16 @@ def _yaml(path: str) -> dict:
 
     d = yaml.safe_load(Path(path).read_text())
     return {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+
+
+def test_an_ablation_editor_runs_in_its_own_env_and_gets_its_table(tmp_path):
+    out = tmp_path / "abl"
+    args = ["eval", "--config", CI, f"out={out}", "methods=[editor]", "budget=1"]
+    assert main([*args, "ablation=[Mx=default]"]) == 0
+    cells = _cells(out)
+    assert {c["method"] for c in cells.values()} == {"editor", "Mx"}
+    # the same checkpoint, the same seed, the same bases: the same numbers
+    a, b = (next(c for c in cells.values() if c["method"] == m) for m in ("editor", "Mx"))
+    assert (a["at_fault"], a["rollouts"], a["jsd"]) == (b["at_fault"], b["rollouts"], b["jsd"])
+    md = (out / "ablation.md").read_text()
+    assert "| Mx |" in md and "| editor |" in md
