@@ -1,5 +1,5 @@
 # marl-edit eval on a tiny budget: the whole harness in seconds (the CI test runs it).
-methods: [editor, random, bo, advsim]
+methods: [editor, random, bo, advsim, strive]
 ablation: []
 checkpoint: default
 planners: [idm]

@@ -3,7 +3,7 @@
 # planner with the same planner-rollout budget per base; 3 seeds.
 #   python tools/train_ablation.py --jobs 2       # the M0-M3 editors (~20 min per rung on one idle core)
 #   marl-edit eval --config configs/eval_paper.yaml out=DIR
-methods: [editor, random, bo, advsim]
+methods: [editor, random, bo, advsim, strive]
 ablation:                   # NAME=CHECKPOINT editors, run like the editor (tools/train_ablation.py)
   - M0=tools/out/ablation/M0/editor.pt     # Perturb only, no risk model
   - M1=tools/out/ablation/M1/editor.pt     # + AddAgent

@@ -27,9 +27,11 @@ import math
 
 import torch
 
+from marl_edit.edits import latent
 from marl_edit.edits.action import NUM_PARAMS, HybridAction
 from marl_edit.edits.apply import EditConfig, apply_edit
 from marl_edit.edits.base import Op, Reason
+from marl_edit.edits.latent import LATENT_OP
 from marl_edit.errors import InputError
 from marl_edit.scenario import Scenario
 
@@ -42,7 +44,8 @@ class EditRecord:
     """One edit as decoded and applied."""
 
     op: int
-    """Meta-action (:class:`~marl_edit.edits.base.Op` value), -1 if it decoded as invalid."""
+    """Meta-action (:class:`~marl_edit.edits.base.Op` value), -1 if it decoded as invalid, or
+    :data:`~marl_edit.edits.latent.LATENT_OP` for a latent edit."""
     agent: int
     """Agent pointer (-1 if invalid)."""
     params: tuple[float, ...]
@@ -64,7 +67,10 @@ class EditRecord:
         d = dataclasses.asdict(self)
         d["params"] = [num(float(x)) for x in self.params]
         d["rewards"] = {k: num(float(v)) for k, v in self.rewards.items()}
-        d["op_name"] = Op(self.op).name if 0 <= self.op < len(Op) else "INVALID"
+        if self.op == LATENT_OP:
+            d["op_name"] = "LATENT"
+        else:
+            d["op_name"] = Op(self.op).name if 0 <= self.op < len(Op) else "INVALID"
         d["reason_name"] = Reason(self.reason).name
         return d
 
@@ -157,7 +163,10 @@ def replay_steps(
     """``base`` (B = 1), then the scenario after each record up to the first Terminate (a
     rejected edit or Terminate leaves it unchanged): ``1 + len(records)`` scenarios at most.
     A record the environment refused after the edit (``Reason.NO_SAFE_ANCHOR``) is not applied;
-    every other record is re-applied, so a replay also checks that the edits reproduce."""
+    every other record is re-applied, so a replay also checks that the edits reproduce. A
+    latent edit (``op`` = :data:`~marl_edit.edits.latent.LATENT_OP`) is re-applied by
+    :func:`marl_edit.edits.latent.apply` with its params as eps_z, eps_d = 0, ``model`` (the
+    shipped CVAE in float64 if None) and ``cfg.reconfigure``'s kinematic check."""
     if base.batch_size != 1:
         raise InputError(f"replay: the base scenario must have B = 1, got {base.batch_size}")
     scenes = [base]
@@ -167,6 +176,12 @@ def replay_steps(
             break
         if r.reason == Reason.NO_SAFE_ANCHOR:  # refused by the env after the edit: no change
             scenes.append(scenes[-1])
+            continue
+        if r.op == LATENT_OP:  # eps_z = the params, eps_d = 0 (marl_edit.edits.latent)
+            eps_z = torch.tensor([r.params], dtype=torch.float64)
+            agent = torch.tensor([r.agent], dtype=torch.long)
+            res = latent.apply(scenes[-1], agent, eps_z, None, model, cfg.reconfigure)
+            scenes.append(res.scenario)
             continue
         p = list(r.params)[:NUM_PARAMS] + [0.0] * max(0, NUM_PARAMS - len(r.params))
         action = HybridAction(

@@ -152,7 +152,9 @@ def sample_future(
     return out.to(device=scenario.device, dtype=scenario.dtype)
 
 
-def _write(sc: Scenario, slot: torch.Tensor, track: torch.Tensor, valid: torch.Tensor) -> Scenario:
+def write_track(
+    sc: Scenario, slot: torch.Tensor, track: torch.Tensor, valid: torch.Tensor
+) -> Scenario:
     """``sc`` with the whole track of the slot where ``slot`` [B, N] replaced by ``track``
     [B, T, 4] (x, y, yaw, speed) and ``valid`` [B, T]."""
     m = slot[..., None]  # [B, N, 1]
@@ -240,7 +242,7 @@ def apply(
     hist = torch.cat([xy_hist, yaw_hist[..., None], v[:, None, None].expand(-1, t0 + 1, 1)], -1)
     hist = hist * valid_hist[..., None]  # [B, t_now + 1, 4] (x, y, yaw, speed), 0 where invalid
     no_future = torch.zeros(B, F, 4, dtype=dtype, device=dev)
-    context = _write(
+    context = write_track(
         sc, slot, torch.cat([hist, no_future], 1), torch.cat([valid_hist, no_future[..., 0] > 0], 1)
     )
     if not bool((reason == Reason.OK).any()):  # nothing to sample for
@@ -254,7 +256,7 @@ def apply(
     n = min(F, fut.shape[1])
     fut = torch.cat([fut[:, :n], no_future[:, n:]], 1)  # [B, F, 4]
     valid_f = (torch.arange(F, device=dev) < n)[None].expand(B, F)
-    edited = _write(sc, slot, torch.cat([hist, fut], 1), torch.cat([valid_hist, valid_f], 1))
+    edited = write_track(sc, slot, torch.cat([hist, fut], 1), torch.cat([valid_hist, valid_f], 1))
 
     rule = kinematic_infeasibility(agent_track(edited, idx), cfg.limits)
     flagged = (rule.violated & rule.checked)[:, 0].sum(-1)

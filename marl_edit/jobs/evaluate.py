@@ -13,7 +13,8 @@ base scenario, and returns one final scenario per base: its most adversarial fin
   (one rollout each) and keeps the worst for the planner: an at-fault collision first, else the
   smallest gap to the AV. ``random``: uniform-random edits in the same env, the same way.
   ``NAME=CHECKPOINT`` entries of ``ablation`` run like ``editor`` with their checkpoint (M0-M3).
-- ``bo``, ``advsim``: :mod:`marl_edit.baselines.bo`, :mod:`marl_edit.baselines.advsim`.
+- ``bo``, ``advsim``, ``strive``: :mod:`marl_edit.baselines.bo`, :mod:`~marl_edit.baselines.advsim`,
+  :mod:`~marl_edit.baselines.strive`.
 
 Every rollout a method spends is counted where it happens (``rollouts`` in the cell), and the
 table prints it. What is measured per cell, over its finals:
@@ -55,7 +56,7 @@ from marl_edit.jobs.choices import check_planner
 from marl_edit.record.policy import sanitise
 
 EDITOR_METHODS = ("editor", "random")
-SEARCH_METHODS = {"bo": "BOConfig", "advsim": "AdvSimConfig"}
+SEARCH_METHODS = {"bo": "BOConfig", "advsim": "AdvSimConfig", "strive": "StriveConfig"}
 """Search baselines: module of :mod:`marl_edit.baselines` -> its config class (defaults used)."""
 METHODS = EDITOR_METHODS + tuple(SEARCH_METHODS)
 ROWS_PER_CHUNK = 256
@@ -69,7 +70,7 @@ class Config:
     """Evaluate scenario-search methods on the same bases, planners and rollout budget."""
 
     methods: tuple[str, ...] = METHODS
-    """Methods to run (editor | random | bo | advsim)."""
+    """Methods to run (editor | random | bo | advsim | strive)."""
     ablation: tuple[str, ...] = ()
     """Ablation editors, ``NAME=CHECKPOINT`` each (M0=..., M1=...), run like ``editor``."""
     checkpoint: str = "default"

@@ -19,6 +19,7 @@ from marl_edit.errors import InputError
 from marl_edit.planners import IDMPlanner
 from marl_edit.planners.plugin import CheckedPlanner
 from marl_edit.sim.traffic import TrafficMode
+from marl_edit.testing.planners import NaNPlanner
 
 REPLAY = TrafficMode.REPLAY
 
@@ -170,20 +171,6 @@ def test_advsim_closer_than_random_search(bases, planner):
         rnd.append(random_search(bases, planner, budget, seed).mean().item())
     print(f"mean closest gap at budget {budget}: AdvSim {adv}, random search {rnd}")
     assert sum(adv) < sum(rnd)
-
-
-class NaNPlanner:
-    """The IDM planner with every action NaN (CheckedPlanner flags each row invalid)."""
-
-    def __init__(self):
-        self.idm = IDMPlanner()
-        self.action_kind = self.idm.action_kind
-
-    def reset(self, *args, **kw):
-        self.idm.reset(*args, **kw)
-
-    def act(self, obs):
-        return self.idm.act(obs) * math.nan
 
 
 def test_invalid_drives_are_worst(bases):
