@@ -9,11 +9,11 @@ editor: default            # the shipped editor (trained against idm on this poo
 heldout_episodes: 128      # the held-out adversarial suite (initial editor, seed below)
 heldout_seed: 900000
 heldout_pool_seed: 1000   # the suite edits other base scenes than the training pool (pool_seed 0)
-normal_episodes: 256       # measured: highway-v0 reset states (seeds 50000..), reactive IDM traffic
+normal_episodes: 1024      # measured: highway-v0 reset states (seeds 50000..), reactive IDM traffic (256: +-1 collision is 4.5 %)
 normal_seed: 50000
 normal_horizon: 400        # 40 s: highway-v0's episode, the planner's pretraining setting
 base_share: 0.5            # half of the rows added to the planner's buffer are unedited pool rows
-normal_share: 0.75         # 3/4 of the planner's drives in its pretraining setting (0.5 forgot: +27 % normal collisions)
+normal_share: 0.85         # of the planner's drives in its pretraining setting (0.75: 22 -> 27 / 256 normal collisions; 0.5: +27 %)
 normal_pool_size: 256      # its highway-v0 reset states (seeds 100000.., as pretrain planner-ppo)
 buffer_capacity: 2048
 planner_num_envs: 64
