@@ -331,8 +331,9 @@ class EditorCore:
         if finished.numel():
             final = sc.index(finished)
             if rc.use_risk:
-                anchors = self.pool.anchors.index(self.base_index[finished])
-                result = self.risk(final, anchors)
+                base = self.base_index[finished]
+                road = self.pool.anchor_off_road[base]
+                result = self.risk(final, self.pool.anchors.index(base), road_step=road)
                 n_safe[finished] = result.n_safe
                 terms["risk"] = zero.index_put(
                     (finished,), rc.w_risk * risk_reward(result, self.risk_config).float()
@@ -382,8 +383,9 @@ class EditorCore:
         rows = (res.accepted & ~terminated & (self.n_safe_now > 0)).nonzero()[:, 0]
         if not rows.numel():
             return res
-        anchors = self.pool.anchors.index(self.base_index[rows])
-        n = self.risk(res.scenario.index(rows), anchors).n_safe
+        base = self.base_index[rows]
+        anchors, road = self.pool.anchors.index(base), self.pool.anchor_off_road[base]
+        n = self.risk(res.scenario.index(rows), anchors, road_step=road).n_safe
         bad = rows[n == 0]
         keep = n > 0
         self.n_safe_now = self.n_safe_now.index_copy(0, rows[keep], n[keep])

@@ -5,7 +5,8 @@ largest L, P, S, so that any draw of rows is one batched :class:`~marl_edit.scen
 and edits, risk and rollouts run without re-padding. The lane geometry and the base scenarios'
 anchor risk (``n_safe``) are computed once here: an editing episode never changes the lanes, and
 the base of an episode is a pool row. The AV's anchors are computed once too (they depend only
-on the AV at t_now and the lanes, which no edit touches): :attr:`Pool.anchors`.
+on the AV at t_now and the lanes, which no edit touches): :attr:`Pool.anchors`, and so are the
+steps at which they leave the road (:attr:`Pool.anchor_off_road`).
 
 Sources (:class:`~marl_edit.env.config.PoolSpec`):
 
@@ -52,6 +53,10 @@ class Pool:
     """The risk model's anchors of each base scenario ([P, M, H + 1, 4])."""
     n_safe: torch.Tensor
     """Safe anchors of each base scenario (:class:`~marl_edit.risk.AnchorRisk`). Shape: [P]."""
+    anchor_off_road: torch.Tensor
+    """Steps at which each anchor leaves the drivable area (:meth:`AnchorRisk.road_steps`):
+    no edit changes them, so the risk of an edited scene takes them from here (``road_step``).
+    Shape: [P, M, H] (bool)."""
 
     @property
     def size(self) -> int:
@@ -128,13 +133,15 @@ def load_pool(cfg: EnvConfig, risk: AnchorRisk | None = None) -> Pool:
     for lo in range(0, sc.batch_size, RISK_CHUNK):
         chunk = sc.index(torch.arange(lo, min(lo + RISK_CHUNK, sc.batch_size)))
         anchors = risk.anchors(chunk)
-        parts.append((anchors, risk(chunk, anchors).n_safe))
+        road = risk.road_steps(chunk, anchors)
+        parts.append((anchors, risk(chunk, anchors, road_step=road).n_safe, road))
     first = parts[0][0]
-    tl = None if first.target_lane is None else torch.cat([a.target_lane for a, _ in parts])
+    tl = None if first.target_lane is None else torch.cat([p[0].target_lane for p in parts])
     anchors = dataclasses.replace(
         first,
-        state=torch.cat([a.state for a, _ in parts]),
-        exists=torch.cat([a.exists for a, _ in parts]),
+        state=torch.cat([p[0].state for p in parts]),
+        exists=torch.cat([p[0].exists for p in parts]),
         target_lane=tl,
     )
-    return Pool(spec, sc, geometry, anchors, torch.cat([n for _, n in parts]))
+    n_safe = torch.cat([p[1] for p in parts])
+    return Pool(spec, sc, geometry, anchors, n_safe, torch.cat([p[2] for p in parts]))

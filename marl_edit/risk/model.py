@@ -389,14 +389,45 @@ class AnchorRisk:
         geometry = L.LaneGeometry.from_scenario(virtual_lane_scenario(sc))
         return grid_anchors(sc, self.config.anchors, geometry=geometry)
 
-    def __call__(self, scenario: Scenario, anchors: Anchors | None = None) -> RiskResult:
+    def road_steps(self, scenario: Scenario, anchors: Anchors) -> torch.Tensor:
+        """[B, M, H] bool: the steps at which each anchor's AV box leaves the drivable area
+        (all False without ``check_road``). They depend only on the lanes, the anchors and the
+        AV's size, none of which an edit changes: compute them once per base scenario and pass
+        them to :meth:`__call__` (``road_step``) for every edited version of it."""
         cfg = self.config
-        sc = self._check(scenario, "AnchorRisk", anchors, cfg.check_road)
+        sc = self._check(scenario, "AnchorRisk.road_steps", anchors, cfg.check_road)
+        ego = anchors.boxes(sc.agent_size[:, 0])[:, :, 1:]
+        return self._road(sc, ego)
+
+    def _road(self, sc: Scenario, ego: torch.Tensor) -> torch.Tensor:
+        if not self.config.check_road:
+            return torch.zeros(ego.shape[:3], dtype=torch.bool, device=ego.device)
+        geometry = L.LaneGeometry.from_scenario(sc)
+        return L.boxes_off_road(geometry, ego, self.config.road_margin, self.config.max_pairs)
+
+    def __call__(
+        self,
+        scenario: Scenario,
+        anchors: Anchors | None = None,
+        road_step: torch.Tensor | None = None,
+    ) -> RiskResult:
+        """The risk of each scenario for its anchors (computed if None). ``road_step`` [B, M, H]
+        bool: the anchors' off-road steps if known (:meth:`road_steps` of the same lanes,
+        anchors and AV), which spares the costliest part; None computes them."""
+        cfg = self.config
+        sc = self._check(scenario, "AnchorRisk", anchors, cfg.check_road and road_step is None)
         if anchors is None:
             anchors = self._anchors(sc)
         h = anchors.horizon
         n_other = sc.num_agents - 1
         ego = anchors.boxes(sc.agent_size[:, 0])[:, :, 1:]  # [B, M, H, 5], steps 1..H
+        if road_step is not None and (
+            road_step.shape != ego.shape[:3] or road_step.dtype != torch.bool
+        ):
+            raise InputError(
+                f"AnchorRisk: road_step must be a bool tensor of shape {list(ego.shape[:3])}, "
+                f"got {tuple(road_step.shape)} {road_step.dtype}"
+            )
         boxes, valid = _targets(sc, h, cfg.check_regions)
         boxes = boxes.to(ego)
         if cfg.prefilter:
@@ -422,12 +453,9 @@ class AnchorRisk:
             hits = dense_hits(ego, boxes, valid, cfg.max_pairs)  # [B, M, K, H]
             agent_step = hits[:, :, :n_other].any(2)  # [B, M, H]
             region_step = hits[:, :, n_other:].any(2)
-        if cfg.check_road:
-            road_step = L.boxes_off_road(
-                L.LaneGeometry.from_scenario(sc), ego, cfg.road_margin, cfg.max_pairs
-            )
-        else:
-            road_step = torch.zeros_like(agent_step)
+        if road_step is None:
+            road_step = self._road(sc, ego)
+        road_step = road_step.to(agent_step.device)
         unsafe_step = agent_step | region_step | road_step
         unsafe = unsafe_step.any(-1)
         first = torch.where(

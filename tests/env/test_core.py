@@ -97,6 +97,9 @@ def test_terminate_first_ends_with_the_risk_reward_of_the_unedited_base(pool):
     assert torch.equal(out.terms["feasibility"], torch.zeros(4))
     assert torch.equal(out.n_safe, pool.n_safe[ids]) and torch.equal(out.base_index, ids)
     assert same_scenario(out.final_scenario, base)
+    # the pool's stored off-road steps are the ones the risk model computes for its anchors
+    anchors = pool.anchors.index(ids)
+    assert torch.equal(pool.anchor_off_road[ids], AnchorRisk().road_steps(base, anchors))
     assert torch.allclose(out.reward, sum(out.terms.values()))
 
 

@@ -117,6 +117,30 @@ def test_off_road_check_can_be_disabled():
     assert res.safe[0].tolist() == mask(KEEP, RIGHT)  # non-existent anchors are never safe
 
 
+def test_given_road_steps_give_the_same_result_and_a_wrong_shape_is_refused():
+    """The off-road steps of the anchors depend on the lanes, anchors and AV only: computed once
+    on the empty road, they serve the same road with cars and regions added."""
+    from marl_edit.errors import InputError
+
+    risk = AnchorRisk()
+    base = leftmost()  # some anchors leave the road
+    anchors = risk.anchors(base)
+    road = risk.road_steps(base, anchors)
+    assert road.dtype == torch.bool and bool(road.any())
+    edited = make_scenario(
+        [AgentSpec(0.0, 0.0, speed=20.0), AgentSpec(30.0, 0.0), AgentSpec(25.0, WIDTH)],
+        regions=[(45.0, 2 * WIDTH, 0.0, 4.0, 3.0)],
+    )
+    for sc in (base, edited):
+        a, b = risk(sc, anchors), risk(sc, anchors, road_step=road)
+        for f in dataclasses.fields(a):
+            x, y = getattr(a, f.name), getattr(b, f.name)
+            if isinstance(x, torch.Tensor):
+                assert torch.equal(x, y), f.name
+    with pytest.raises(InputError, match="road_step"):
+        risk(base, anchors, road_step=road[:, :1])
+
+
 def test_invalid_agent_steps_are_ignored():
     sc = stopped_ahead()
     gone = sc.agent_valid.clone()
