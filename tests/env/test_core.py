@@ -64,6 +64,9 @@ def test_pool_spec_and_config_checks():
     assert EnvConfig(pool="commonroad:x").traffic_mode is TrafficMode.REPLAY_IDM
     with pytest.raises(ConfigError, match="w_risk"):
         RewardConfig(w_risk=float("nan"))
+    for bad in ("yes", 1, None):
+        with pytest.raises(ConfigError, match="keep_solvable"):
+            EnvConfig(keep_solvable=bad)
 
 
 def test_same_seed_same_actions_identical_rewards_terms_scenarios_and_replayable_logs(pool):
