@@ -476,6 +476,12 @@ def run(cfg: Config) -> dict:
     out = checks.writable("out", cfg.out, folder=True)
     fp = _fingerprint(cfg)
     cells_dir = out / "cells"
+    made = ("table.json", "table.md", "ablation.md", "bars.png", "budget.png", "histograms.png")
+    if not cells_dir.is_dir() and any((out / f).exists() for f in (*made, "suites")):
+        raise ConfigError(
+            f"out: {out} holds eval outputs without their cells/ (not this job's to overwrite); "
+            "give a new folder"
+        )
     for f in sorted(cells_dir.glob("*.json")) if cells_dir.is_dir() else []:
         got = _read_cell(f)
         if got.get("fingerprint") != fp:

@@ -124,3 +124,12 @@ def test_an_ablation_editor_runs_in_its_own_env_and_gets_its_table(tmp_path):
     assert (a["at_fault"], a["rollouts"], a["jsd"]) == (b["at_fault"], b["rollouts"], b["jsd"])
     md = (out / "ablation.md").read_text()
     assert "| Mx |" in md and "| editor |" in md
+
+
+def test_a_folder_with_a_table_but_no_cells_is_left_alone(tmp_path, capsys):
+    out = tmp_path / "mine"
+    out.mkdir()
+    (out / "table.md").write_text("my own notes\n")
+    assert main(["eval", "--config", CI, f"out={out}"]) == 2
+    assert "without their cells" in capsys.readouterr().err
+    assert (out / "table.md").read_text() == "my own notes\n" and not (out / "cells").exists()
