@@ -4,7 +4,12 @@ Parameters (``params[:, i]`` in [-1, 1], mapped linearly x = lo + (p + 1) / 2 (h
 order of :data:`PARAM_NAMES`:
 
 0-2. ``accel_0..2``: acceleration offsets [-max_accel_offset, max_accel_offset] [m/s^2].
-3-5. ``steer_0..2``: front-wheel angle offsets [-max_steer_offset, max_steer_offset] [rad].
+3-5. ``steer_0..2``: front-wheel angle offsets [-s, s] [rad], s = min(max_steer_offset,
+     delta_lat(u_0)): at the agent's speed u_0 at t_now the offset alone may turn it with at most
+     ``max_lateral_accel`` (a = u_0^2 sin(beta) / l_half, tan(delta) = 2 tan(beta)). Why: a fixed
+     0.15 rad at highway speed is a 9 m/s^2 swerve; 97-98 % of random highway perturbations left
+     the road and were refused (OFF_ROAD). At 2 m/s^2 the bound is 0.016 rad at 25 m/s and the
+     full 0.15 rad below ~7 m/s.
 
 Control step k drives step t = t_now + k to t + 1 (k = 0 .. F - 1, F = T - 1 - t_now). The
 agent's logged controls are estimated by inverting highway-env's kinematic bicycle
@@ -94,6 +99,9 @@ class PerturbConfig:
     """Largest |acceleration offset| added to the logged acceleration [m/s^2]."""
     max_steer_offset: float = 0.15
     """Largest |front-wheel angle offset| added to the logged steer [rad]."""
+    max_lateral_accel: float = 2.0
+    """Speed-aware steer bound: the offset alone may add at most this lateral acceleration at
+    the agent's speed at t_now [m/s^2] (module docstring); ``inf``: ``max_steer_offset`` only."""
     limits: KinematicLimits = KinematicLimits()
     """Limits of :func:`~marl_edit.sim.rules.kinematic_infeasibility`: the controls are clamped
     to ``limit_share`` of them, and the safety net checks the edit against them."""
@@ -112,6 +120,8 @@ class PerturbConfig:
         name = type(self).__name__
         check_number(f"{name}.max_accel_offset", self.max_accel_offset, low=0.0, strict=False)
         check_number(f"{name}.max_steer_offset", self.max_steer_offset, low=0.0, strict=False)
+        if self.max_lateral_accel != math.inf:  # inf: no speed-aware bound
+            check_number(f"{name}.max_lateral_accel", self.max_lateral_accel, low=0.0)
         check_number(f"{name}.limit_share", self.limit_share, low=0.0)
         if self.limit_share > 1.0:
             raise ConfigError(f"{name}.limit_share must be <= 1, got {self.limit_share}")
@@ -127,6 +137,17 @@ class PerturbConfig:
         for f in ("check_rule", "check_road"):
             if not isinstance(getattr(self, f), bool):
                 raise ConfigError(f"{name}.{f} must be a bool, got {getattr(self, f)!r}")
+
+
+def steer_offset_bound(u0: torch.Tensor, cfg: PerturbConfig) -> torch.Tensor:
+    """Per-row bound of the steer offsets at start speed ``u0`` [B]: min(max_steer_offset,
+    atan(2 tan(beta))), sin(beta) = min(1, max_lateral_accel l_half / u0^2). [B] float64."""
+    cap = torch.full_like(u0, cfg.max_steer_offset, dtype=torch.float64)
+    if cfg.max_lateral_accel == math.inf:
+        return cap
+    v2 = u0.to(torch.float64).square().clamp(min=1e-6)
+    sin_b = (cfg.max_lateral_accel * HALF_LENGTH / v2).clamp(max=1.0)
+    return torch.minimum(cap, torch.atan(2.0 * torch.tan(torch.asin(sin_b).clamp(max=1.2))))
 
 
 def logged_path(
@@ -304,7 +325,7 @@ def apply(
     # move the reference speed, w_{k+1} = u_{k+1} + dt sum_{j <= k} a_off_j (u_F = u_{F-1}).
     kw = base.knot_weights(F, KNOTS, torch.float64, dev)  # [F, K]
     a_off = base.to_range(p[:, :KNOTS], -cfg.max_accel_offset, cfg.max_accel_offset) @ kw.T
-    d_off = base.to_range(p[:, KNOTS:], -cfg.max_steer_offset, cfg.max_steer_offset) @ kw.T
+    d_off = (p[:, KNOTS:] @ kw.T) * steer_offset_bound(u[:, 0], cfg)[:, None]
     ref = torch.cat([u[:, 1:], u[:, -1:]], 1) + sc.dt * torch.cumsum(a_off, 1)
 
     zero = torch.zeros_like(yaw[:, 0])

@@ -83,6 +83,26 @@ def test_param_names_and_config_checks():
         P.PerturbConfig(limit_share=0.0)
     with pytest.raises(ConfigError, match="limits.max_yaw_rate"):
         P.PerturbConfig(limits=KinematicLimits(max_yaw_rate=0.0))
+    for bad in (math.nan, 0.0, -1.0, True):
+        with pytest.raises(ConfigError, match="max_lateral_accel"):
+            P.PerturbConfig(max_lateral_accel=bad)
+
+
+def test_the_steer_offset_bound_keeps_the_lateral_acceleration_at_speed():
+    """|d_off| <= min(max_steer_offset, delta(a_lat, u0)): the offset alone turns the bicycle
+    with at most max_lateral_accel (u0^2 sin(beta) / l_half); ``inf`` keeps the fixed bound."""
+    from marl_edit.sim.bicycle import HALF_LENGTH
+
+    u0 = torch.tensor([0.0, 2.0, 10.0, 25.0, 40.0], dtype=torch.float64)
+    cfg = P.PerturbConfig(max_steer_offset=0.15, max_lateral_accel=2.0)
+    s = P.steer_offset_bound(u0, cfg)
+    assert s[:2].tolist() == [0.15, 0.15]  # slow: the fixed cap binds
+    beta = torch.atan(0.5 * torch.tan(s[2:]))
+    lat = u0[2:].square() * torch.sin(beta) / HALF_LENGTH
+    torch.testing.assert_close(lat, torch.full_like(lat, 2.0))
+    assert (s[2:].diff() < 0).all() and s[3] < 0.02  # 25 m/s: about 0.016 rad
+    fixed = P.steer_offset_bound(u0, P.PerturbConfig(max_lateral_accel=math.inf))
+    assert fixed.tolist() == [0.15] * 5
 
 
 def test_knot_weights_interpolate_linearly():
