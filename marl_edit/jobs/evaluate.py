@@ -14,7 +14,10 @@ base scenario, and returns one final scenario per base: its most adversarial fin
   smallest gap to the AV. ``random``: uniform-random edits in the same env, the same way.
   ``NAME=CHECKPOINT`` entries of ``ablation`` run like ``editor`` with their checkpoint (M0-M3).
 - ``bo``, ``advsim``, ``strive``: :mod:`marl_edit.baselines.bo`, :mod:`~marl_edit.baselines.advsim`,
-  :mod:`~marl_edit.baselines.strive`.
+  :mod:`~marl_edit.baselines.strive` with their default configs, except that STRIVE against the
+  ``il`` planner optimises through that planner's own model (``StriveConfig.proxy = "il"``, the
+  differentiable proxy); against ``ppo`` and ``idm``, which have no differentiable model here,
+  through the round's real drive (``proxy = "drive"``).
 
 Every rollout a method spends is counted where it happens (``rollouts`` in the cell), and the
 table prints it. What is measured per cell, over its finals:
@@ -24,8 +27,13 @@ table prints it. What is measured per cell, over its finals:
   where its base did not is infeasible; it counts as no collision and is counted apart;
 - collision rate and at-fault collision rate (% of bases, 95 % Wilson interval), the planner's
   drive of the final; invalid drives (a plug-in failed) count as none and are counted apart;
-- L2 [m]: the mean distance of the planner's drive to the imitation planner's plan from the
-  final's start (``metrics.l2_to_il``, the shipped IL model);
+- L2 [m], the plausibility of the edited agents (the paper's L2 to the imitation planner's
+  trajectory): for each vehicle a method changed (its future or validity differs from the
+  base's; added ones), the mean distance of its track over the IL model's 3 s horizon to the
+  plan the shipped IL model makes for it from its past (:func:`edited_agents_l2`), averaged per
+  final, then over the finals that changed a vehicle (``l2_il_rows``); ``l2_il_base`` is the
+  same for every vehicle of the unedited bases (what logged traffic scores), ``l2_av_il`` the
+  planner's drive against the IL plan for the AV (``metrics.l2_to_il``);
 - speed / acceleration / jerk JSD [bits] of the finals' other vehicles against the bases' (real
   data for NGSIM sets; highway-env's IDM traffic for its pools), edges fitted on the bases;
 - traffic-rule violations: the share of agents breaking at least one rule (``rule_violation_rate``
@@ -55,6 +63,8 @@ from marl_edit.jobs import checks
 from marl_edit.jobs.choices import check_planner
 from marl_edit.record.policy import sanitise
 
+METRICS_VERSION = 2
+"""Bumped when what a cell measures changes (2: L2 of the edited agents), so old cells rerun."""
 EDITOR_METHODS = ("editor", "random")
 SEARCH_METHODS = {"bo": "BOConfig", "advsim": "AdvSimConfig", "strive": "StriveConfig"}
 """Search baselines: module of :mod:`marl_edit.baselines` -> its config class (defaults used)."""
@@ -335,6 +345,10 @@ def _search(ctx: _Context, set_spec: str, planner_spec: str, method: str, seed: 
         bases, geom = pool.rows(torch.arange(pool.size))
         ids = [_base_id(pool, i) for i in range(pool.size)]
         config = getattr(mod, SEARCH_METHODS[method])()
+        extra = {}
+        if method == "strive" and planner_spec == "il":  # the planner is differentiable
+            config = dataclasses.replace(config, proxy="il")
+            extra["il_model"] = ctx.il_model()
         res = mod.search(
             bases,
             geom,
@@ -345,6 +359,7 @@ def _search(ctx: _Context, set_spec: str, planner_spec: str, method: str, seed: 
             edits=env_cfg.edits,
             base_ids=ids,
             config=config,
+            **extra,
         )
         return res, mod.search_edit_config(env_cfg.edits, config), env_cfg, pool
     env_cfg = ctx.set_config(set_spec, method)
@@ -358,8 +373,50 @@ def _base_id(pool, i: int) -> str:
     return ids[i] if ids else f"{pool.spec}#{i}"
 
 
+def _nanmean(x) -> float | None:
+    import torch
+
+    x = x[torch.isfinite(x)]
+    return float(x.mean()) if x.numel() else None
+
+
+def edited_agents_l2(il_model, bases, final, every_vehicle: bool = False):
+    """Per row, the mean over its edited vehicles (a future or a validity that differs from
+    the base's; added ones) of their L2 to the IL model's plan for them
+    (:func:`~marl_edit.planners.imitation.agent_l2_to_il`); NaN for a row with none.
+    ``every_vehicle``: every vehicle valid at now but the AV (the bases' own traffic). [B]."""
+    import torch
+
+    from marl_edit.planners.imitation import agent_l2_to_il
+    from marl_edit.scenario import AgentType
+
+    t0 = int(final.t_now)
+    B = final.batch_size
+    vf = final.agent_valid
+    if every_vehicle:
+        pick = vf[:, :, t0].clone()
+    else:
+        vb = bases.agent_valid.to(vf.device)
+        moved = (final.agent_xy - bases.agent_xy.to(final.agent_xy)).norm(dim=-1) > 1e-3
+        pick = ((vb != vf) | (moved & vf))[:, :, t0 + 1 :].any(-1) & vf[:, :, t0]
+    pick &= AgentType.vehicle_mask(final.agent_type)
+    pick[:, 0] = False
+    rows, agents = pick.nonzero(as_tuple=True)
+    out = torch.full((B,), math.nan, dtype=torch.float64)
+    if rows.numel() == 0:
+        return out
+    per = agent_l2_to_il(il_model, final.index(rows), agents)
+    fin = torch.isfinite(per)
+    rows = rows.cpu()[fin]
+    s = torch.zeros(B, dtype=torch.float64).index_add_(0, rows, per[fin])
+    n = torch.zeros(B, dtype=torch.float64).index_add_(0, rows, torch.ones_like(per[fin]))
+    return torch.where(n > 0, s / n.clamp(min=1), out)
+
+
 def measure(bases, res, il_model) -> dict:
     """The cell's numbers (module docstring) from its bases and a SearchResult."""
+
+    import torch
 
     from marl_edit.jobs.stress import ci95, realism, vehicle_tracks
     from marl_edit.metrics import fit_motion_edges, l2_to_reference, motion_histograms
@@ -380,6 +437,8 @@ def measure(bases, res, il_model) -> dict:
     H = min(ref.shape[1], drive.ego.shape[1] - 1)
     l2, l2_ok = l2_to_reference(drive.ego[:, 1 : H + 1, :2].to(ref), ref[:, :H], ok[:, :H])
     l2_ok = l2_ok.cpu() & ~invalid
+    l2_edit = edited_agents_l2(il_model, bases, final)  # [B], NaN where nothing was edited
+    l2_base = edited_agents_l2(il_model, bases, bases, every_vehicle=True)
     real = realism(bases, final)
     hist = None
     try:
@@ -404,7 +463,10 @@ def measure(bases, res, il_model) -> dict:
         "at_fault_ci": ci95(n_fault, B),
         "infeasible": int(infeasible.sum()),
         "invalid": int(invalid.sum()),
-        "l2_il": float(l2.double()[l2_ok].mean()) if l2_ok.any() else None,
+        "l2_il": _nanmean(l2_edit[keep]),
+        "l2_il_rows": int(torch.isfinite(l2_edit[keep]).sum()),
+        "l2_il_base": _nanmean(l2_base),
+        "l2_av_il": float(l2.double()[l2_ok].mean()) if l2_ok.any() else None,
         "jsd": real.get("jsd"),
         "violations": viol.get("any"),
         "rollouts": int(res.rollouts.sum()),
@@ -414,12 +476,37 @@ def measure(bases, res, il_model) -> dict:
 
 
 # ----------------------------------------------------------------------------- the job
-def _fingerprint(cfg: Config) -> str:
-    """What a cell's numbers depend on (not out, quiet, threads, the lists of cells)."""
-    keep = {k: v for k, v in to_dict(cfg).items() if k in ("checkpoint", "n_bases", "pool_seed")}
-    keep["budget"] = cfg.budget
-    keep["ablation"] = list(cfg.ablation)
-    return hashlib.sha256(json.dumps(keep, sort_keys=True).encode()).hexdigest()[:16]
+def _digest(obj) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _file_digest(spec: str) -> str | None:
+    from marl_edit.jobs.generate import checkpoint_path
+
+    path = checkpoint_path(spec)
+    return hashlib.sha256(path.read_bytes()).hexdigest() if path.is_file() else None
+
+
+def _fingerprints(cfg: Config) -> tuple[str, dict[str, str]]:
+    """What a cell's numbers depend on: (the part every cell shares, each method's own).
+
+    Shared: the editor checkpoint's bytes (its env config is every method's; a retrained file
+    at the same path is new), n_bases, pool_seed, budget and the metrics' version; an ablation
+    rung adds its checkpoint's bytes. Not out, quiet, threads or the lists of cells: a config
+    with more sets, planners or methods reuses the cells of one with fewer."""
+    common = {
+        "n_bases": cfg.n_bases,
+        "pool_seed": cfg.pool_seed,
+        "budget": cfg.budget,
+        "metrics": METRICS_VERSION,
+        "checkpoint": _file_digest(cfg.checkpoint),
+    }
+    shared = _digest(common)
+    per = dict.fromkeys(cfg.methods, shared)
+    for a in cfg.ablation:
+        name, _, ck = a.partition("=")
+        per[name.strip()] = _digest({**common, "rung": _file_digest(ck.strip())})
+    return shared, per
 
 
 def cell_name(set_spec: str, planner: str, method: str, seed: int) -> str:
@@ -474,7 +561,7 @@ def run(cfg: Config) -> dict:
 
     checks.require_device(cfg.device)
     out = checks.writable("out", cfg.out, folder=True)
-    fp = _fingerprint(cfg)
+    shared, fps = _fingerprints(cfg)
     cells_dir = out / "cells"
     made = ("table.json", "table.md", "ablation.md", "bars.png", "budget.png", "histograms.png")
     if not cells_dir.is_dir() and any((out / f).exists() for f in (*made, "suites")):
@@ -484,10 +571,12 @@ def run(cfg: Config) -> dict:
         )
     for f in sorted(cells_dir.glob("*.json")) if cells_dir.is_dir() else []:
         got = _read_cell(f)
-        if got.get("fingerprint") != fp:
+        own = fps.get(got.get("method"), got.get("fingerprint"))
+        if got.get("shared") != shared or got.get("fingerprint") != own:
             raise ConfigError(
                 f"out: {f} holds a cell of another evaluation (checkpoint, n_bases, pool_seed, "
-                "budget or ablation differ); give a new folder (nothing is overwritten)"
+                "budget, metrics or that rung's checkpoint differ); give a new folder (nothing "
+                "is overwritten)"
             )
     if cfg.threads:
         import torch
@@ -525,7 +614,7 @@ def run(cfg: Config) -> dict:
             )
             suite = out / "suites" / name
             cell["suite"] = _write_suite(suite, res, edits, env_cfg, pool, p, m)
-            cell.update(format=FORMAT, version=VERSION, fingerprint=fp)
+            cell.update(format=FORMAT, version=VERSION, shared=shared, fingerprint=fps[m])
             atomic_text(path, json.dumps(cell, indent=1))  # the cell is done only now
             cells.append(cell)
             bar.update()
@@ -582,6 +671,9 @@ def _summary(group: list[dict]) -> dict:
         "at_fault": lambda c: c["at_fault"],
         "collision": lambda c: c["collision"],
         "l2_il": lambda c: c["l2_il"],
+        "l2_il_rows": lambda c: c.get("l2_il_rows"),
+        "l2_il_base": lambda c: c.get("l2_il_base"),
+        "l2_av_il": lambda c: c.get("l2_av_il"),
         "jsd_speed": lambda c: (c["jsd"] or {}).get("speed"),
         "jsd_accel": lambda c: (c["jsd"] or {}).get("accel"),
         "jsd_jerk": lambda c: (c["jsd"] or {}).get("jerk"),
@@ -626,6 +718,7 @@ def tables(cfg: Config, cells: list[dict], base: dict) -> dict:
         "blocks": blocks,
         "overall": overall,
         "ordering": ordering(overall, cfg.methods),
+        "ablation_ordering": ablation_ordering(overall, cfg.all_methods[len(cfg.methods) :]),
     }
 
 
@@ -648,7 +741,24 @@ def ordering(overall: dict, methods: tuple[str, ...]) -> dict:
     }
     j = jsd("editor")
     out["editor_lowest_jsd"] = j is not None and all(jsd(m) is None or j < jsd(m) for m in others)
+    l2 = overall["editor"]["l2_il"]
+    out["editor_lowest_l2"] = l2 is not None and all(
+        overall[m]["l2_il"] is None or l2 < overall[m]["l2_il"] for m in others
+    )
     return out
+
+
+def ablation_ordering(overall: dict, rungs: tuple[str, ...]) -> dict:
+    """Does each rung of the ablation (in the config's order) find more at-fault collisions
+    than the one before it?"""
+    if len(rungs) < 2:
+        return {}
+    af = [overall[r]["at_fault"] for r in rungs]
+    steps = {
+        f"{a}->{b}": x is not None and y is not None and y > x
+        for a, b, x, y in zip(rungs, rungs[1:], af, af[1:], strict=False)
+    }
+    return {"steps": steps, "each_step_helps": all(steps.values())}
 
 
 def _pct(x) -> str:
@@ -676,11 +786,14 @@ def markdown(t: dict, methods, ablation: bool = False) -> str:
     ]
     for b in t["blocks"].values():
         base = b["base"]
+        l2b = next(iter(b["methods"].values()))["l2_il_base"]["mean"]
+        l2b = "-" if l2b is None else f"{l2b:.2f} m"
         lines += [
             f"## {b['set']}, planner {b['planner']}",
             "",
             f"Unedited bases: at fault {_pct(base['at_fault_rate'])} ({base['at_fault']}/"
-            f"{base['valid']}), all collisions {_pct(base['collision_rate'])}.",
+            f"{base['valid']}), all collisions {_pct(base['collision_rate'])}; their own "
+            f"vehicles' L2 to IL {l2b}.",
             "",
             head,
             sep,
@@ -713,7 +826,12 @@ def markdown(t: dict, methods, ablation: bool = False) -> str:
             "",
             f"- editor has the highest at-fault rate: {'yes' if o['editor_highest_at_fault'] else 'no'}",
             f"- editor has the lowest summed JSD: {'yes' if o['editor_lowest_jsd'] else 'no'}",
+            f"- editor has the lowest L2 to IL: {'yes' if o['editor_lowest_l2'] else 'no'}",
         ]
+    if ablation and t.get("ablation_ordering"):
+        o = t["ablation_ordering"]
+        steps = ", ".join(f"{k} {'yes' if v else 'no'}" for k, v in o["steps"].items())
+        lines += ["", f"- each rung finds more at-fault collisions than the last: {steps}"]
     return "\n".join(lines) + "\n"
 
 

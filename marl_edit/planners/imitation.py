@@ -27,6 +27,8 @@ prepended: ``P_0 = p(t_plan)``, ``P_i = w_{i-1}``. At e = t - t_plan steps after
 
 Reference trajectory for the metric ``l2_to_il`` (:mod:`marl_edit.metrics.il_distance`):
 :func:`reference_trajectory` is the model's open-loop plan from each scenario's start.
+:func:`agent_l2_to_il` takes the same plan for any other road user (:func:`as_av` swaps it
+into the AV's slot): ``marl-edit eval``'s plausibility L2 of the edited agents.
 
 Weights file (:func:`save_weights` / :func:`load_weights`, plain data for
 ``torch.load(weights_only=True)``)::
@@ -285,6 +287,46 @@ def reference_trajectory(
         out.append(torch.where(now_ok[:, None, None], world, 0.0))
         ok.append(now_ok[:, None].expand(-1, model.cfg.horizon))
     return torch.cat(out), torch.cat(ok)
+
+
+def as_av(scenario: Scenario, agent: torch.Tensor) -> Scenario:
+    """Row b with agent ``agent[b]`` swapped into slot 0 (the AV into its slot): the AV-centric
+    view the IL model takes of another road user. agent [B] long."""
+    B, N = scenario.agent_valid.shape[:2]
+    perm = torch.arange(N, device=scenario.device).expand(B, N).clone()
+    j = agent.to(device=scenario.device, dtype=torch.long)
+    rows = torch.arange(B, device=scenario.device)
+    perm[rows, 0], perm[rows, j] = j, 0
+
+    def take(v: torch.Tensor) -> torch.Tensor:
+        idx = perm.view(B, N, *([1] * (v.dim() - 2))).expand(B, N, *v.shape[2:])
+        return v.gather(1, idx)
+
+    fields = ("agent_xy", "agent_yaw", "agent_speed", "agent_valid", "agent_size", "agent_type")
+    return scenario.replace(**{f: take(getattr(scenario, f)) for f in fields})
+
+
+@torch.no_grad()
+def agent_l2_to_il(
+    model: ILModel, scenario: Scenario, agent: torch.Tensor, batch_size: int = 128
+) -> torch.Tensor:
+    """Mean distance [m] of agent ``agent[b]``'s track in ``scenario`` over the IL model's
+    horizon (steps t_now + 1 .. t_now + H where the track is valid) to the model's open-loop plan
+    for that agent from its logged past (:func:`as_av`, :func:`reference_trajectory`): how far a
+    road user drives from what a driver imitated from data would do in its place. NaN where the
+    agent is not valid at now or has no valid step in the horizon. [B] float64."""
+    t0, T = int(scenario.t_now), scenario.num_steps
+    view = as_av(scenario, agent)
+    ref, ok = reference_trajectory(model, view, batch_size)
+    H = min(ref.shape[1], T - 1 - t0)
+    if H <= 0:
+        return torch.full((scenario.batch_size,), math.nan, dtype=torch.float64)
+    xy = view.agent_xy[:, 0, t0 + 1 : t0 + 1 + H].to(ref.device, torch.float64)
+    m = ok[:, :H] & view.agent_valid[:, 0, t0 + 1 : t0 + 1 + H].to(ok.device)
+    d = (xy - ref[:, :H].double()).norm(dim=-1)
+    n = m.sum(1)
+    out = (d * m).sum(1) / n.clamp(min=1)
+    return torch.where(n > 0, out, torch.full_like(out, math.nan)).cpu()
 
 
 # ----------------------------------------------------------------------------- planner

@@ -32,8 +32,11 @@ def test_eval_ci_writes_every_file_and_every_cell_has_numbers(ci_run):
     assert {c["method"] for c in cells.values()} == set(cfg.methods)
     limit = cfg.n_bases * cfg.budget
     for name, c in cells.items():
-        for k in ("at_fault", "collision", "l2_il", "violations"):
+        for k in ("at_fault", "collision", "violations", "l2_il_base"):
             assert isinstance(c[k], float) and c[k] == c[k], (name, k)
+        # L2 of the edited vehicles: a number wherever some final changed a vehicle
+        assert (c["l2_il"] is None) == (c["l2_il_rows"] == 0), name
+        assert c["l2_il"] is None or (isinstance(c["l2_il"], float) and c["l2_il"] >= 0), name
         assert all(isinstance(v, float) for v in c["jsd"].values()), name
         assert 1 <= c["rollouts"] <= limit, name  # measured, within the budget
         if c["method"] in evaluate.EDITOR_METHODS:
@@ -115,8 +118,11 @@ def _yaml(path: str) -> dict:
 
 def test_an_ablation_editor_runs_in_its_own_env_and_gets_its_table(tmp_path):
     out = tmp_path / "abl"
-    args = ["eval", "--config", CI, f"out={out}", "methods=[editor]", "budget=1"]
-    assert main([*args, "ablation=[Mx=default]"]) == 0
+    args = ["eval", "--config", CI, f"out={out}", "methods=[editor]", "budget=1", "--json"]
+    assert main(args) == 0
+    first = _cells(out)
+    assert main([*args, "ablation=[Mx=default]"]) == 0  # more methods: the editor's cells reused
+    assert json.loads((out / "table.json").read_text())["resumed_cells"] == len(first)
     cells = _cells(out)
     assert {c["method"] for c in cells.values()} == {"editor", "Mx"}
     # the same checkpoint, the same seed, the same bases: the same numbers
@@ -133,3 +139,36 @@ def test_a_folder_with_a_table_but_no_cells_is_left_alone(tmp_path, capsys):
     assert main(["eval", "--config", CI, f"out={out}"]) == 2
     assert "without their cells" in capsys.readouterr().err
     assert (out / "table.md").read_text() == "my own notes\n" and not (out / "cells").exists()
+
+
+def test_the_l2_counts_only_the_vehicles_a_method_changed():
+    """edited_agents_l2: NaN for an unedited final; finite only in the row whose car moved (or
+    was added); every_vehicle scores the bases' own traffic."""
+    import torch
+
+    from marl_edit.planners.imitation import default
+    from marl_edit.scenario import Scenario
+    from marl_edit.sources.synthetic import AgentSpec, make_scenario
+
+    rows = [
+        make_scenario(
+            [AgentSpec(0.0, 4.0, speed=20.0), AgentSpec(40.0, 4.0, speed=18.0)],
+            steps=61,
+            t_now=10,
+        )
+        for _ in range(3)
+    ]
+    bases = Scenario.stack(rows)
+    il = default().model
+    same = evaluate.edited_agents_l2(il, bases, bases)
+    assert torch.isnan(same).all()
+    xy = bases.agent_xy.clone()
+    xy[1, 1, 11:, 1] += 1.5
+    one = evaluate.edited_agents_l2(il, bases, bases.replace(agent_xy=xy))
+    assert torch.isnan(one[[0, 2]]).all() and torch.isfinite(one[1]) and one[1] > 0
+    valid = bases.agent_valid.clone()
+    valid[2, 1, 11:] = False  # a car that leaves: its validity changed, but it is gone after now
+    gone = evaluate.edited_agents_l2(il, bases, bases.replace(agent_valid=valid))
+    assert torch.isnan(gone[2])  # no valid step in the horizon to measure
+    every = evaluate.edited_agents_l2(il, bases, bases, every_vehicle=True)
+    assert torch.isfinite(every).all()

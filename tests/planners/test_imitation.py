@@ -135,6 +135,37 @@ def test_reference_trajectory_starts_at_the_av():
     assert ((xy[:, 0] - av).norm(dim=-1) < 3.0).all()
 
 
+def test_agent_l2_takes_the_plan_for_that_agent_in_the_av_slot():
+    """as_av swaps the agent into slot 0 (twice is the identity); agent_l2_to_il of agent 1 is
+    the distance of its logged future to the IL plan from the swapped view; agent 0 is the AV's
+    own; an agent not valid at now gives NaN; an edited agent changes only its own row."""
+    sc = scenes(3)
+    model = tiny_model()
+    one = torch.ones(3, dtype=torch.long)
+    view = IL.as_av(sc, one)
+    assert torch.equal(view.agent_xy[:, 0], sc.agent_xy[:, 1])
+    assert torch.equal(view.agent_xy[:, 1], sc.agent_xy[:, 0])
+    assert torch.equal(IL.as_av(view, one).agent_xy, sc.agent_xy)
+    l2 = IL.agent_l2_to_il(model, sc, one)
+    ref, ok = IL.reference_trajectory(model, view)
+    t0 = int(sc.t_now)
+    want = (view.agent_xy[:, 0, t0 + 1 : t0 + 16].double() - ref.double()).norm(dim=-1).mean(1)
+    torch.testing.assert_close(l2, want)
+    av = IL.agent_l2_to_il(model, sc, torch.zeros(3, dtype=torch.long))
+    assert torch.isfinite(av).all() and not torch.equal(av, l2)
+    gone = sc.replace(
+        agent_valid=sc.agent_valid.clone().index_put_(
+            (torch.tensor([1]), torch.tensor([1]), torch.tensor([t0])), torch.tensor(False)
+        )
+    )
+    out = IL.agent_l2_to_il(model, gone, one)
+    assert torch.isnan(out[1]) and torch.isfinite(out[[0, 2]]).all()
+    bent = sc.agent_xy.clone()
+    bent[2, 1, t0 + 1 :, 1] += 2.0  # 2 m to the side over the whole future
+    moved = IL.agent_l2_to_il(model, sc.replace(agent_xy=bent), one)
+    assert torch.equal(moved[:2], l2[:2]) and moved[2] != l2[2]
+
+
 def test_shipped_weights_load_weights_only_and_drive():
     assert IL.SHIPPED_WEIGHTS.is_file(), "the package ships planner_il.pt"
     assert IL.SHIPPED_WEIGHTS.stat().st_size < 2_000_000
