@@ -13,10 +13,15 @@ with float32 values of eps (the search rounds eps to float32 after every update)
 
 Planner proxy. STRIVE fits the ego's latent to the planner's output and holds it fixed while it
 optimises the others. Here round r drives the real planner once on the current candidate
-(:func:`~marl_edit.baselines.common.drive`, the rollout the budget counts) and takes its AV
-trajectory p^AV_t (t = t_now + 1 .. t_now + n, with its yaws) as the proxy: the AV does not
-react within a round, only from one round to the next. The other agents' positions are the
-drive's (the log in replay traffic).
+(:func:`~marl_edit.baselines.common.drive`, the rollout the budget counts). With ``proxy =
+"drive"`` its AV trajectory p^AV_t (t = t_now + 1 .. t_now + n, with its yaws) is the proxy:
+the AV does not react within a round, only from one round to the next. With ``proxy = "il"``
+the AV inside the loss is driven by the imitation planner's model (:func:`il_av_poses`: it
+replans every ``replan_every`` steps on the simulated history, in which the adversaries drive
+their decoded futures, and follows its waypoints), so the gradient reaches the adversaries'
+latents through the planner's reaction too; ``marl-edit eval`` uses it against the ``il``
+planner, whose model it is. The other agents' positions are the drive's (the log in replay
+traffic).
 
 Inner loop: ``inner_steps`` steps of :class:`torch.optim.Adam` (``lr``) on eps, batched over
 rows, minimising (float64)
@@ -83,6 +88,7 @@ K = 2.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 from collections.abc import Sequence
 
@@ -105,7 +111,10 @@ from marl_edit.edits.log import EditLog, EditRecord
 from marl_edit.edits.reconfigure import default_model
 from marl_edit.errors import InputError
 from marl_edit.geometry import lanes as L
+from marl_edit.geometry import to_world
 from marl_edit.geometry.boxes import box_corners
+from marl_edit.planners import imitation
+from marl_edit.planners.imitation import ILModel, logged_history, scene_obs
 from marl_edit.plausibility.cvae import CVAE
 from marl_edit.scenario import Scenario
 from marl_edit.sim.planner import Planner
@@ -116,6 +125,8 @@ DISCS = 3
 """Discs covering each box in the differentiable distances."""
 WORST_GAP = 1e6
 """Objective of an invalid drive or a row with no neighbour [m], above any real gap."""
+PROXIES = ("il", "drive")
+"""The planner proxies of :class:`StriveConfig` (``proxy``)."""
 NON_NEGATIVE = ("w_adv", "w_collision", "w_offroad", "w_prior", "margin")
 """The :class:`StriveConfig` fields that must be finite and >= 0."""
 
@@ -149,6 +160,13 @@ class StriveConfig:
     """Halvings towards the last feasible latent when the feasibility filter rejects a row."""
     av_front_only: bool = True
     """L_adv measures to the AV's front disc (at-fault contacts) instead of its whole box."""
+    proxy: str = "drive"
+    """The AV inside the inner loop: ``il``, the shipped imitation planner replanning every
+    ``replan_every`` steps on the simulated history in which the adversaries drive their decoded
+    futures, differentiable (it reacts to them); ``drive``, the round's real drive held fixed
+    (non-reactive). Measured (24 held-out highway bases, budget 8, seed 0, replay traffic): the
+    ``il`` planner, at-fault finals 15 (drive) vs 16 (il) of 24; the IDM planner, 5 vs 2 (the
+    imitation model is a poor stand-in for IDM); the il proxy costs about 5x the time."""
     stop_on_collision: bool = True
     """A row stops after its first at-fault collision."""
 
@@ -162,6 +180,8 @@ class StriveConfig:
         check_number(f"{name}.tau", self.tau, low=0.0)
         for f in NON_NEGATIVE:
             check_number(f"{name}.{f}", getattr(self, f), low=0.0, strict=False)
+        if self.proxy not in PROXIES:
+            raise ConfigError(f"{name}.proxy must be one of {PROXIES}, got {self.proxy!r}")
         for f in ("av_front_only", "stop_on_collision"):
             if not isinstance(getattr(self, f), bool):
                 raise ConfigError(f"{name}.{f} must be a bool, got {getattr(self, f)!r}")
@@ -227,10 +247,19 @@ class Proxy:
     """Every agent's simulated pose (x, y, yaw) at those steps. [B, N, n, 3]."""
     valid: torch.Tensor
     """Non-AV agents valid at those steps. [B, N, n]."""
+    il: ILModel | None = None
+    """``proxy = "il"``: the imitation model that drives the AV in the inner loop (then ``av``
+    is the drive's, unused)."""
+    scene: Scenario | None = None
+    """``proxy = "il"``: the rows' scenarios (the map and the logged past the model reads)."""
+    front_only: bool = True
 
 
-def make_proxy(out: Rollout, sc: Scenario, n: int, front_only: bool) -> Proxy:
-    """The proxy of drive ``out`` of scenarios ``sc``: its first n steps after t_now."""
+def make_proxy(
+    out: Rollout, sc: Scenario, n: int, front_only: bool, il: ILModel | None = None
+) -> Proxy:
+    """The proxy of drive ``out`` of scenarios ``sc``: its first n steps after t_now (``il``:
+    the AV is driven by that model inside the loss instead, :func:`il_av_poses`)."""
     st = torch.nan_to_num(out.agent_state[:, :, 1 : n + 1, :3].double())  # [B, N, n, 3]
     size = sc.agent_size.double()
     centres, r = discs(st[:, 0], size[:, :1].expand(-1, n, -1))
@@ -238,7 +267,53 @@ def make_proxy(out: Rollout, sc: Scenario, n: int, front_only: bool) -> Proxy:
         centres = centres[..., -1:, :]
     valid = out.agent_valid[:, :, 1 : n + 1].clone()
     valid[:, 0] = False
-    return Proxy((centres, r), st, valid)
+    return Proxy((centres, r), st, valid, il, sc if il is not None else None, front_only)
+
+
+def il_av_poses(
+    il: ILModel, sc: Scenario, poses: torch.Tensor, valid: torch.Tensor
+) -> torch.Tensor:
+    """The AV's poses [B, n, 3] (x, y, yaw; float64) at steps t_now + 1 .. t_now + n when the IL
+    model drives it and the others follow ``poses`` [B, N, n, 3] (valid [B, N, n]; slot 0, the
+    AV, ignored): from the logged past, every ``replan_every`` steps the model plans on the last
+    ``history`` steps of that simulated scene and the AV follows the plan's waypoints exactly
+    (speed and yaw from their differences). Differentiable in ``poses``: the AV reacts to them
+    through the model's encoder. The closed-loop planner (:class:`ILPlanner`) tracks the same
+    plans with a pure-pursuit controller."""
+    cfg, dt = il.cfg, float(sc.dt)
+    mdtype = next(il.parameters()).dtype
+    B, N, n, _ = poses.shape
+    state, hv = logged_history(sc, cfg.history)
+    state = state.double()
+    # the others' speeds along their poses (finite differences from the last logged step)
+    prev = torch.cat([state[:, :, -1:, :2], poses[..., :2]], 2)
+    speed = (prev[:, :, 1:] - prev[:, :, :-1]).square().sum(-1).clamp(min=1e-12).sqrt() / dt
+    others = torch.cat([poses, speed[..., None]], -1)  # [B, N, n, 4]
+    out, t = [], 0
+    while t < n:
+        k = min(cfg.replan_every, n - t)
+        obs = scene_obs(
+            sc, state[..., :2].to(mdtype), state[..., 2].to(mdtype), state[..., 3].to(mdtype), hv
+        )
+        w = il(obs).double()  # [B, H, 2] in the AV frame now
+        ego = state[:, 0, -1]
+        world = to_world(w[:, :k], ego[:, None, :2], ego[:, None, 2])
+        pts = torch.cat([ego[:, None, :2], world], 1)
+        d = pts[:, 1:] - pts[:, :-1]
+        dist = d.square().sum(-1).clamp(min=1e-12).sqrt()
+        yaw = torch.atan2(d[..., 1], d[..., 0])
+        yaw_prev = torch.cat([ego[:, None, 2], yaw[:, :-1]], 1)
+        yaw = torch.where(dist > 1e-2, yaw, yaw_prev)  # standing still: keep the heading
+        av = torch.stack([pts[:, 1:, 0], pts[:, 1:, 1], yaw, dist / dt], -1)  # [B, k, 4]
+        out.append(av[..., :3])
+        step = others[:, :, t : t + k]
+        step = torch.cat([av[:, None], step[:, 1:]], 1)
+        ok = valid[:, :, t : t + k].clone()
+        ok[:, 0] = True
+        state = torch.cat([state, torch.where(ok[..., None], step, 0.0)], 2)[:, :, -cfg.history :]
+        hv = torch.cat([hv, ok], 2)[:, :, -cfg.history :]
+        t += k
+    return torch.cat(out, 1)
 
 
 def losses(
@@ -269,11 +344,17 @@ def losses(
         m = (agent_ids[None] == idx[:, k : k + 1]) & have[:, k : k + 1]  # [B, N]
         allp = torch.where(m[..., None, None], poses[k][:, None], allp)
         valid = valid | m[..., None]
+    av_discs = proxy.av
+    if proxy.il is not None:  # the AV reacts to the adversaries' decoded futures
+        av_pose = il_av_poses(proxy.il, proxy.scene, allp, valid)
+        centres, r_av = discs(av_pose, size[:, :1].expand(-1, n, -1))
+        av_discs = (centres[..., -1:, :] if proxy.front_only else centres, r_av)
+        allp = torch.cat([av_pose[:, None], allp[:, 1:]], 1)  # others keep clear of it too
     d_av, coll, off = [], [], []
     all_discs = discs(allp, size[:, :, None].expand(-1, -1, n, -1))
     for k in range(K):
         own = discs(poses[k], size[ar, idx[:, k]][:, None].expand(-1, n, -1))
-        d = disc_distance(own, proxy.av)  # [B, n]
+        d = disc_distance(own, av_discs)  # [B, n]
         big = torch.full_like(d, WORST_GAP)
         d_av.append(torch.where(have[:, k : k + 1], d, big))
         own_n = (own[0][:, None], own[1][:, None])
@@ -381,6 +462,7 @@ def search(
     base_ids: Sequence[str] | None = None,
     config: StriveConfig = StriveConfig(),
     model: CVAE | None = None,
+    il_model: ILModel | None = None,
 ) -> SearchResult:
     """STRIVE on B base scenarios, ``budget`` rollouts per row (module docstring). ``model``: the
      CVAE (None: the shipped one in float64; a replay must use the same). ``seed``
@@ -396,6 +478,7 @@ def search(
         base_ids=base_ids,
         config=config,
         model=model,
+        il_model=il_model,
     )[0]
 
 
@@ -430,6 +513,7 @@ def search_with_trace(
     base_ids: Sequence[str] | None = None,
     config: StriveConfig = StriveConfig(),
     model: CVAE | None = None,
+    il_model: ILModel | None = None,
 ) -> tuple[SearchResult, StriveTrace]:
     """:func:`search` and its :class:`StriveTrace`."""
     check_budget("strive.search", budget)
@@ -445,6 +529,12 @@ def search_with_trace(
     if not isinstance(model, CVAE):
         raise InputError(f"strive.search: model must be a CVAE, got {type(model).__name__}")
     geom = geometry if geometry is not None else L.LaneGeometry.from_scenario(bases)
+    il = None
+    if config.proxy == "il":
+        il = il_model if il_model is not None else imitation.default(device=str(dev)).model
+        if not isinstance(il, ILModel):
+            raise InputError(f"strive.search: il_model must be an ILModel, got {type(il).__name__}")
+        il = copy.deepcopy(il).eval().requires_grad_(False)  # gradients for eps only
     K, Z = config.k_adversaries, model.config.z_dim
     slots = nearest_vehicles(bases, K)  # [B, K]
     n = min(model.config.features.horizon, bases.agent_valid.shape[2] - bases.t_now - 1)
@@ -501,7 +591,7 @@ def search_with_trace(
         if rows.numel() == 0:
             break
         part = _rows(out, go)
-        proxy = make_proxy(part, sub.index(go.nonzero()[:, 0]), n, config.av_front_only)
+        proxy = make_proxy(part, sub.index(go.nonzero()[:, 0]), n, config.av_front_only, il)
         sub_ctx = [_ctx_rows(c, rows) for c in ctx]
         new, before, after = optimise(
             model, sub_ctx, eps[rows], slots[rows], proxy, sc.index(rows), geom.rows(rows), config

@@ -233,6 +233,7 @@ def test_invalid_drives_are_never_hits(bases):
         ("backtracks", 1.5),
         ("init_std", -0.1),
         ("stop_on_collision", 1),
+        ("proxy", "planner"),
     ],
 )
 def test_bad_config(field, value):
@@ -245,3 +246,39 @@ def test_bad_budget(bases, planner, budget):
     sc, geom = bases
     with pytest.raises(InputError, match="budget"):
         S.search(sc, geom, planner, budget=budget, seed=0, traffic=REPLAY)
+
+
+def test_the_il_proxy_plans_like_the_model_and_reacts_to_the_others(bases):
+    """il_av_poses: with the others on their logs, its first replan_every poses are the model's
+    open-loop plan from the logged past (reference_trajectory); the AV's later poses depend on
+    the others' poses (a gradient reaches them: the proxy reacts)."""
+    from marl_edit.planners import imitation
+
+    sc, _ = bases
+    il = imitation.default().model
+    t0, n = int(sc.t_now), 20
+    logged = torch.cat([sc.agent_xy, sc.agent_yaw[..., None]], -1)[:, :, t0 + 1 : t0 + 1 + n]
+    poses = logged.double().clone().requires_grad_(True)
+    valid = sc.agent_valid[:, :, t0 + 1 : t0 + 1 + n].clone()
+    valid[:, 0] = False
+    av = S.il_av_poses(il, sc, poses, valid)
+    assert av.shape == (sc.batch_size, n, 3) and torch.isfinite(av).all()
+    ref, _ = imitation.reference_trajectory(il, sc)
+    k = il.cfg.replan_every
+    torch.testing.assert_close(av[:, :k, :2], ref[:, :k].double(), atol=1e-4, rtol=0)
+    av[:, k : 2 * k, :2].sum().backward()  # the second plan, made at step k
+    assert poses.grad[:, 1:, :k].abs().sum() > 0  # the others' first k steps move it
+    assert poses.grad[:, :, k:].abs().sum() == 0  # a plan never sees a later step
+
+
+def test_the_il_proxy_search_counts_rollouts_and_replays(bases):
+    sc, geom = bases
+    from marl_edit.planners import imitation
+
+    planner = imitation.default()
+    cfg = S.StriveConfig(proxy="il", inner_steps=3)
+    res = S.search(sc, geom, planner, budget=2, seed=0, traffic=REPLAY, config=cfg)
+    assert 1 <= int(res.rollouts.max()) <= 2 and (res.rollouts >= 1).all()
+    for b in range(sc.batch_size):
+        again = replay(sc.index(b), res.logs[b])
+        assert torch.equal(again.agent_xy, res.final.index(b).agent_xy)
