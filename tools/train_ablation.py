@@ -11,8 +11,8 @@ Each rung trains as the shipped editor does (``configs/editor_highway_explore.ya
 ``configs/editor_highway.yaml``): stage 1, 80 iterations without the solvability rules
 (``env.keep_solvable=false``, ``edits.perturb.check_road=false``, ``edits.undrivable.av_brake=0``,
 ``reward.col_if_solvable=false``); stage 2, 60 iterations from stage 1 under the default rules.
-Written to ``OUT/<rung>_stage1`` and ``OUT/<rung>``; a stage whose ``editor.pt`` exists is
-skipped (the script resumes). ``--jobs 2`` trains two rungs at once (one thread each). The
+Written to ``OUT/<rung>_stage1`` and ``OUT/<rung>``; a stage whose ``editor.pt`` holds all
+its iterations is skipped, one a killed run left part way is resumed from it. ``--jobs 2`` trains two rungs at once (one thread each). The
 editors are then ``OUT/<rung>/editor.pt`` (``configs/eval_paper.yaml``'s ``ablation``).
 """
 
@@ -37,11 +37,26 @@ EXPLORE = [  # stage 1: the rules off, as configs/editor_highway_explore.yaml
 ]
 
 
+def _iterations(overrides: list[str]) -> int:
+    return int(next(o for o in overrides if o.startswith("iterations=")).partition("=")[2])
+
+
 def stage(config: str, out: Path, overrides: list[str], log: Path) -> None:
-    """One ``marl-edit train`` stage into ``out`` (skipped if ``out/editor.pt`` exists)."""
-    if (out / "editor.pt").is_file():
-        print(f"  {out.name}: done already")
-        return
+    """One ``marl-edit train`` stage into ``out``: skipped if its ``editor.pt`` has every
+    iteration, resumed from it if a killed run left one part way (train saves it every
+    ``save_interval`` iterations)."""
+    from marl_edit.jobs import editor_weights
+
+    want = _iterations(overrides)
+    ck = out / "editor.pt"
+    if ck.is_file():
+        done = editor_weights.load(ck)["iteration"] + 1
+        if done >= want:
+            print(f"  {out.name}: done already")
+            return
+        rest = [o for o in overrides if not o.startswith(("iterations=", "init="))]
+        overrides = [*rest, f"iterations={want - done}", f"resume={ck}"]
+        print(f"  {out.name}: resuming after iteration {done}")
     cmd = [sys.executable, "-m", "marl_edit.cli", "train", "--config", str(ROOT / config)]
     cmd += [f"output={out}", "progress=false", *overrides]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
