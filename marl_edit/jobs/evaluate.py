@@ -83,6 +83,9 @@ class Config:
     """Methods to run (editor | random | bo | advsim | strive)."""
     ablation: tuple[str, ...] = ()
     """Ablation editors, ``NAME=CHECKPOINT`` each (M0=..., M1=...), run like ``editor``."""
+    ablation_sets: tuple[str, ...] | None = None
+    """The sets the ablation editors run on (a subset of ``sets``; None: every set);
+    ``ablation.md`` averages over these alone, the editor's row too."""
     checkpoint: str = "default"
     """The editor (``default``: the shipped one); its env config (edit rules, pool padding,
     traffic) is every method's."""
@@ -132,6 +135,11 @@ class Config:
 
         for s in self.sets:
             PoolSpec.parse(resolve_set(s))
+        for s in self.ablation_sets or ():
+            if s not in self.sets:
+                raise ConfigError(f"ablation_sets: {s!r} is not one of sets {list(self.sets)}")
+        if self.ablation_sets is not None and not self.ablation_sets:
+            raise ConfigError("ablation_sets: give at least one set (or null: every set)")
         check_int("n_bases", self.n_bases, 1)
         check_int("pool_seed", self.pool_seed, 0)
         check_int("budget", self.budget, 1)
@@ -147,7 +155,17 @@ class Config:
 
     @property
     def all_methods(self) -> tuple[str, ...]:
-        return self.methods + tuple(a.partition("=")[0].strip() for a in self.ablation)
+        return self.methods + self.rungs
+
+    @property
+    def rungs(self) -> tuple[str, ...]:
+        """The ablation editors' names, in order."""
+        return tuple(a.partition("=")[0].strip() for a in self.ablation)
+
+    def methods_on(self, set_spec: str) -> tuple[str, ...]:
+        """The methods that run on set ``set_spec``."""
+        on = self.ablation_sets is None or set_spec in self.ablation_sets
+        return self.all_methods if on else self.methods
 
 
 NGSIM_HELDOUT = "ngsim-heldout"
@@ -587,7 +605,7 @@ def run(cfg: Config) -> dict:
         (s, p, m, seed)
         for s in cfg.sets
         for p in cfg.planners
-        for m in cfg.all_methods
+        for m in cfg.methods_on(s)
         for seed in cfg.seeds
     ]
     t0 = time.perf_counter()
@@ -622,14 +640,22 @@ def run(cfg: Config) -> dict:
     for s in cfg.sets:
         for p in cfg.planners:
             base[f"{s}|{p}"] = _base_rate(ctx, s, p)
-    table = tables(cfg, cells, base)
+    main = dataclasses.replace(cfg, ablation=(), ablation_sets=None)
+    table = tables(main, cells, base)
+    if cfg.ablation:
+        sub = dataclasses.replace(
+            cfg,
+            sets=cfg.ablation_sets or cfg.sets,
+            methods=("editor",) if "editor" in cfg.methods else (),
+            ablation_sets=None,
+        )
+        table["ablation"] = tables(sub, cells, base)
     table.update(resumed_cells=resumed, seconds=round(time.perf_counter() - t0, 3), out=str(out))
     atomic_text(out / "table.json", json.dumps(table, indent=1))
     atomic_text(out / "table.md", markdown(table, cfg.methods))
     if cfg.ablation:
-        rungs = cfg.all_methods[len(cfg.methods) :]
-        rungs += ("editor",) if "editor" in cfg.methods else ()  # the full method last
-        atomic_text(out / "ablation.md", markdown(table, rungs, True))
+        rungs = cfg.rungs + (("editor",) if "editor" in cfg.methods else ())  # the full one last
+        atomic_text(out / "ablation.md", markdown(table["ablation"], rungs, True))
     plots(table, cells, out)
     return table
 
@@ -718,7 +744,7 @@ def tables(cfg: Config, cells: list[dict], base: dict) -> dict:
         "blocks": blocks,
         "overall": overall,
         "ordering": ordering(overall, cfg.methods),
-        "ablation_ordering": ablation_ordering(overall, cfg.all_methods[len(cfg.methods) :]),
+        "ablation_ordering": ablation_ordering(overall, cfg.rungs),
     }
 
 

@@ -98,6 +98,8 @@ def test_a_folder_of_another_evaluation_is_refused_and_left_alone(ci_run, capsys
         ({"methods": ("editor", "editor")}, "methods"),
         ({"ablation": ("M0",)}, "ablation"),
         ({"ablation": ("editor=x.pt",)}, "ablation"),
+        ({"ablation": ("M0=x.pt",), "ablation_sets": ("merge",)}, "ablation_sets"),
+        ({"ablation": ("M0=x.pt",), "ablation_sets": ()}, "ablation_sets"),
         ({"budget": 0}, "budget"),
         ({"seeds": ()}, "seeds"),
         ({"sets": ("nowhere",)}, "pool"),
