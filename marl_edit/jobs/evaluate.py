@@ -640,8 +640,9 @@ def run(cfg: Config) -> dict:
     for s in cfg.sets:
         for p in cfg.planners:
             base[f"{s}|{p}"] = _base_rate(ctx, s, p)
-    main = dataclasses.replace(cfg, ablation=(), ablation_sets=None)
-    table = tables(main, cells, base)
+    table = {}
+    if cfg.methods:
+        table = tables(dataclasses.replace(cfg, ablation=(), ablation_sets=None), cells, base)
     if cfg.ablation:
         sub = dataclasses.replace(
             cfg,
@@ -652,11 +653,12 @@ def run(cfg: Config) -> dict:
         table["ablation"] = tables(sub, cells, base)
     table.update(resumed_cells=resumed, seconds=round(time.perf_counter() - t0, 3), out=str(out))
     atomic_text(out / "table.json", json.dumps(table, indent=1))
-    atomic_text(out / "table.md", markdown(table, cfg.methods))
+    if cfg.methods:
+        atomic_text(out / "table.md", markdown(table, cfg.methods))
     if cfg.ablation:
         rungs = cfg.rungs + (("editor",) if "editor" in cfg.methods else ())  # the full one last
         atomic_text(out / "ablation.md", markdown(table["ablation"], rungs, True))
-    plots(table, cells, out)
+    plots(table if cfg.methods else table["ablation"], cells, out)
     return table
 
 

@@ -132,6 +132,9 @@ def test_an_ablation_editor_runs_in_its_own_env_and_gets_its_table(tmp_path):
     assert (a["at_fault"], a["rollouts"], a["jsd"]) == (b["at_fault"], b["rollouts"], b["jsd"])
     md = (out / "ablation.md").read_text()
     assert "| Mx |" in md and "| editor |" in md
+    (out / "ablation.md").unlink()
+    assert main([*args, "methods=[]", "ablation=[Mx=default]"]) == 0  # the rungs alone
+    assert "| Mx |" in (out / "ablation.md").read_text()
 
 
 def test_a_folder_with_a_table_but_no_cells_is_left_alone(tmp_path, capsys):
