@@ -10,6 +10,7 @@ ablation:                   # NAME=CHECKPOINT editors, run like the editor (tool
   - M2=tools/out/ablation/M2/editor.pt     # + Reconfigure
   - M3=tools/out/ablation/M3/editor.pt     # + risk model (the editor = M3 + Undrivable)
 ablation_sets: [highway, merge, intersection]   # the rungs trained on highway-env's highway pool
+strive_il_proxy_sets: [highway, merge, intersection]  # STRIVE through the il planner's model (NGSIM: >15 min a cell here)
 checkpoint: default         # the shipped editor (its env config is every method's)
 planners: [ppo, il, idm]
 sets: [highway, merge, intersection, ngsim-heldout]

@@ -16,8 +16,8 @@ base scenario, and returns one final scenario per base: its most adversarial fin
 - ``bo``, ``advsim``, ``strive``: :mod:`marl_edit.baselines.bo`, :mod:`~marl_edit.baselines.advsim`,
   :mod:`~marl_edit.baselines.strive` with their default configs, except that STRIVE against the
   ``il`` planner optimises through that planner's own model (``StriveConfig.proxy = "il"``, the
-  differentiable proxy); against ``ppo`` and ``idm``, which have no differentiable model here,
-  through the round's real drive (``proxy = "drive"``).
+  differentiable proxy) on ``strive_il_proxy_sets``; against ``ppo`` and ``idm``, which have no
+  differentiable model here, and elsewhere, through the round's real drive (``proxy = "drive"``).
 
 Every rollout a method spends is counted where it happens (``rollouts`` in the cell), and the
 table prints it. What is measured per cell, over its finals:
@@ -86,6 +86,10 @@ class Config:
     ablation_sets: tuple[str, ...] | None = None
     """The sets the ablation editors run on (a subset of ``sets``; None: every set);
     ``ablation.md`` averages over these alone, the editor's row too."""
+    strive_il_proxy_sets: tuple[str, ...] | None = None
+    """The sets on which STRIVE optimises through the ``il`` planner's own model when that
+    planner is under test (None: every set); elsewhere, and against other planners, through the
+    round's real drive. Each strive cell records its ``proxy``."""
     checkpoint: str = "default"
     """The editor (``default``: the shipped one); its env config (edit rules, pool padding,
     traffic) is every method's."""
@@ -138,6 +142,11 @@ class Config:
         for s in self.ablation_sets or ():
             if s not in self.sets:
                 raise ConfigError(f"ablation_sets: {s!r} is not one of sets {list(self.sets)}")
+        for s in self.strive_il_proxy_sets or ():
+            if s not in self.sets:
+                raise ConfigError(
+                    f"strive_il_proxy_sets: {s!r} is not one of sets {list(self.sets)}"
+                )
         if self.ablation_sets is not None and not self.ablation_sets:
             raise ConfigError("ablation_sets: give at least one set (or null: every set)")
         check_int("n_bases", self.n_bases, 1)
@@ -161,6 +170,11 @@ class Config:
     def rungs(self) -> tuple[str, ...]:
         """The ablation editors' names, in order."""
         return tuple(a.partition("=")[0].strip() for a in self.ablation)
+
+    def strive_proxy(self, set_spec: str, planner: str) -> str:
+        """STRIVE's planner proxy in a cell (``strive_il_proxy_sets``)."""
+        on = self.strive_il_proxy_sets is None or set_spec in self.strive_il_proxy_sets
+        return "il" if planner == "il" and on else "drive"
 
     def methods_on(self, set_spec: str) -> tuple[str, ...]:
         """The methods that run on set ``set_spec``."""
@@ -364,8 +378,8 @@ def _search(ctx: _Context, set_spec: str, planner_spec: str, method: str, seed: 
         ids = [_base_id(pool, i) for i in range(pool.size)]
         config = getattr(mod, SEARCH_METHODS[method])()
         extra = {}
-        if method == "strive" and planner_spec == "il":  # the planner is differentiable
-            config = dataclasses.replace(config, proxy="il")
+        if method == "strive" and ctx.cfg.strive_proxy(set_spec, planner_spec) == "il":
+            config = dataclasses.replace(config, proxy="il")  # the planner is differentiable
             extra["il_model"] = ctx.il_model()
         res = mod.search(
             bases,
@@ -618,7 +632,14 @@ def run(cfg: Config) -> dict:
             name = cell_name(s, p, m, seed)
             path = cells_dir / f"{name}.json"
             if path.is_file():
-                cells.append(_read_cell(path))
+                got = _read_cell(path)
+                if m == "strive" and got.get("proxy") != cfg.strive_proxy(s, p):
+                    raise ConfigError(
+                        f"out: {path} was searched with STRIVE's {got.get('proxy')!r} proxy, this "
+                        f"config asks for {cfg.strive_proxy(s, p)!r} (strive_il_proxy_sets); give "
+                        "a new folder (nothing is overwritten)"
+                    )
+                cells.append(got)
                 resumed += 1
                 bar.update()
                 continue
@@ -630,6 +651,8 @@ def run(cfg: Config) -> dict:
             cell.update(
                 set=s, planner=p, method=m, seed=seed, wall_s=round(time.perf_counter() - t, 3)
             )
+            if m == "strive":
+                cell["proxy"] = cfg.strive_proxy(s, p)
             suite = out / "suites" / name
             cell["suite"] = _write_suite(suite, res, edits, env_cfg, pool, p, m)
             cell.update(format=FORMAT, version=VERSION, shared=shared, fingerprint=fps[m])

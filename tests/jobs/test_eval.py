@@ -100,6 +100,7 @@ def test_a_folder_of_another_evaluation_is_refused_and_left_alone(ci_run, capsys
         ({"ablation": ("editor=x.pt",)}, "ablation"),
         ({"ablation": ("M0=x.pt",), "ablation_sets": ("merge",)}, "ablation_sets"),
         ({"ablation": ("M0=x.pt",), "ablation_sets": ()}, "ablation_sets"),
+        ({"strive_il_proxy_sets": ("merge",)}, "strive_il_proxy_sets"),
         ({"budget": 0}, "budget"),
         ({"seeds": ()}, "seeds"),
         ({"sets": ("nowhere",)}, "pool"),
@@ -177,3 +178,27 @@ def test_the_l2_counts_only_the_vehicles_a_method_changed():
     assert torch.isnan(gone[2])  # no valid step in the horizon to measure
     every = evaluate.edited_agents_l2(il, bases, bases, every_vehicle=True)
     assert torch.isfinite(every).all()
+
+
+def test_a_strive_cell_of_another_proxy_is_refused(ci_run, tmp_path, capsys):
+    """Each strive cell records its planner proxy; a config that asks for another one in that
+    cell refuses the folder instead of mixing the two."""
+    import shutil
+
+    cfg = evaluate.Config(**{k: v for k, v in _yaml(CI).items() if k != "out"})
+    assert (
+        cfg.strive_proxy("highway", "il") == "il" and cfg.strive_proxy("highway", "idm") == "drive"
+    )
+    off = evaluate.Config(sets=("highway", "merge"), strive_il_proxy_sets=("merge",))
+    assert off.strive_proxy("highway", "il") == "drive" and off.strive_proxy("merge", "il") == "il"
+    out = tmp_path / "proxy"
+    shutil.copytree(ci_run, out)
+    cells = sorted((out / "cells").glob("*__strive__*.json"))
+    assert cells and all(json.loads(f.read_text())["proxy"] == "drive" for f in cells)
+    c = json.loads(cells[0].read_text())
+    c["proxy"] = "il"
+    cells[0].write_text(json.dumps(c))
+    capsys.readouterr()
+    assert main(["eval", "--config", CI, f"out={out}"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "proxy" in err[0] and cells[0].name in err[0]
