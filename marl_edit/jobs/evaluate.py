@@ -961,11 +961,15 @@ def _norm(h: list) -> list:
 
 
 def report(t: dict) -> str:
+    main = t if "blocks" in t else t["ablation"]  # an ablation-only config has no main table
     lines = [
-        f"eval: {len(t['blocks'])} blocks, budget {t['budget']}, {t['seconds']} s "
-        f"({t['resumed_cells']} cells resumed); {t['out']}/table.md"
+        f"eval: {len(main['blocks'])} blocks, budget {main['budget']}, {t['seconds']} s "
+        f"({t['resumed_cells']} cells resumed); {t['out']}/"
+        f"{'table.md' if 'blocks' in t else 'ablation.md'}"
     ]
-    for m, o in t["overall"].items():
+    overall = dict(t.get("overall", {}))
+    overall.update((t.get("ablation") or {}).get("overall", {}))
+    for m, o in overall.items():
         af = "-" if o["at_fault"] is None else f"{o['at_fault'] * 100:.1f} %"
         lines.append(f"  {m:<10} at fault {af}, rollouts {o['rollouts']}")
     return "\n".join(lines)

@@ -134,7 +134,8 @@ def test_an_ablation_editor_runs_in_its_own_env_and_gets_its_table(tmp_path):
     md = (out / "ablation.md").read_text()
     assert "| Mx |" in md and "| editor |" in md
     (out / "ablation.md").unlink()
-    assert main([*args, "methods=[]", "ablation=[Mx=default]"]) == 0  # the rungs alone
+    no_json = [a for a in args if a != "--json"]  # the text report too
+    assert main([*no_json, "methods=[]", "ablation=[Mx=default]"]) == 0  # the rungs alone
     assert "| Mx |" in (out / "ablation.md").read_text()
 
 
