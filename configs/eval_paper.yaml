@@ -1,8 +1,10 @@
 # marl-edit eval: the paper's Table I and the budget curve from our own runs. Every method edits
 # the same held-out bases (pool seed 1000; the editor trained on seed 0) against the same frozen
 # planner with the same planner-rollout budget per base; 3 seeds.
-#   python tools/train_ablation.py --jobs 2       # the M0-M3 editors (~20 min per rung on one idle core)
+#   python tools/train_ablation.py --jobs 2       # the M0-M3 editors (~25 min per rung on one core)
 #   marl-edit eval --config configs/eval_paper.yaml out=DIR
+# The 243 cells of the three highway-env sets took 146 min of cell time on 2 shared cores (README);
+# an NGSIM cell costs 1.5-3 min there. Cells are cached per checkpoint bytes: a killed run resumes.
 methods: [editor, random, bo, advsim, strive]
 ablation:                   # NAME=CHECKPOINT editors, run like the editor (tools/train_ablation.py)
   - M0=tools/out/ablation/M0/editor.pt     # Perturb only, no risk model
