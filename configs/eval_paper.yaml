@@ -2,7 +2,7 @@
 # the same held-out bases (pool seed 1000; the editor trained on seed 0) against the same frozen
 # planner with the same planner-rollout budget per base; 3 seeds.
 #   python tools/train_ablation.py --jobs 2       # the M0-M3 editors (~25 min per rung on one core)
-#   marl-edit eval --config configs/eval_paper.yaml out=DIR
+#   marl-edit eval --config configs/eval_paper.yaml out=DIR jobs=2
 # The 243 cells of the three highway-env sets took 146 min of cell time on 2 shared cores (README);
 # an NGSIM cell costs 1.5-3 min there. Cells are cached per checkpoint bytes: a killed run resumes.
 methods: [editor, random, bo, advsim, strive]
@@ -21,6 +21,7 @@ pool_seed: 1000
 budget: 8                   # planner rollouts per base scenario
 seeds: [0, 1, 2]
 out: eval-out
-threads: 0
+threads: 0                  # per process (0: the cores shared out among the jobs)
+jobs: 1                     # cells run at once, each in a worker process
 device: cpu
 quiet: false

@@ -224,16 +224,41 @@ def disc_distance(a: tuple, b: tuple) -> torch.Tensor:
 
 def off_road_distance(geom: L.LaneGeometry, xy: torch.Tensor) -> torch.Tensor:
     """Distance of points beyond the nearest lane strip (module docstring, e_l), differentiable.
-    xy [B, M, 2] -> [B, M] [m]."""
-    s, lat, _ = L.project_all(geom, xy)  # [B, L, M]
+    xy [B, M, 2] -> [B, M] [m].
+
+    The nearest lane and its segment are chosen without gradient over every lane
+    (:func:`off_road_excess`); the distance is then recomputed on that one segment with
+    gradient. Value and gradient are those of the minimum over every lane (the choice is
+    piecewise constant), at a fraction of the backward pass: NGSIM maps have tens of lanes of
+    tens of segments."""
+    with torch.no_grad():
+        e_all, seg = off_road_excess(geom, xy)  # [B, L, M] each
+        e_min, lane = e_all.min(1)  # [B, M]
+        seg = seg.gather(1, lane[:, None]).squeeze(1)
+    B, M = lane.shape
+    n_lanes, Q = geom.packed.shape[1:3]
+    flat = geom.packed.reshape(B, n_lanes * Q, -1)
+    row = flat.gather(1, (lane * Q + seg)[..., None].expand(B, M, flat.shape[-1]))  # [B, M, 9]
+    tc, lat, _ = L._project_segments(row[:, :, None], xy)
+    s, lat = row[..., 6] + tc[..., 0], lat[..., 0]
+    width = geom.width.gather(1, lane)
+    reach = geom.reach.gather(1, lane[..., None].expand(B, M, 2))
+    e = (lat.abs() - width * 0.5).clamp(min=0)
+    e = e + (reach[..., 0] - s).clamp(min=0) + (s - reach[..., 1]).clamp(min=0)
+    return torch.where(torch.isfinite(e_min), e, e_min)
+
+
+def off_road_excess(geom: L.LaneGeometry, xy: torch.Tensor):
+    """Per lane, the distance of points beyond its strip (inf on padding lanes) and the segment
+    it was measured on: xy [B, M, 2] -> ([B, L, M], long [B, L, M])."""
+    s, lat, _, seg = L.project_all(geom, xy, with_segment=True)  # [B, L, M]
     e = (lat.abs() - (geom.width * 0.5)[..., None]).clamp(min=0)
     e = (
         e
         + (geom.reach[..., 0, None] - s).clamp(min=0)
         + (s - geom.reach[..., 1, None]).clamp(min=0)
     )
-    e = torch.where(geom.lane_valid[..., None], e, torch.full_like(e, torch.inf))
-    return e.amin(1)
+    return torch.where(geom.lane_valid[..., None], e, torch.full_like(e, torch.inf)), seg
 
 
 @dataclasses.dataclass(frozen=True)

@@ -427,9 +427,10 @@ def boxes_off_road(
     return torch.cat(out, 0).view(b, *lead)
 
 
-def project_all(geom: LaneGeometry, xy: torch.Tensor):
+def project_all(geom: LaneGeometry, xy: torch.Tensor, with_segment: bool = False):
     """Coordinates of M points on every lane, with the lane heading there (chunked like
-    :func:`on_road`). xy [B, M, 2] -> (s, lat, heading), each [B, L, M]."""
+    :func:`on_road`). xy [B, M, 2] -> (s, lat, heading), each [B, L, M]; ``with_segment``: and
+    the index of the segment each was measured on (long [B, L, M])."""
     B, L = geom.lane_length.shape
     Q = geom.packed.shape[2]
     lanes = torch.arange(L, device=xy.device).expand(B, L)
@@ -442,8 +443,9 @@ def project_all(geom: LaneGeometry, xy: torch.Tensor):
         rows = g.expand(*tc.shape, g.shape[-1]).gather(-2, seg[..., None].expand(*seg.shape, 9))
         rows = rows.squeeze(-2)  # [B, L, m, 9]: the chosen segment of each lane
         s = rows[..., 6] + tc.gather(-1, seg).squeeze(-1)
-        outs.append((s, lat.gather(-1, seg).squeeze(-1), torch.atan2(rows[..., 3], rows[..., 2])))
-    return tuple(torch.cat([o[i] for o in outs], -1) for i in range(3))
+        heading = torch.atan2(rows[..., 3], rows[..., 2])
+        outs.append((s, lat.gather(-1, seg).squeeze(-1), heading, seg.squeeze(-1)))
+    return tuple(torch.cat([o[i] for o in outs], -1) for i in range(4 if with_segment else 3))
 
 
 def track_lane(

@@ -109,7 +109,11 @@ class Config:
     out: str = "eval-out"
     """Output folder; a folder holding cells of another config is refused."""
     threads: int = 0
-    """torch CPU threads (0: torch's default)."""
+    """torch CPU threads per process (0: torch's default; with ``jobs`` > 1, the cores shared
+    out)."""
+    jobs: int = 1
+    """Cells run at once, each in its own worker process (1: in this process). The cells are
+    the same either way; their ``wall_s`` is measured in the process that ran them."""
     device: str = "cpu"
     quiet: bool = False
 
@@ -159,6 +163,7 @@ class Config:
         if len(set(self.seeds)) != len(self.seeds):
             raise ConfigError(f"seeds: a seed is listed twice in {list(self.seeds)}")
         check_int("threads", self.threads, 0)
+        check_int("jobs", self.jobs, 1)
         if not str(self.out).strip():
             raise ConfigError("out: give a folder")
 
@@ -610,10 +615,7 @@ def run(cfg: Config) -> dict:
                 "budget, metrics or that rung's checkpoint differ); give a new folder (nothing "
                 "is overwritten)"
             )
-    if cfg.threads:
-        import torch
-
-        torch.set_num_threads(cfg.threads)
+    _set_threads(cfg)
     ctx = _Context(cfg)
     todo = [
         (s, p, m, seed)
@@ -625,40 +627,54 @@ def run(cfg: Config) -> dict:
     t0 = time.perf_counter()
     from tqdm import tqdm
 
-    cells, resumed = [], 0
+    done, resumed = {}, 0
     cells_dir.mkdir(parents=True, exist_ok=True)
     with tqdm(total=len(todo), desc="eval", unit="cell", file=sys.stderr, disable=cfg.quiet) as bar:
-        for s, p, m, seed in todo:
-            name = cell_name(s, p, m, seed)
-            path = cells_dir / f"{name}.json"
-            if path.is_file():
-                got = _read_cell(path)
-                if m == "strive" and got.get("proxy") != cfg.strive_proxy(s, p):
-                    raise ConfigError(
-                        f"out: {path} was searched with STRIVE's {got.get('proxy')!r} proxy, this "
-                        f"config asks for {cfg.strive_proxy(s, p)!r} (strive_il_proxy_sets); give "
-                        "a new folder (nothing is overwritten)"
-                    )
-                cells.append(got)
-                resumed += 1
-                bar.update()
+        left = []
+        for key in todo:
+            s, p, m, seed = key
+            path = cells_dir / f"{cell_name(*key)}.json"
+            if not path.is_file():
+                left.append(key)
                 continue
-            bar.set_postfix_str(name)
-            t = time.perf_counter()
-            res, edits, env_cfg, pool = _search(ctx, s, p, m, seed)
-            bases = pool.scenarios
-            cell = measure(bases, res, ctx.il_model())
-            cell.update(
-                set=s, planner=p, method=m, seed=seed, wall_s=round(time.perf_counter() - t, 3)
-            )
-            if m == "strive":
-                cell["proxy"] = cfg.strive_proxy(s, p)
-            suite = out / "suites" / name
-            cell["suite"] = _write_suite(suite, res, edits, env_cfg, pool, p, m)
-            cell.update(format=FORMAT, version=VERSION, shared=shared, fingerprint=fps[m])
-            atomic_text(path, json.dumps(cell, indent=1))  # the cell is done only now
-            cells.append(cell)
+            got = _read_cell(path)
+            if m == "strive" and got.get("proxy") != cfg.strive_proxy(s, p):
+                raise ConfigError(
+                    f"out: {path} was searched with STRIVE's {got.get('proxy')!r} proxy, this "
+                    f"config asks for {cfg.strive_proxy(s, p)!r} (strive_il_proxy_sets); give "
+                    "a new folder (nothing is overwritten)"
+                )
+            done[key] = got
+            resumed += 1
             bar.update()
+        if cfg.jobs == 1 or len(left) <= 1:
+            for key in left:
+                bar.set_postfix_str(cell_name(*key))
+                done[key] = _run_cell(ctx, key, out, shared, fps)
+                bar.update()
+        else:
+            import concurrent.futures as cf
+            import multiprocessing as mp
+
+            with cf.ProcessPoolExecutor(
+                max_workers=min(cfg.jobs, len(left)),
+                mp_context=mp.get_context("spawn"),
+                initializer=_worker_init,
+                initargs=(cfg,),
+            ) as pool:
+                futures = {
+                    pool.submit(_worker_cell, key, str(out), shared, fps): key for key in left
+                }
+                try:
+                    for fut in cf.as_completed(futures):
+                        key = futures[fut]
+                        done[key] = fut.result()  # a worker's error is raised here
+                        bar.set_postfix_str(cell_name(*key))
+                        bar.update()
+                except BaseException:  # the finished cells stay; the queued ones are dropped
+                    pool.shutdown(wait=True, cancel_futures=True)
+                    raise
+    cells = [done[key] for key in todo]
     base = {}
     for s in cfg.sets:
         for p in cfg.planners:
@@ -683,6 +699,47 @@ def run(cfg: Config) -> dict:
         atomic_text(out / "ablation.md", markdown(table["ablation"], rungs, True))
     plots(table if cfg.methods else table["ablation"], cells, out)
     return table
+
+
+def _set_threads(cfg: Config, share: int = 1) -> None:
+    import os
+
+    import torch
+
+    n = cfg.threads or (max(1, (os.cpu_count() or 1) // share) if share > 1 else 0)
+    if n:
+        torch.set_num_threads(n)
+
+
+def _run_cell(ctx: _Context, key: tuple, out: Path, shared: str, fps: dict) -> dict:
+    """Search, measure and write one cell (``cells/<name>.json`` last, atomically)."""
+    from marl_edit.files import atomic_text
+
+    s, p, m, seed = key
+    name = cell_name(*key)
+    t = time.perf_counter()
+    res, edits, env_cfg, pool = _search(ctx, s, p, m, seed)
+    cell = measure(pool.scenarios, res, ctx.il_model())
+    cell.update(set=s, planner=p, method=m, seed=seed, wall_s=round(time.perf_counter() - t, 3))
+    if m == "strive":
+        cell["proxy"] = ctx.cfg.strive_proxy(s, p)
+    cell["suite"] = _write_suite(out / "suites" / name, res, edits, env_cfg, pool, p, m)
+    cell.update(format=FORMAT, version=VERSION, shared=shared, fingerprint=fps[m])
+    atomic_text(out / "cells" / f"{name}.json", json.dumps(cell, indent=1))  # done only now
+    return cell
+
+
+_WORKER: dict = {}
+
+
+def _worker_init(cfg: Config) -> None:
+    """A ``jobs`` worker: its own threads share of the cores and its own context."""
+    _set_threads(cfg, share=cfg.jobs)
+    _WORKER["ctx"] = _Context(cfg)
+
+
+def _worker_cell(key: tuple, out: str, shared: str, fps: dict) -> dict:
+    return _run_cell(_WORKER["ctx"], key, Path(out), shared, fps)
 
 
 def _read_cell(path: Path) -> dict:

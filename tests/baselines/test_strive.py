@@ -282,3 +282,38 @@ def test_the_il_proxy_search_counts_rollouts_and_replays(bases):
     for b in range(sc.batch_size):
         again = replay(sc.index(b), res.logs[b])
         assert torch.equal(again.agent_xy, res.final.index(b).agent_xy)
+
+
+def _dense_off_road(geom, xy):
+    """The reference: the minimum over every lane with gradient through all of them."""
+    from marl_edit.geometry import lanes as L
+
+    s, lat, _ = L.project_all(geom, xy)
+    e = (lat.abs() - (geom.width * 0.5)[..., None]).clamp(min=0)
+    e = (
+        e
+        + (geom.reach[..., 0, None] - s).clamp(min=0)
+        + (s - geom.reach[..., 1, None]).clamp(min=0)
+    )
+    e = torch.where(geom.lane_valid[..., None], e, torch.full_like(e, torch.inf))
+    return e.amin(1)
+
+
+@pytest.mark.parametrize("world", ["highway", "intersection"])
+def test_off_road_distance_equals_the_minimum_over_every_lane(world):
+    pool = load_pool(EnvConfig(pool=world, pool_size=4))
+    sc, geom = pool.rows(torch.arange(pool.size))
+    g = torch.Generator().manual_seed(0)
+    centre = sc.agent_xy[:, :4, sc.t_now].double().reshape(sc.batch_size, -1, 2)
+    xy = centre.repeat(1, 8, 1) + 12.0 * torch.randn(
+        centre.shape[0], centre.shape[1] * 8, 2, generator=g, dtype=torch.float64
+    )
+    a = xy.clone().requires_grad_(True)
+    b = xy.clone().requires_grad_(True)
+    fast, dense = S.off_road_distance(geom, a), _dense_off_road(geom, b)
+    assert (dense > 0).any() and (dense == 0).any()  # points on and off the road
+    assert torch.equal(fast, dense)
+    (fast.sum()).backward()
+    (dense.sum()).backward()
+    assert a.grad.abs().sum() > 0
+    torch.testing.assert_close(a.grad, b.grad, rtol=0, atol=1e-12)

@@ -82,6 +82,21 @@ def test_a_killed_evaluation_resumes_from_its_finished_cells(ci_run, tmp_path):
     }  # the rerun cell gives the same numbers (one seed, one result)
 
 
+def test_cells_run_in_worker_processes_give_the_same_numbers(ci_run, tmp_path):
+    out = tmp_path / "jobs"
+    args = ["eval", "--config", CI, f"out={out}", "methods=[random,advsim]", "jobs=2", "--json"]
+    assert main(args) == 0
+    got, ref = _cells(out), _cells(ci_run)
+    assert set(got) and set(got) <= set(ref)
+    drop = ("wall_s",)
+    for name, c in got.items():
+        assert {k: v for k, v in c.items() if k not in drop} == {
+            k: v for k, v in ref[name].items() if k not in drop
+        }, name
+    table = json.loads((out / "table.json").read_text())
+    assert set(table["overall"]) >= {"random", "advsim"}
+
+
 def test_a_folder_of_another_evaluation_is_refused_and_left_alone(ci_run, capsys):
     before = {f: f.read_bytes() for f in (ci_run / "cells").glob("*.json")}
     capsys.readouterr()
@@ -102,6 +117,7 @@ def test_a_folder_of_another_evaluation_is_refused_and_left_alone(ci_run, capsys
         ({"ablation": ("M0=x.pt",), "ablation_sets": ()}, "ablation_sets"),
         ({"strive_il_proxy_sets": ("merge",)}, "strive_il_proxy_sets"),
         ({"budget": 0}, "budget"),
+        ({"jobs": 0}, "jobs"),
         ({"seeds": ()}, "seeds"),
         ({"sets": ("nowhere",)}, "pool"),
         ({"planners": ("no_such_planner",)}, "planners"),
