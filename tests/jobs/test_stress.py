@@ -193,6 +193,8 @@ def test_two_worker_processes_give_the_one_process_report(run_chunks, tmp_path):
     )
 
 
+@pytest.mark.slow  # a local ray cluster takes 1.5-4.5 min to start on 2 cores; the worker
+# processes of test_two_worker_processes_give_the_one_process_report run in CI
 def test_a_two_worker_local_ray_gives_the_one_process_report(run_chunks, tmp_path, capsys):
     pytest.importorskip("ray", reason="the marl-edit[ray] extra is not installed")
     out = tmp_path / "ray"
