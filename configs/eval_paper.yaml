@@ -4,7 +4,7 @@
 #   python tools/train_ablation.py --jobs 2       # the M0-M3 editors (~25 min per rung on one core)
 #   marl-edit eval --config configs/eval_paper.yaml out=DIR jobs=2
 # The 243 cells of the three highway-env sets took 146 min of cell time on 2 shared cores (README);
-# an NGSIM cell costs 1.5-3 min there. Cells are cached per checkpoint bytes: a killed run resumes.
+# NGSIM heldout/ cells: see the README. Cells are cached per checkpoint bytes: a killed run resumes.
 methods: [editor, random, bo, advsim, strive]
 ablation:                   # NAME=CHECKPOINT editors, run like the editor (tools/train_ablation.py)
   - M0=tools/out/ablation/M0/editor.pt     # Perturb only, no risk model
@@ -12,7 +12,7 @@ ablation:                   # NAME=CHECKPOINT editors, run like the editor (tool
   - M2=tools/out/ablation/M2/editor.pt     # + Reconfigure
   - M3=tools/out/ablation/M3/editor.pt     # + risk model (the editor = M3 + Undrivable)
 ablation_sets: [highway, merge, intersection]   # the rungs trained on highway-env's highway pool
-strive_il_proxy_sets: [highway, merge, intersection]  # STRIVE through the il planner's model (NGSIM: >15 min a cell here)
+strive_il_proxy_sets: null  # every set: STRIVE through the il planner's own model when il is under test
 checkpoint: default         # the shipped editor (its env config is every method's)
 planners: [ppo, il, idm]
 sets: [highway, merge, intersection, ngsim-heldout]

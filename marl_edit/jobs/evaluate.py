@@ -712,11 +712,21 @@ def _set_threads(cfg: Config, share: int = 1) -> None:
 
 
 def _run_cell(ctx: _Context, key: tuple, out: Path, shared: str, fps: dict) -> dict:
-    """Search, measure and write one cell (``cells/<name>.json`` last, atomically)."""
+    """Search, measure and write one cell (``cells/<name>.json`` last, atomically). A cell that
+    another process into the same folder finished meanwhile is read, not run again."""
     from marl_edit.files import atomic_text
 
     s, p, m, seed = key
     name = cell_name(*key)
+    path = out / "cells" / f"{name}.json"
+    if path.is_file():
+        got = _read_cell(path)
+        if got.get("shared") == shared and got.get("fingerprint") == fps[m]:
+            if m != "strive" or got.get("proxy") == ctx.cfg.strive_proxy(s, p):
+                return got
+        raise ConfigError(
+            f"out: {path} appeared meanwhile from another evaluation; give a new folder"
+        )
     t = time.perf_counter()
     res, edits, env_cfg, pool = _search(ctx, s, p, m, seed)
     cell = measure(pool.scenarios, res, ctx.il_model())
@@ -725,7 +735,7 @@ def _run_cell(ctx: _Context, key: tuple, out: Path, shared: str, fps: dict) -> d
         cell["proxy"] = ctx.cfg.strive_proxy(s, p)
     cell["suite"] = _write_suite(out / "suites" / name, res, edits, env_cfg, pool, p, m)
     cell.update(format=FORMAT, version=VERSION, shared=shared, fingerprint=fps[m])
-    atomic_text(out / "cells" / f"{name}.json", json.dumps(cell, indent=1))  # done only now
+    atomic_text(path, json.dumps(cell, indent=1))  # done only now
     return cell
 
 

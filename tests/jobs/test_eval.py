@@ -97,6 +97,21 @@ def test_cells_run_in_worker_processes_give_the_same_numbers(ci_run, tmp_path):
     assert set(table["overall"]) >= {"random", "advsim"}
 
 
+def test_a_cell_another_process_finished_meanwhile_is_read_not_rerun(ci_run, tmp_path):
+    import shutil
+
+    out = tmp_path / "shared"
+    (out / "cells").mkdir(parents=True)
+    cfg = evaluate.Config(**{**_yaml(CI), "out": str(out)})
+    shared, fps = evaluate._fingerprints(cfg)
+    key = ("highway", "idm", "random", 0)
+    name = evaluate.cell_name(*key)
+    shutil.copy(ci_run / "cells" / f"{name}.json", out / "cells" / f"{name}.json")
+    got = evaluate._run_cell(evaluate._Context(cfg), key, out, shared, fps)
+    assert got == _cells(ci_run)[name]  # the other process's cell, wall_s and all
+    assert not (out / "suites").exists()  # nothing was searched
+
+
 def test_a_folder_of_another_evaluation_is_refused_and_left_alone(ci_run, capsys):
     before = {f: f.read_bytes() for f in (ci_run / "cells").glob("*.json")}
     capsys.readouterr()
