@@ -224,6 +224,9 @@ def test_ctrl_c_during_a_recorded_play_leaves_every_finished_file_readable(tmp_p
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
+        # Ctrl-C at a terminal: a child of a background job (CI under nohup or '&') inherits
+        # SIGINT ignored, and then Python raises no KeyboardInterrupt at all
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     try:
         deadline = time.monotonic() + 240
