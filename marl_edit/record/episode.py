@@ -20,6 +20,7 @@ closed, deleting the ``.part`` on an exception.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import json
@@ -69,6 +70,28 @@ def _same(a: Scenario, b: Scenario) -> bool:
     return all(torch.equal(getattr(a, k), getattr(b, k)) for k in FIELDS)
 
 
+@contextlib.contextmanager
+def _sigint_deferred():
+    """Ctrl-C waits until the file in progress is written and closed (milliseconds): a
+    KeyboardInterrupt raised inside rerun's log or flush calls can leave its stream's
+    ``disconnect`` blocked for good (seen in CI: alive 120 s after SIGINT, stuck in
+    ``rerun.sinks.disconnect``). POSIX main thread only; elsewhere nothing changes."""
+    import signal
+    import threading
+
+    if (
+        not hasattr(signal, "pthread_sigmask")
+        or threading.current_thread() is not threading.main_thread()
+    ):
+        yield
+        return
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)  # a pending Ctrl-C is raised here
+
+
 def write_episode(
     path: str | Path,
     base: Scenario,
@@ -110,7 +133,7 @@ def write_episode(
     if risk is not None:
         batch = risk(Scenario.stack(scenes))
         verdicts = [risk_row(batch, k) for k in range(len(scenes))]
-    with EpisodeRecorder(path, meta=meta) as rec:
+    with _sigint_deferred(), EpisodeRecorder(path, meta=meta) as rec:
         rec.base(scenes[0], risk=verdicts[0])
         for k, record in enumerate(log.records[: len(scenes) - 1]):
             rec.edit(k, scenes[k + 1], record, risk=verdicts[k + 1])
