@@ -11,28 +11,13 @@ from marl_edit.sim import idm
 from marl_edit.sim.planner import ActionKind, Observation
 
 
-def with_regions(view: idm.TrafficView, sc: Scenario) -> idm.TrafficView:
-    """``view`` with the undrivable regions appended as standing obstacles (speed 0, target
-    speed 0), as highway-env's IDM brakes for its ``Obstacle`` objects. Only the longitudinal
-    IDM sees them; MOBIL's gains and safety stay over the vehicles (highway-env gives an obstacle
-    no acceleration of its own)."""
-    if sc.region_valid.shape[1] == 0:
-        return view
-    box = sc.region_box.to(view.xy.dtype)
-    zero = torch.zeros_like(box[..., 0])
-    return idm.TrafficView(
-        torch.cat([view.xy, box[..., :2]], 1),
-        torch.cat([view.yaw, box[..., 2]], 1),
-        torch.cat([view.speed, zero], 1),
-        torch.cat([view.valid, sc.region_valid], 1),
-        torch.cat([view.target_speed, zero], 1),
-    )
-
-
 class IDMPlanner:
     """Follows its lane with IDM, changes lanes with MOBIL, steers with highway-env's controller.
 
-    Undrivable regions are standing obstacles for its IDM (:func:`with_regions`).
+    Undrivable regions are standing obstacles for its IDM and its MOBIL
+    (:func:`~marl_edit.sim.idm.with_obstacles`), as highway-env's ``Obstacle`` objects are for
+    its ``IDMVehicle``: it brakes behind a parked car, or pulls out around it where MOBIL finds
+    the side lane safe and faster.
 
     ``target_speed`` None uses the AV's speed at the start of the rollout, capped by the lane's
     speed limit where one is known.
@@ -104,12 +89,16 @@ class IDMPlanner:
         v0 = torch.where(limit > 0, torch.minimum(self.desired_speed, limit), self.desired_speed)
         target_speed = obs.agent_state[..., 3].clone()
         target_speed[:, 0] = v0
-        view = idm.TrafficView(
-            obs.agent_state[..., :2],
-            obs.agent_state[..., 2],
-            obs.agent_state[..., 3],
-            obs.agent_valid,
-            target_speed,
+        view = idm.with_obstacles(
+            idm.TrafficView(
+                obs.agent_state[..., :2],
+                obs.agent_state[..., 2],
+                obs.agent_state[..., 3],
+                obs.agent_valid,
+                target_speed,
+            ),
+            sc.region_box,
+            sc.region_valid,
         )
         index = torch.zeros_like(lane)
         if self.enable_lane_change:
@@ -131,7 +120,7 @@ class IDMPlanner:
                 )
         if bool((target != current).any()):  # a new target lane: project again
             s_t, lat_t, _ = L.project(geom, target, xy)
-        accel = idm.idm_step(geom, lane, target, index, with_regions(view, sc), self.params)
+        accel = idm.idm_step(geom, lane, target, index, view, self.params)
         if not self.allow_reverse:
             accel = torch.maximum(accel, -state[..., 3].clamp(min=0) / sc.dt)
         steer = C.steering_control(geom, target, state, coords=(s_t, lat_t))

@@ -407,12 +407,16 @@ def _reactive_step(state: SimState, next_state, next_valid):
     agents, valid, mask = state.agent_state, state.agent_valid, state.reactive
     B, N = mask.shape
     index = torch.arange(N, device=mask.device).expand(B, N)
-    view = idm.TrafficView(
-        agents[..., :2],
-        agents[..., 2],
-        agents[..., 3],
-        valid,
-        torch.where(mask, state.reactive_speed, agents[..., 3]),
+    view = idm.with_obstacles(  # regions are obstacles for IDM and MOBIL, as in highway-env
+        idm.TrafficView(
+            agents[..., :2],
+            agents[..., 2],
+            agents[..., 3],
+            valid,
+            torch.where(mask, state.reactive_speed, agents[..., 3]),
+        ),
+        sc.region_box,
+        sc.region_valid,
     )
     target = C.follow_road(geom, sc.lane_succ, state.reactive_target, agents[..., :2])
     period = idm.decision_period(sc.dt)
@@ -498,6 +502,7 @@ def step(state: SimState, action: torch.Tensor) -> tuple[SimState, StepInfo]:
             sc.dt,
             state.config.idm_params,
             off_log=_off_log(state),
+            obstacles=(sc.region_box, sc.region_valid),
         )
         m = state.log_idm
         next_state = torch.where(m[..., None], moved, next_state)

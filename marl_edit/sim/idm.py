@@ -150,6 +150,35 @@ class TrafficView:
     speed: torch.Tensor  # [B, N]
     valid: torch.Tensor  # [B, N]
     target_speed: torch.Tensor  # [B, N] (replayed agents: their own speed)
+    moving: torch.Tensor | None = None
+    """[B, N]: agents with an IDM acceleration of their own; False for standing obstacles
+    (highway-env's ``IDMVehicle.acceleration`` is 0 for an ego that is not a ``Vehicle``: an
+    ``Obstacle`` neither brakes for MOBIL's safety test nor gains from it). None: every agent."""
+
+
+def with_obstacles(view: TrafficView, box: torch.Tensor, valid: torch.Tensor) -> TrafficView:
+    """``view`` with standing obstacles appended after its agents: ``box`` [B, R, 5] (x, y, yaw,
+    length, width), ``valid`` [B, R]; speed 0, target speed 0, not ``moving``.
+
+    highway-env's ``Road.neighbour_vehicles`` iterates ``vehicles + objects``: an ``Obstacle`` is
+    a leader for IDM's braking and a neighbour for MOBIL (a car pulls out around it, or does not
+    change into a lane where it would have to brake hard behind it). Gaps are centre to centre
+    along the lane, as highway-env's ``lane_distance_to`` for every object, so an obstacle much
+    longer than a car is approached closer than IDM's jam distance means. Where ``R`` is 0 the
+    view is returned unchanged (with ``moving`` set)."""
+    moving = view.valid.new_ones(view.valid.shape) if view.moving is None else view.moving
+    if valid.shape[1] == 0:
+        return dataclasses.replace(view, moving=moving)
+    box = box.to(view.xy.dtype)
+    zero = torch.zeros_like(box[..., 0])
+    return TrafficView(
+        torch.cat([view.xy, box[..., :2]], 1),
+        torch.cat([view.yaw, box[..., 2]], 1),
+        torch.cat([view.speed, zero], 1),
+        torch.cat([view.valid, valid], 1),
+        torch.cat([view.target_speed, zero], 1),
+        torch.cat([moving, torch.zeros_like(valid)], 1),
+    )
 
 
 def _pair_accel(
@@ -161,7 +190,10 @@ def _pair_accel(
     has_front: torch.Tensor,
     p: IDMParams,
 ) -> torch.Tensor:
-    """IDM acceleration of agents ``ego`` [B, K] behind ``front`` [B, K]; 0 where not ego_ok."""
+    """IDM acceleration of agents ``ego`` [B, K] behind ``front`` [B, K]; 0 where not ego_ok or
+    where ``ego`` is a standing obstacle (``TrafficView.moving``)."""
+    if view.moving is not None:
+        ego_ok = ego_ok & _gather(view.moving, ego)
     speed = _gather(view.speed, ego)
     closing = _closing(
         speed, _gather(view.speed, front), _gather(view.yaw, ego), _gather(view.yaw, front)

@@ -20,7 +20,8 @@ arc length at step t, speed ``v``)::
 
 The leader of n is the nearest agent m ahead of n in n's frame (x > 0) whose box overlaps n's
 lane laterally (|y| <= (w_n + w_m) / 2), among the agents that are *off their log*: the AV, IDM
-drivers, and log agents that have fallen behind their schedule. An agent on its log is never a
+drivers, and log agents that have fallen behind their schedule, and among the undrivable
+regions (standing obstacles: a logged path that runs into a parked car brakes behind it). An agent on its log is never a
 leader: its follower's log already keeps the gap that really happened (counting it would make
 every logged platoon closer than IDM's desired gap brake for nothing). g = x (centre to centre,
 as IDM's d* expects), dv = v_n - v_m cos(yaw_m - yaw_n). No Python loop runs over agents or
@@ -110,6 +111,7 @@ def replay_idm_step(
     dt: float,
     p: IDMParams = IDMParams(),
     off_log: torch.Tensor | None = None,
+    obstacles: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """One replay-IDM step of every agent (the caller masks which agents use it).
 
@@ -118,7 +120,9 @@ def replay_idm_step(
     the logged states there (what replay would give); ``state`` [B, N, 4] and ``valid`` [B, N]
     the current states of all agents (the AV included, as a leader); ``s`` [B, N] each agent's
     arc length now; ``off_log`` [B, N]: agents that do not follow a log (the AV, IDM drivers),
-    leaders whatever their position. Returns (next state [B, N, 4], next arc length [B, N]);
+    leaders whatever their position; ``obstacles`` (box [B, R, 5], valid [B, R]): standing
+    obstacles (undrivable regions), leaders wherever they stand, so a car whose logged path runs
+    into a parked car brakes behind it instead of driving through it. Returns (next state [B, N, 4], next arc length [B, N]);
     validity is the log's. Where an agent is on its log and unconstrained its next state is
     ``logged_next`` exactly.
     """
@@ -127,7 +131,19 @@ def replay_idm_step(
     S_now = _at(path_s, t_next - 1)
     behind = s < S_now - 1e-3
     candidate = behind if off_log is None else behind | off_log
-    gap, dv, has = leaders(state, valid, size, candidate)
+    if obstacles is not None and obstacles[1].shape[1] > 0:
+        box, box_valid = obstacles
+        N = state.shape[1]
+        still = torch.cat([box[..., :3], torch.zeros_like(box[..., :1])], -1).to(state.dtype)
+        gap, dv, has = leaders(
+            torch.cat([state, still], 1),
+            torch.cat([valid, box_valid], 1),
+            torch.cat([size, box[..., 3:].to(size.dtype)], 1),
+            torch.cat([candidate, torch.ones_like(box_valid)], 1),
+        )
+        gap, dv, has = gap[:, :N], dv[:, :N], has[:, :N]
+    else:
+        gap, dv, has = leaders(state, valid, size, candidate)
     ab = -p.comfort_acc_max * p.comfort_acc_min
     d_star = p.distance_wanted + v * p.time_wanted + v * dv / (2 * ab**0.5)
     inter = torch.where(has, (d_star / gap.clamp(min=1e-2)) ** 2, torch.zeros_like(gap))

@@ -164,7 +164,7 @@ def test_a_file_spec_that_names_no_planner_is_one_clear_error(text, message):
     [
         ("no.such.module:X", "no module named 'no.such.module'"),
         ("marl_edit.planners.idm:Nope", "has no class 'Nope'"),
-        ("marl_edit.planners.idm:with_regions", "is not a class"),
+        ("marl_edit.sim.idm:with_obstacles", "is not a class"),
         ("teleport", "not a built-in planner"),
         ("", "expected idm | log"),
     ],

@@ -22,6 +22,7 @@ from highway_env.road.road import Road, RoadNetwork
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.controller import MDPVehicle
 from highway_env.vehicle.kinematics import Vehicle
+from highway_env.vehicle.objects import Obstacle
 
 from marl_edit.geometry import lanes as L
 from marl_edit.planners import IDMPlanner
@@ -29,6 +30,7 @@ from marl_edit.scenario import Scenario
 from marl_edit.sim import controllers as C
 from marl_edit.sim import idm
 from marl_edit.sim.bicycle import bicycle_step, steer_for_slip
+from marl_edit.sim.collision import overlap_with
 from marl_edit.sim.rollout import rollout
 from marl_edit.sources.highway import map_scenario, preserve_idm_class_params
 from marl_edit.sources.synthetic import AgentSpec, make_scenario
@@ -345,9 +347,15 @@ def test_mobil_single_lane_checks_match_mobil():
 
 
 # ------------------------------------------------------------------------------ closed loop
-def _logged_scenario(agents: list[tuple[float, float, float]], steps: int) -> Scenario:
-    """Agents (x, y, speed) driving straight at constant speed on a 2-lane road (y = 0, 4)."""
-    base, _ = map_scenario(RoadNetwork.straight_road_network(2, length=1000))
+def _logged_scenario(
+    agents: list[tuple[float, float, float]],
+    steps: int,
+    lanes: int = 2,
+    regions: tuple[tuple[float, float], ...] = (),
+) -> Scenario:
+    """Agents (x, y, speed) driving straight at constant speed on a ``lanes``-lane road
+    (y = 0, 4, ...), and parked-car regions (4.8 m x 1.9 m) centred at ``regions`` (x, y)."""
+    base, _ = map_scenario(RoadNetwork.straight_road_network(lanes, length=1000))
     n = len(agents)
     t = torch.arange(steps, dtype=F64) * DT
     xy = torch.zeros(1, n, steps, 2, dtype=F64)
@@ -361,17 +369,34 @@ def _logged_scenario(agents: list[tuple[float, float, float]], steps: int) -> Sc
         agent_valid=torch.ones(1, n, steps, dtype=torch.bool),
         agent_size=torch.tensor([[5.0, 2.0]] * n, dtype=F64)[None],
         agent_type=torch.zeros(1, n, dtype=torch.long),
+        region_box=torch.tensor([[x, y, 0.0, 4.8, 1.9] for x, y in regions], dtype=F64).view(
+            1, -1, 5
+        ),
+        region_valid=torch.ones(1, len(regions), dtype=torch.bool),
     ).validate()
 
 
-def _highway_env_idm_drive(agents: list[tuple[float, float, float]], steps: int) -> np.ndarray:
-    """highway-env IDMVehicle (agent 0) among stopped/constant-speed Vehicles. [steps + 1, 4]."""
+def _highway_env_idm_drive(
+    agents: list[tuple[float, float, float]],
+    steps: int,
+    lanes: int = 2,
+    obstacles: tuple[tuple[float, float], ...] = (),
+    driver: int = 0,
+) -> np.ndarray:
+    """highway-env IDMVehicle (agent ``driver``) among stopped/constant-speed Vehicles and
+    ``Obstacle`` road objects at ``obstacles`` (x, y). Its states [steps + 1, 4]."""
     road = Road(
-        RoadNetwork.straight_road_network(2, length=1000), np_random=np.random.RandomState(0)
+        RoadNetwork.straight_road_network(lanes, length=1000), np_random=np.random.RandomState(0)
     )
-    (x, y, v), *rest = agents
-    ego = IDMVehicle(road, [x, y], 0.0, speed=v, target_speed=v)
-    road.vehicles += [ego] + [Vehicle(road, [a, b], 0.0, c) for a, b, c in rest]
+    cars = [
+        IDMVehicle(road, [x, y], 0.0, speed=v, target_speed=v)
+        if i == driver
+        else Vehicle(road, [x, y], 0.0, v)
+        for i, (x, y, v) in enumerate(agents)
+    ]
+    road.vehicles += cars
+    road.objects += [Obstacle(road, [x, y]) for x, y in obstacles]
+    ego = cars[driver]
     ego.timer = 1.05  # first MOBIL decision at step 0, as IDMPlanner's
     out = [[*ego.position, ego.heading, ego.speed]]
     for _ in range(steps):
@@ -379,6 +404,79 @@ def _highway_env_idm_drive(agents: list[tuple[float, float, float]], steps: int)
         ego.step(DT)
         out.append([*ego.position, ego.heading, ego.speed])
     return np.array(out)
+
+
+def _crashes_in_highway_env(agents, steps, lanes, obstacles, driver) -> bool:
+    """Whether highway-env's IDMVehicle of the same scene touches an obstacle (its own
+    collision check, ``Road.act`` / ``Vehicle.handle_collisions`` with the objects)."""
+    road = Road(
+        RoadNetwork.straight_road_network(lanes, length=1000), np_random=np.random.RandomState(0)
+    )
+    x, y, v = agents[driver]
+    ego = IDMVehicle(road, [x, y], 0.0, speed=v, target_speed=v)
+    road.vehicles.append(ego)
+    road.objects += [Obstacle(road, [a, b]) for a, b in obstacles]
+    ego.timer = 1.05
+    for _ in range(steps):
+        road.act()
+        road.step(DT)
+    return bool(ego.crashed)
+
+
+PARKED_AHEAD = [(100.0, 4.0, 25.0)]
+"""An AV at 25 m/s in the middle lane (y = 4) of a 3-lane road (y = 0, 4, 8) ..."""
+OBSTACLE = ((180.0, 4.0),)
+"""... and a parked obstacle 80 m ahead in its lane."""
+
+
+def test_idm_planner_passes_a_parked_obstacle_by_changing_lanes_as_highway_env_does():
+    """highway-env's IDMVehicle at 25 m/s with an ``Obstacle`` 80 m ahead in its lane changes
+    lanes (``Road.neighbour_vehicles`` iterates vehicles + objects, so MOBIL sees it) and drives
+    on. Our IDMPlanner on the same scene, the obstacle an undrivable region: the same decision,
+    the same trajectory (1e-6 m), no collision. Before regions reached MOBIL it stopped behind."""
+    steps = 100
+    ref = _highway_env_idm_drive(PARKED_AHEAD, steps, lanes=3, obstacles=OBSTACLE)
+    assert abs(ref[-1, 1] - 8.0) < 0.1 and ref[-1, 0] > 180.0 + 10  # highway-env: right lane
+    assert ref[:, 3].min() > 20.0  # it drives on, it does not stop
+    assert not _crashes_in_highway_env(PARKED_AHEAD, steps, 3, OBSTACLE, 0)
+    sc = _logged_scenario(PARKED_AHEAD, steps + 1, lanes=3, regions=OBSTACLE)
+    r = rollout(sc, IDMPlanner(allow_reverse=True))
+    assert not r.collided.any() and not r.went_offroad.any()
+    np.testing.assert_allclose(r.ego[0].numpy(), ref, atol=1e-6, rtol=0)
+
+
+def test_a_reactive_traffic_car_passes_a_parked_obstacle_as_highway_env_does():
+    """The same scene with the IDM car as traffic (agent 1, reactive in ``traffic="idm"``) and
+    a stopped AV 100 m behind it in another lane: the car changes lanes around the region as
+    highway-env's IDMVehicle does around its ``Obstacle`` (1e-6 m) and never touches it."""
+    steps = 100
+    agents = [(0.0, 0.0, 0.0), (100.0, 4.0, 25.0)]
+    ref = _highway_env_idm_drive(agents, steps, lanes=3, obstacles=OBSTACLE, driver=1)
+    assert abs(ref[-1, 1] - 8.0) < 0.1 and ref[-1, 0] > 190.0
+    sc = _logged_scenario(agents, steps + 1, lanes=3, regions=OBSTACLE)
+    r = rollout(sc, IDMPlanner(enable_lane_change=False), traffic="idm")
+    car = r.agent_state[0, 1].numpy()
+    np.testing.assert_allclose(car, ref, atol=1e-6, rtol=0)
+    boxes = torch.cat([r.agent_state[0, 1, :, :3], torch.tensor([[5.0, 2.0]] * (steps + 1))], -1)
+    assert not overlap_with(boxes[None], sc.region_box, sc.region_valid).any()
+
+
+def test_a_replay_idm_car_whose_log_runs_into_a_region_brakes_behind_it():
+    """A logged car at 20 m/s whose path runs through a parked-car region 60 m ahead: in
+    replay-IDM traffic it brakes and stops behind the region (it used to drive through it); in
+    replay it follows its log through the box (replay reacts to nothing)."""
+    steps = 80
+    agents = [(0.0, 0.0, 0.0), (100.0, 4.0, 20.0)]
+    sc = _logged_scenario(agents, steps + 1, lanes=3, regions=((160.0, 4.0),))
+    size = torch.tensor([5.0, 2.0], dtype=F64).expand(steps + 1, 2)
+    for traffic, crosses in (("replay-idm", False), ("replay", True)):
+        r = rollout(sc, IDMPlanner(enable_lane_change=False), traffic=traffic)
+        boxes = torch.cat([r.agent_state[0, 1, :, :3], size], -1)
+        hit = overlap_with(boxes[None], sc.region_box, sc.region_valid).any().item()
+        assert hit is crosses, traffic
+    r = rollout(sc, IDMPlanner(enable_lane_change=False), traffic="replay-idm")
+    car = r.agent_state[0, 1]
+    assert car[-1, 3].abs() < 0.5 and car[:, 0].max() < 160.0 - 2.4 - 2.5
 
 
 def test_idm_planner_stops_behind_a_stopped_car_when_the_side_lane_is_blocked():
