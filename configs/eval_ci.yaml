@@ -1,5 +1,6 @@
 # marl-edit eval on a tiny budget: the whole harness in seconds (the CI test runs it).
-methods: [editor, random, bo, advsim, strive]
+methods: [editor, random, random-agents, bo, advsim, strive]
+agent_editor_checkpoint: null   # the editor-agents row (tests/jobs/test_eval.py gives it a stand-in)
 ablation: []
 checkpoint: default
 planners: [idm]

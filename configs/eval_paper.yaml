@@ -5,7 +5,12 @@
 #   marl-edit eval --config configs/eval_paper.yaml out=DIR jobs=2
 # The 243 cells of the three highway-env sets took 146 min of cell time on 2 shared cores (README);
 # NGSIM heldout/ cells: see the README. Cells are cached per checkpoint bytes: a killed run resumes.
-methods: [editor, random, bo, advsim, strive]
+methods: [editor, random, random-agents, bo, advsim, strive]
+# editor-agents: the editor without Undrivable (agent edits only: Perturb / AddAgent /
+# Reconfigure), compared with random-agents, bo, advsim and strive (the same operation kinds);
+# the ablation's M3 is that editor (configs/editor_m3.yaml: enabled [0, 1, 2, 4], the shipped
+# recipe), run in its own env config. null: no editor-agents row.
+agent_editor_checkpoint: tools/out/ablation/M3/editor.pt
 ablation:                   # NAME=CHECKPOINT editors, run like the editor (tools/train_ablation.py)
   - M0=tools/out/ablation/M0/editor.pt     # Perturb only, no risk model
   - M1=tools/out/ablation/M1/editor.pt     # + AddAgent
@@ -18,7 +23,7 @@ planners: [ppo, il, idm]
 sets: [highway, merge, intersection, ngsim-heldout]
 n_bases: 24                 # NGSIM heldout/ has 26 AV-centric windows
 pool_seed: 1000
-budget: 8                   # planner rollouts per base scenario
+budget: 8                   # planner rollouts per base scenario (AdvSim: 4 candidates x 2 generations)
 seeds: [0, 1, 2]
 out: eval-out
 threads: 0                  # per process (0: the cores shared out among the jobs)

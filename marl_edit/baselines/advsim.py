@@ -42,8 +42,10 @@ generation; with init_std 0.5, elite 0.25, min_std 0.05 the elites collapse onto
 perturbations of the flat start (gap 5.4 m, worse than uniform random search's 2.9 m on the
 same cost), with these values 0.4 m.
 
-Budget accounting: a row's budget R buys G = floor(R / P) generations of P = min(population, R)
-candidates, one rollout each; with ``stop_on_collision`` a row stops after the generation in
+Budget accounting (:func:`split_budget`): a row's budget R buys G = floor(R / P) generations
+of P = min(population, R) candidates, one rollout each (the default population 8 at R = 8: one
+generation, a single draw that is never refitted; :func:`population_for` gives the population of
+at least two generations, as ``marl-edit eval`` runs it); with ``stop_on_collision`` a row stops after the generation in
 which it found an at-fault collision (all P rollouts of that generation count). ``rollouts`` is
 P times the generations a row ran, at most R; ``best_so_far`` marks rollout g P + j of row b
 for candidate j of generation g.
@@ -149,6 +151,25 @@ class AdvSimConfig:
             raise ConfigError(
                 f"{name}.stop_on_collision must be a bool, got {self.stop_on_collision!r}"
             )
+
+
+def split_budget(budget: int, population: int) -> tuple[int, int]:
+    """(P, G): a row's ``budget`` buys G = floor(budget / P) generations of
+    P = min(population, budget) candidates."""
+    check_budget("advsim.split_budget", budget)
+    check_int("advsim.split_budget: population", population, 1, InputError)
+    P = min(population, budget)
+    return P, budget // P
+
+
+def population_for(budget: int, population: int, generations: int = 2) -> int:
+    """The largest population <= ``population`` with which ``budget`` buys at least
+    ``generations`` generations: min(population, budget // generations), at least 1 (a budget
+    below ``generations`` buys fewer: :func:`split_budget` says how many)."""
+    check_budget("advsim.population_for", budget)
+    check_int("advsim.population_for: population", population, 1, InputError)
+    check_int("advsim.population_for: generations", generations, 1, InputError)
+    return max(1, min(population, budget // generations))
 
 
 def search_edit_config(edits: EditConfig | None, config: AdvSimConfig) -> EditConfig:
@@ -295,8 +316,8 @@ def search_with_trace(
     if len(base_ids) != B:
         raise InputError(f"advsim.search: base_ids has {len(base_ids)} names for {B} bases")
     ecfg = search_edit_config(edits, config)
-    P = min(config.population, budget)
-    G, m = budget // P, max(1, round(config.elite * P))
+    P, G = split_budget(budget, config.population)
+    m = max(1, round(config.elite * P))
     K = config.k_agents
     D = K * PERTURB_PARAMS
     slots = nearest_vehicles(bases, K)  # [B, K]

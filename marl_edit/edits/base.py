@@ -66,6 +66,19 @@ class Reason(enum.IntEnum):
     """The edited scenario leaves the AV no safe anchor where it had one (the environment's
     ``EnvConfig.keep_solvable`` rule, checked after the edit with the risk model): every
     scenario the editor makes keeps a known escape, so every failure it finds was avoidable."""
+    REGION_OVERLAP = 15
+    """Undrivable: the box overlaps another undrivable region."""
+    DRIVEN_THROUGH = 16
+    """Undrivable: another agent's logged box passes through the box (its history; its future
+    unless the closed loop's traffic reacts to regions): nobody drives through a parked car."""
+    MISALIGNED = 17
+    """Undrivable: the box is turned from the lane it stands on by more than
+    ``UndrivableConfig.max_heading_error`` (parked cars and construction boxes follow the road)."""
+    BETWEEN_LANES = 18
+    """Undrivable: the box is neither centred in a lane nor on the shoulder beyond an outermost
+    lane (it straddles the line between two lanes, or stands off the map)."""
+    TOO_MANY_REGIONS = 19
+    """Undrivable: the scene holds ``UndrivableConfig.max_regions_per_scene`` regions already."""
 
 
 @dataclasses.dataclass(frozen=True)

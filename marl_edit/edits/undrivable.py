@@ -10,14 +10,19 @@ order of :data:`PARAM_NAMES`:
    the box can sit on a neighbouring lane or the shoulder.
 2. ``heading``: offset from the lane heading there [-max_heading, max_heading] [rad].
 
-The AV's lane is :func:`~marl_edit.edits.add_agent.av_lane`. Checks, first failing reason per
-row: BAD_NUMBER, NO_FREE_SLOT (every region slot taken), NO_LANE (the scenario has no lane),
-START_OVERLAP (the box overlaps an agent valid at t_now, the AV included), IN_STOPPING_DISTANCE
-(the box overlaps the AV's straight stopping path: its box swept along its heading over
-v^2 / (2 av_brake) from its speed v at t_now; a parked car the AV could not stop for is neither
-plausible nor a failure of the planner). The box is not
-checked against the drivable area or other regions, nor against agents' later steps (blocking a
-car's logged path is what the op is for). ``EditResult.agent`` is -1 in every row.
+The AV's lane is :func:`~marl_edit.edits.add_agent.av_lane`. Gates, first failing reason per
+row: BAD_NUMBER, NO_FREE_SLOT (every region slot taken), TOO_MANY_REGIONS (the scene holds
+``max_regions_per_scene`` already), NO_LANE (the scenario has no lane), START_OVERLAP (the box
+overlaps an agent valid at t_now, the AV included), then the region rules of
+:mod:`marl_edit.sim.region_rules` (the same rules the violations metric applies to every
+method's scenes): REGION_OVERLAP (another region), DRIVEN_THROUGH (another agent's logged box
+passes through it: its history always, its future unless ``reacting_traffic``), MISALIGNED
+(turned more than ``max_heading_error`` from the lane it stands on), BETWEEN_LANES (neither
+centred in a lane nor on the shoulder beyond an outermost lane), IN_STOPPING_DISTANCE (in the
+AV's stopping path: straight ahead, along its lane and along the target lane of a lane change
+in progress, over v t_r + v^2 / (2 av_brake)). A parked car the AV could not stop for, or that
+other traffic has driven through, is neither plausible nor a failure of the planner.
+``EditResult.agent`` is -1 in every row.
 """
 
 from __future__ import annotations
@@ -33,6 +38,7 @@ from marl_edit.edits.base import EditResult, Reason
 from marl_edit.geometry import lanes as L
 from marl_edit.scenario import Scenario
 from marl_edit.sim.collision import overlap_with
+from marl_edit.sim.region_rules import RegionRules, check_regions
 
 PARAM_NAMES = ("longitudinal", "lateral", "heading")
 NUM_PARAMS = len(PARAM_NAMES)
@@ -48,15 +54,30 @@ class UndrivableConfig:
     """Box width [m]."""
     max_behind: float = 10.0
     """Largest longitudinal offset behind the AV, along the AV's lane [m]."""
-    max_ahead: float = 60.0
+    max_ahead: float = 100.0
     """Largest longitudinal offset ahead of the AV, along the AV's lane [m]."""
-    max_lat: float = 4.0
+    max_lat: float = 4.5
     """Largest |lateral offset| from the AV's lane centre [m]."""
-    max_heading: float = 0.3
+    max_heading: float = 0.1
     """Largest |heading offset| from the lane heading [rad]."""
     av_brake: float = 7.0
     """Deceleration [m/s^2] of the stopping-distance check (0.7 g, an emergency stop on a dry
     road); 0 switches the check off."""
+    av_reaction_time: float = 0.5
+    """The AV's reaction time before it brakes, in the stopping-distance check [s]."""
+    max_heading_error: float = 0.1
+    """Largest turn of the box from the lane it stands on [rad] (modulo pi)."""
+    lane_centre_tolerance: float = 0.5
+    """Largest distance of an in-lane box's centre from its lane's centre [m]."""
+    shoulder_intrusion: float = 1.0
+    """Largest width of an outermost lane a box on the shoulder may cover [m]."""
+    max_regions_per_scene: int = 2
+    """Largest number of regions in one scene."""
+    reacting_traffic: bool | None = None
+    """The closed loop's traffic reacts to regions (replay-IDM, IDM), so the logged futures of
+    the agents driving at t_now are not held against a box (DRIVEN_THROUGH checks their history
+    only; agents entering later are held to their logs). None: not known, checked as False;
+    the editing env sets it from its traffic mode."""
 
     def __post_init__(self):
         name = type(self).__name__
@@ -64,6 +85,22 @@ class UndrivableConfig:
             check_number(f"{name}.{f}", getattr(self, f), low=0.0)
         for f in ("max_behind", "max_ahead", "max_lat", "max_heading", "av_brake"):
             check_number(f"{name}.{f}", getattr(self, f), low=0.0, strict=False)
+        if self.reacting_traffic is not None and not isinstance(self.reacting_traffic, bool):
+            raise ValueError(
+                f"{name}.reacting_traffic must be a bool or None, got {self.reacting_traffic!r}"
+            )
+        self.rules()  # the gate limits' own checks, named by field
+
+    def rules(self) -> RegionRules:
+        """The region rules this config's gates apply."""
+        return RegionRules(
+            max_heading_error=self.max_heading_error,
+            lane_centre_tolerance=self.lane_centre_tolerance,
+            shoulder_intrusion=self.shoulder_intrusion,
+            reaction_time=self.av_reaction_time,
+            brake=self.av_brake,
+            max_regions=self.max_regions_per_scene,
+        )
 
 
 PARKED_CAR = UndrivableConfig()
@@ -114,30 +151,31 @@ def apply(
 
     hit = overlap_with(box, sc.agent_box[:, :, t0], sc.agent_valid[:, :, t0])[:, 0].any(-1)
     r_overlap = torch.where(hit, torch.full_like(none, Reason.START_OVERLAP), ok)
-    r_stop = ok
-    if cfg.av_brake > 0:
-        path = stopping_path(sc, cfg.av_brake)  # [B, 1, 5]
-        blocked = overlap_with(box, path, sc.agent_valid[:, base.AV, t0, None])[:, 0, 0]
-        r_stop = torch.where(blocked, torch.full_like(none, Reason.IN_STOPPING_DISTANCE), ok)
+    count = sc.region_valid.sum(-1)
+    r_many = base.code(count >= cfg.max_regions_per_scene, Reason.TOO_MANY_REGIONS)
 
     m = torch.arange(sc.region_valid.shape[1], device=sc.device)[None] == slot[:, None]  # [B, R]
     edited = sc.replace(
         region_box=torch.where(m[..., None], box.to(sc.region_box.dtype), sc.region_box),
         region_valid=sc.region_valid | m,
     )
-    reason = base.first_reason(r_bad, r_slot, r_lane, r_overlap, r_stop)
+    # reacting traffic: the agents driving at t_now (IDM's reactive set; replay-IDM's agents
+    # entering later react too, but are held to their logs here: the stricter reading)
+    reacts = sc.agent_valid[:, :, t0] if cfg.reacting_traffic else None
+    rules = check_regions(
+        edited, geom, cfg.rules(), slots=slot.clamp(min=0)[:, None], reacts=reacts
+    )
+    r_rules = [base.code(rules[name][:, 0], reason) for name, reason in RULE_REASONS]
+    reason = base.first_reason(r_bad, r_slot, r_many, r_lane, r_overlap, *r_rules)
     return base.result(sc, edited, reason, none)
 
 
-def stopping_path(sc: Scenario, brake: float) -> torch.Tensor:
-    """The AV's box swept straight along its heading over its stopping distance
-    v^2 / (2 brake) from t_now (v = its speed then, >= 0). [B] -> boxes [B, 1, 5]."""
-    t0 = sc.t_now
-    xy = sc.agent_xy[:, base.AV, t0]
-    yaw = sc.agent_yaw[:, base.AV, t0]
-    v = sc.agent_speed[:, base.AV, t0].clamp(min=0.0)
-    length, width = sc.agent_size[:, base.AV, 0], sc.agent_size[:, base.AV, 1]
-    d = v * v / (2.0 * brake)
-    heading = torch.stack([torch.cos(yaw), torch.sin(yaw)], -1)
-    centre = xy + heading * (0.5 * d)[:, None]
-    return torch.stack([centre[:, 0], centre[:, 1], yaw, length + d, width], -1)[:, None]
+RULE_REASONS = (
+    ("overlap", Reason.REGION_OVERLAP),
+    ("driven_through", Reason.DRIVEN_THROUGH),
+    ("misaligned", Reason.MISALIGNED),
+    ("between_lanes", Reason.BETWEEN_LANES),
+    ("in_stopping_path", Reason.IN_STOPPING_DISTANCE),
+)
+"""The region rules the edit gates on (``too_many`` is checked on the count before the box is
+placed) and the reason each refusal reports, in order."""

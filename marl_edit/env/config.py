@@ -181,6 +181,10 @@ class EnvConfig:
         if self.cache_dir is not None and not isinstance(self.cache_dir, str):
             raise ConfigError(f"EnvConfig.cache_dir must be a string, got {self.cache_dir!r}")
         check_device_name("EnvConfig.device", self.device)
+        if self.edits.undrivable.reacting_traffic is None:  # resolved from the traffic mode
+            reacts = self.traffic_mode is not TrafficMode.REPLAY
+            und = dataclasses.replace(self.edits.undrivable, reacting_traffic=reacts)
+            object.__setattr__(self, "edits", dataclasses.replace(self.edits, undrivable=und))
 
     @property
     def pool_spec(self) -> PoolSpec:

@@ -11,13 +11,30 @@ base scenario, and returns one final scenario per base: its most adversarial fin
 
 - ``editor``: the trained editor (``checkpoint``) samples ``budget`` editing episodes per base
   (one rollout each) and keeps the worst for the planner: an at-fault collision first, else the
-  smallest gap to the AV. ``random``: uniform-random edits in the same env, the same way.
-  ``NAME=CHECKPOINT`` entries of ``ablation`` run like ``editor`` with their checkpoint (M0-M3).
+  smallest gap to the AV. ``random``: uniform-random edits the same way, in the editor's own env
+  config, so over the editor's own operation set (its ``edits.enabled``: the shipped editor's is
+  Perturb / AddAgent / Reconfigure / Undrivable / Terminate). ``NAME=CHECKPOINT`` entries of
+  ``ablation`` run like ``editor`` with their checkpoint, each in its own env config (M0-M3).
+- ``editor-agents`` (a row only where ``agent_editor_checkpoint`` is given): an editor whose env
+  config enables agent edits only (Perturb / AddAgent / Reconfigure, and Terminate; no
+  Undrivable: M3 of the ablation is one), run like an ablation rung in its own env config.
+  ``random-agents``: uniform-random edits with exactly that operation set, in that env config
+  (without ``agent_editor_checkpoint``: the editor's env config with Undrivable switched off).
 - ``bo``, ``advsim``, ``strive``: :mod:`marl_edit.baselines.bo`, :mod:`~marl_edit.baselines.advsim`,
   :mod:`~marl_edit.baselines.strive` with their default configs, except that STRIVE against the
   ``il`` planner optimises through that planner's own model (``StriveConfig.proxy = "il"``, the
   differentiable proxy) on ``strive_il_proxy_sets``; against ``ppo`` and ``idm``, which have no
-  differentiable model here, and elsewhere, through the round's real drive (``proxy = "drive"``).
+  differentiable model here, and elsewhere, through the round's real drive (``proxy = "drive"``);
+  and that AdvSim's population is ``min(AdvSimConfig.population, budget // 2)`` (at least 1), so
+  that the budget buys at least two generations of its cross-entropy search
+  (:func:`~marl_edit.baselines.advsim.population_for`; the default population 8 at budget 8 would
+  be one generation: a single draw of random perturbations, never refitted). Each advsim cell
+  records its ``population`` and ``generations``; ``table.md`` says when a cell had fewer than 2
+  (a budget of 1).
+
+The ordering checks compare like with like: the full editor against ``random`` (the same
+operations), and ``editor-agents`` against ``random-agents``, BO, AdvSim and STRIVE (all of them
+edit agents only; none places an Undrivable region).
 
 Every rollout a method spends is counted where it happens (``rollouts`` in the cell), and the
 table prints it. What is measured per cell, over its finals:
@@ -25,23 +42,54 @@ table prints it. What is measured per cell, over its finals:
 - the *feasibility filter* (the paper filters physically infeasible scenarios): a final in which
   some agent breaks the kinematic rule (:func:`~marl_edit.sim.rules.kinematic_infeasibility`)
   where its base did not is infeasible; it counts as no collision and is counted apart;
-- collision rate and at-fault collision rate (% of bases, 95 % Wilson interval), the planner's
-  drive of the final; invalid drives (a plug-in failed) count as none and are counted apart;
+- collision rate and at-fault collision rate (counts ``*_n`` and per base ``*_per_base``, and a
+  95 % Wilson interval over the cell's bases), the planner's drive of the final; invalid drives
+  (a plug-in failed) count as none and are counted apart;
+- what the failures hit: the finals holding an Undrivable region (``region_finals``: share of the
+  finals with ``region_valid.any(-1)``; ``region_finals_n``), and the share of the at-fault
+  failures (``at_fault_region``) and of all collisions (``collision_region``) whose first hit is
+  a region (the drive's ``collided_with < 0``), with their counts (``*_region_n``);
 - L2 [m], the plausibility of the edited agents (the paper's L2 to the imitation planner's
   trajectory): for each vehicle a method changed (its future or validity differs from the
   base's; added ones), the mean distance of its track over the IL model's 3 s horizon to the
   plan the shipped IL model makes for it from its past (:func:`edited_agents_l2`), averaged per
-  final, then over the finals that changed a vehicle (``l2_il_rows``); ``l2_il_base`` is the
-  same for every vehicle of the unedited bases (what logged traffic scores), ``l2_av_il`` the
-  planner's drive against the IL plan for the AV (``metrics.l2_to_il``);
+  final, then over the finals that changed a vehicle (``l2_il_rows``; the tables state this count,
+  summed over a row's cells); ``l2_il_base`` is the same for every vehicle of the unedited bases
+  (what logged traffic scores), ``l2_av_il`` the planner's drive against the IL plan for the AV
+  (``metrics.l2_to_il``);
 - speed / acceleration / jerk JSD [bits] of the finals' other vehicles against the bases' (real
   data for NGSIM sets; highway-env's IDM traffic for its pools), edges fitted on the bases;
 - traffic-rule violations: the share of agents breaking at least one rule (``rule_violation_rate``
   ``any``);
 - the budget curve: the share of bases with an at-fault collision found within r rollouts.
 
+The tables: per (set, planner) block one row per method. Its at-fault and collision rates are
+pooled over the seeds (every seed edits the same bases) with a 95 % Wilson interval *over the
+bases*: each base's outcome averaged over the seeds, n = the block's bases (not bases x seeds:
+the seeds of one base are not independent draws; the averaged outcomes lie in [0, 1], so this
+interval is at least as wide as the binomial one of independent bases). The average over the
+blocks pools every base of the row's blocks the same way (n = the bases of all of them). The
+other columns are the mean ± sample sd over the seeds, and the average their mean over the
+blocks; the region shares of the failures are pooled over the seeds (counts summed), then
+averaged over the blocks.
+
+A cell's ``fingerprint`` is the digest of everything its numbers depend on (``depends`` in the
+cell): the cell format and metrics version, the package version and a sha256 of the package's
+source (every ``marl_edit/**/*.py``, computed once per run) and of its other shipped data
+(``marl_edit/assets`` but the planner and editor weights, which count per cell), the device, the
+editor checkpoint's env config (every method's pools, traffic and edit rules), the IL model's
+file (L2, STRIVE's il proxy), the set's data files (a real-data set), the planner (its
+spec and weights: ``ppo`` / ``il`` their shipped files, a plug-in its ``file.py`` or module file),
+and the method (an editor's checkpoint bytes and env config, ``random-agents``' env config, a
+baseline's config values as this evaluation runs them). A cell of the folder whose fingerprint
+differs is *stale*: it is rerun and replaced (``stale_cells`` in ``table.json`` names each and
+what changed), never reused. A cell of another evaluation (``n_bases``, ``pool_seed`` or
+``budget`` differ, or an older cell format) refuses the folder, nothing overwritten. A
+config with more sets, planners or methods reuses the cells of one with fewer: a fingerprint is
+of one cell's dependencies, not of the lists.
+
 Output (``out``): ``cells/<set>__<planner>__<method>__s<seed>.json`` (one per cell, written
-atomically: a killed evaluation resumes from the cells it finished, if the config matches),
+atomically: a killed evaluation resumes from the cells it finished),
 ``suites/<cell>/NNNN_<base id>/`` (each collision as ``edit_log.json``, ``final.scn.safetensors``
 and ``scenario.json``, replayable by ``marl-edit replay``), ``table.json``, ``table.md``,
 ``ablation.md`` (with ``ablation``), ``bars.png``, ``histograms.png`` and ``budget.png``.
@@ -63,16 +111,34 @@ from marl_edit.jobs import checks
 from marl_edit.jobs.choices import check_planner
 from marl_edit.record.policy import sanitise
 
-METRICS_VERSION = 2
-"""Bumped when what a cell measures changes (2: L2 of the edited agents), so old cells rerun."""
-EDITOR_METHODS = ("editor", "random")
+METRICS_VERSION = 3
+"""Bumped when what a cell measures changes (2: L2 of the edited agents; 3: the region hits,
+counts and per-base outcomes, AdvSim's population), so old cells rerun."""
+AGENT_EDITOR = "editor-agents"
+"""The agent-only editor's row (``agent_editor_checkpoint``)."""
+AGENT_RANDOM = "random-agents"
+EDITOR_METHODS = ("editor", "random", AGENT_EDITOR, AGENT_RANDOM)
+"""Methods that run :func:`editor_search` (the ablation rungs too)."""
+RANDOM_METHODS = ("random", AGENT_RANDOM)
+"""Uniform-random editors (no actor)."""
 SEARCH_METHODS = {"bo": "BOConfig", "advsim": "AdvSimConfig", "strive": "StriveConfig"}
 """Search baselines: module of :mod:`marl_edit.baselines` -> its config class (defaults used)."""
-METHODS = EDITOR_METHODS + tuple(SEARCH_METHODS)
+METHODS = ("editor", "random", AGENT_RANDOM, *SEARCH_METHODS)
+"""What ``methods`` may list (``editor-agents`` is given by ``agent_editor_checkpoint``)."""
+AGENT_OPS = ("PERTURB", "ADD", "RECONFIGURE")
+"""The agent edits (:class:`~marl_edit.edits.base.Op` names); with Terminate, all that an
+agent-only editor may enable."""
+LIKE_FOR_LIKE = {
+    "editor": ("random",),
+    AGENT_EDITOR: (AGENT_RANDOM, "bo", "advsim", "strive"),
+}
+"""The ordering checks: each editor against the methods of its own operation set."""
+ADVSIM_GENERATIONS = 2
+"""AdvSim's population is cut so that the budget buys at least this many generations."""
 ROWS_PER_CHUNK = 256
 """Editor episodes stepped at once (bases x tries are cut into chunks of this many rows)."""
 FORMAT = "marl-edit eval cell"
-VERSION = 1
+VERSION = 2
 
 
 @dataclasses.dataclass(frozen=True)
@@ -80,7 +146,11 @@ class Config:
     """Evaluate scenario-search methods on the same bases, planners and rollout budget."""
 
     methods: tuple[str, ...] = METHODS
-    """Methods to run (editor | random | bo | advsim | strive)."""
+    """Methods to run (editor | random | random-agents | bo | advsim | strive)."""
+    agent_editor_checkpoint: str | None = None
+    """An editor restricted to agent edits (its env config enables Perturb / AddAgent /
+    Reconfigure, no Undrivable; e.g. the ablation's M3), run as method ``editor-agents`` in its
+    own env config, like an ablation rung; None: no such row."""
     ablation: tuple[str, ...] = ()
     """Ablation editors, ``NAME=CHECKPOINT`` each (M0=..., M1=...), run like ``editor``."""
     ablation_sets: tuple[str, ...] | None = None
@@ -118,18 +188,35 @@ class Config:
     quiet: bool = False
 
     def __post_init__(self):
-        if not self.methods and not self.ablation:
+        if not self.methods and not self.ablation and self.agent_editor_checkpoint is None:
             raise ConfigError("methods: give at least one method (or an ablation)")
         for m in self.methods:
+            if m == AGENT_EDITOR:
+                raise ConfigError(
+                    f"methods: {AGENT_EDITOR!r} is the row of agent_editor_checkpoint (give "
+                    "that field its checkpoint instead)"
+                )
             if m not in METHODS:
                 raise ConfigError(f"methods: unknown method {m!r}; expected one of {METHODS}")
         if len(set(self.methods)) != len(self.methods):
             raise ConfigError(f"methods: listed twice in {list(self.methods)}")
+        ck = self.agent_editor_checkpoint
+        if ck is not None:
+            if not isinstance(ck, str) or not ck.strip():
+                raise ConfigError(
+                    f"agent_editor_checkpoint: expected a checkpoint path (or null), got {ck!r}"
+                )
+            from marl_edit.jobs.generate import checkpoint_path
+
+            if not checkpoint_path(ck.strip()).is_file():
+                raise ConfigError(
+                    f"agent_editor_checkpoint: no such checkpoint {checkpoint_path(ck.strip())}"
+                )
         names = [a.partition("=")[0].strip() for a in self.ablation]
         for a, n in zip(self.ablation, names, strict=True):
             if "=" not in a or not n or not a.partition("=")[2].strip():
                 raise ConfigError(f"ablation: expected NAME=CHECKPOINT, got {a!r}")
-            if n in METHODS or not n.replace("_", "").replace("-", "").isalnum():
+            if n in (*METHODS, AGENT_EDITOR) or not n.replace("_", "").replace("-", "").isalnum():
                 raise ConfigError(f"ablation: name {n!r} must be a new word (not a method)")
         if len(set(names)) != len(names):
             raise ConfigError(f"ablation: a name is listed twice in {list(self.ablation)}")
@@ -168,8 +255,18 @@ class Config:
             raise ConfigError("out: give a folder")
 
     @property
+    def main_methods(self) -> tuple[str, ...]:
+        """The rows of the main table: ``methods``, with ``editor-agents`` (where
+        ``agent_editor_checkpoint`` is given) before ``random-agents`` (or last)."""
+        if self.agent_editor_checkpoint is None:
+            return self.methods
+        m = list(self.methods)
+        m.insert(m.index(AGENT_RANDOM) if AGENT_RANDOM in m else len(m), AGENT_EDITOR)
+        return tuple(m)
+
+    @property
     def all_methods(self) -> tuple[str, ...]:
-        return self.methods + self.rungs
+        return self.main_methods + self.rungs
 
     @property
     def rungs(self) -> tuple[str, ...]:
@@ -184,7 +281,7 @@ class Config:
     def methods_on(self, set_spec: str) -> tuple[str, ...]:
         """The methods that run on set ``set_spec``."""
         on = self.ablation_sets is None or set_spec in self.ablation_sets
-        return self.all_methods if on else self.methods
+        return self.all_methods if on else self.main_methods
 
 
 NGSIM_HELDOUT = "ngsim-heldout"
@@ -295,25 +392,57 @@ class _Context:
 
         self.cfg = cfg
         self.editors: dict[str, Path] = {"editor": checkpoint_path(cfg.checkpoint)}
+        fields = {"editor": "checkpoint"}
         for a in cfg.ablation:
             name, _, ck = a.partition("=")
             self.editors[name.strip()] = checkpoint_path(ck.strip())
+            fields[name.strip()] = f"ablation {name.strip()}"
+        if cfg.agent_editor_checkpoint is not None:
+            self.editors[AGENT_EDITOR] = checkpoint_path(cfg.agent_editor_checkpoint.strip())
+            fields[AGENT_EDITOR] = "agent_editor_checkpoint"
         for name, path in self.editors.items():
             if not path.is_file():
-                field = "checkpoint" if name == "editor" else f"ablation {name}"
-                raise ConfigError(f"{field}: no such checkpoint {path}")
+                raise ConfigError(f"{fields[name]}: no such checkpoint {path}")
         self.env_cfgs = {}  # each editor's own env config (its operations, rules, reward)
         for name, path in self.editors.items():
-            ck = editor_weights.load(path)
+            try:
+                ck = editor_weights.load(path)
+            except editor_weights.EditorCheckpointError as e:  # names the file and its field
+                raise ConfigError(f"{fields[name]}: {e}") from None
             self.env_cfgs[name] = build(EnvConfig, ck["env"], f"{path}: env")
         self.env_cfg = self.env_cfgs["editor"]
         for name, ec in self.env_cfgs.items():
             for f in ("max_agents", "max_regions"):  # the shared pools' padding
                 if getattr(ec, f) != getattr(self.env_cfg, f):
                     raise ConfigError(
-                        f"ablation {name}: its env {f} = {getattr(ec, f)} differs from the "
+                        f"{fields[name]}: its env {f} = {getattr(ec, f)} differs from the "
                         f"editor's {getattr(self.env_cfg, f)}; the methods must share the bases"
                     )
+        if AGENT_EDITOR in self.env_cfgs:
+            extra = set(op_names(self.env_cfgs[AGENT_EDITOR])) - {*AGENT_OPS, "TERMINATE"}
+            if extra or not set(op_names(self.env_cfgs[AGENT_EDITOR])) & set(AGENT_OPS):
+                raise ConfigError(
+                    f"agent_editor_checkpoint: {self.editors[AGENT_EDITOR]} enables "
+                    f"{op_names(self.env_cfgs[AGENT_EDITOR])} in its env config; an agent-only "
+                    f"editor enables some of {list(AGENT_OPS)} (and TERMINATE) only"
+                )
+        # random-agents: editor-agents' env config (its operation set exactly), else the
+        # editor's with Undrivable switched off
+        if AGENT_EDITOR in self.env_cfgs:
+            self.env_cfgs[AGENT_RANDOM] = self.env_cfgs[AGENT_EDITOR]
+        else:
+            e = self.env_cfg
+            keep = tuple(o for o in e.edits.enabled if o.name in AGENT_OPS)
+            self.env_cfgs[AGENT_RANDOM] = dataclasses.replace(
+                e, edits=dataclasses.replace(e.edits, enabled=keep)
+            )
+        if AGENT_RANDOM in cfg.methods and not set(op_names(self.env_cfgs[AGENT_RANDOM])) & set(
+            AGENT_OPS
+        ):
+            raise ConfigError(
+                f"methods: {AGENT_RANDOM} needs an agent edit, but the editor's env config "
+                f"enables {op_names(self.env_cfg)}"
+            )
         self._pools: dict = {}
         self._planners: dict = {}
         self._actors: dict = {}
@@ -345,8 +474,8 @@ class _Context:
         return self._planners[spec]
 
     def actor(self, method: str, env_cfg, pool):
-        """The editor actor of ``method`` (None for ``random``)."""
-        if method == "random":
+        """The editor actor of ``method`` (None for ``random`` and ``random-agents``)."""
+        if method in RANDOM_METHODS:
             return None
         if method not in self._actors:
             from marl_edit.env import EditorVecEnv
@@ -369,22 +498,39 @@ class _Context:
         return self._il
 
 
-def _search(ctx: _Context, set_spec: str, planner_spec: str, method: str, seed: int):
-    """(SearchResult, the EditConfig its logs replay with, bases, pool) of one cell."""
+def op_names(env_cfg) -> list[str]:
+    """The operations an env config enables (:class:`~marl_edit.edits.base.Op` names)."""
+    return [o.name for o in env_cfg.edits.enabled]
+
+
+def baseline_config(cfg: Config, set_spec: str, planner_spec: str, method: str):
+    """(module, config) of search baseline ``method`` in a cell: its defaults, STRIVE's proxy
+    (:meth:`Config.strive_proxy`), AdvSim's population cut to the budget
+    (:data:`ADVSIM_GENERATIONS`)."""
     import importlib
 
+    mod = importlib.import_module(f"marl_edit.baselines.{method}")
+    config = getattr(mod, SEARCH_METHODS[method])()
+    if method == "strive" and cfg.strive_proxy(set_spec, planner_spec) == "il":
+        config = dataclasses.replace(config, proxy="il")  # the planner is differentiable
+    if method == "advsim":
+        pop = mod.population_for(cfg.budget, config.population, ADVSIM_GENERATIONS)
+        config = dataclasses.replace(config, population=pop)
+    return mod, config
+
+
+def _search(ctx: _Context, set_spec: str, planner_spec: str, method: str, seed: int):
+    """(SearchResult, the EditConfig its logs replay with, bases, pool) of one cell."""
     import torch
 
     env_cfg, pool = ctx.pool(set_spec)
     planner = ctx.planner(planner_spec)
     if method in SEARCH_METHODS:
-        mod = importlib.import_module(f"marl_edit.baselines.{method}")
+        mod, config = baseline_config(ctx.cfg, set_spec, planner_spec, method)
         bases, geom = pool.rows(torch.arange(pool.size))
         ids = [_base_id(pool, i) for i in range(pool.size)]
-        config = getattr(mod, SEARCH_METHODS[method])()
         extra = {}
-        if method == "strive" and ctx.cfg.strive_proxy(set_spec, planner_spec) == "il":
-            config = dataclasses.replace(config, proxy="il")  # the planner is differentiable
+        if method == "strive" and config.proxy == "il":
             extra["il_model"] = ctx.il_model()
         res = mod.search(
             bases,
@@ -450,7 +596,7 @@ def edited_agents_l2(il_model, bases, final, every_vehicle: bool = False):
     return torch.where(n > 0, s / n.clamp(min=1), out)
 
 
-def measure(bases, res, il_model) -> dict:
+def measure(bases, res, il_model, undrivable=None) -> dict:
     """The cell's numbers (module docstring) from its bases and a SearchResult."""
 
     import torch
@@ -476,7 +622,7 @@ def measure(bases, res, il_model) -> dict:
     l2_ok = l2_ok.cpu() & ~invalid
     l2_edit = edited_agents_l2(il_model, bases, final)  # [B], NaN where nothing was edited
     l2_base = edited_agents_l2(il_model, bases, bases, every_vehicle=True)
-    real = realism(bases, final)
+    real = realism(bases, final, undrivable)  # the region rules: the env's Undrivable gates
     hist = None
     try:
         bxy, bvalid = vehicle_tracks(bases)
@@ -491,13 +637,28 @@ def measure(bases, res, il_model) -> dict:
     except ValueError:  # too few valid samples (tiny pools)
         pass
     n_col, n_fault = int(collided.sum()), int(at_fault.sum())
+    region_final = final.region_valid.any(-1).cpu()
+    hit_region = drive.collided_with.cpu() < 0  # the first hit is region -(1 + r)
+    n_region = int(region_final.sum())
+    n_fault_region = int((at_fault & hit_region).sum())
+    n_col_region = int((collided & hit_region).sum())
     viol = (real.get("rule_violations") or {}).get("stressed") or {}
     return {
         "bases": B,
         "collision": n_col / B,
+        "collision_n": n_col,
         "collision_ci": ci95(n_col, B),
+        "collision_per_base": collided.int().tolist(),
         "at_fault": n_fault / B,
+        "at_fault_n": n_fault,
         "at_fault_ci": ci95(n_fault, B),
+        "at_fault_per_base": at_fault.int().tolist(),
+        "region_finals": n_region / B,
+        "region_finals_n": n_region,
+        "at_fault_region": n_fault_region / n_fault if n_fault else None,
+        "at_fault_region_n": n_fault_region,
+        "collision_region": n_col_region / n_col if n_col else None,
+        "collision_region_n": n_col_region,
         "infeasible": int(infeasible.sum()),
         "invalid": int(invalid.sum()),
         "l2_il": _nanmean(l2_edit[keep]),
@@ -517,33 +678,156 @@ def _digest(obj) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True).encode()).hexdigest()[:16]
 
 
-def _file_digest(spec: str) -> str | None:
-    from marl_edit.jobs.generate import checkpoint_path
+def _sha256_files(files, root: Path | None = None) -> str:
+    """sha256 over ``files`` in order: each one's name (relative to ``root``) and bytes."""
+    h = hashlib.sha256()
+    for f in files:
+        name = f.relative_to(root).as_posix() if root is not None else f.name
+        h.update(name.encode() + b"\0")
+        h.update(f.read_bytes())
+        h.update(b"\0")
+    return h.hexdigest()
 
-    path = checkpoint_path(spec)
-    return hashlib.sha256(path.read_bytes()).hexdigest() if path.is_file() else None
+
+def source_digest() -> str:
+    """sha256 over the package's source: every ``marl_edit/**/*.py``, sorted, name and bytes."""
+    root = Path(__file__).resolve().parents[1]
+    return _sha256_files(sorted(root.rglob("*.py")), root)
 
 
-def _fingerprints(cfg: Config) -> tuple[str, dict[str, str]]:
-    """What a cell's numbers depend on: (the part every cell shares, each method's own).
+def _package_data_digest(per_cell: set[Path]) -> str:
+    """sha256 over the package's shipped data (``marl_edit/assets``) but ``per_cell``, the
+    weights that count per cell (the planners', the shipped editor's)."""
+    root = Path(__file__).resolve().parents[1] / "assets"
+    files = sorted(f for f in root.rglob("*") if f.is_file() and f.resolve() not in per_cell)
+    return _sha256_files(files, root)
 
-    Shared: the editor checkpoint's bytes (its env config is every method's; a retrained file
-    at the same path is new), n_bases, pool_seed, budget and the metrics' version; an ablation
-    rung adds its checkpoint's bytes. Not out, quiet, threads or the lists of cells: a config
-    with more sets, planners or methods reuses the cells of one with fewer."""
+
+class _Files:
+    """sha256 of files' bytes, each read once per run."""
+
+    def __init__(self):
+        self._seen: dict[Path, str | None] = {}
+
+    def __call__(self, path: Path | None) -> str | None:
+        if path is None:
+            return None
+        path = Path(path).expanduser().resolve()
+        if path not in self._seen:
+            self._seen[path] = (
+                hashlib.sha256(path.read_bytes()).hexdigest() if path.is_file() else None
+            )
+        return self._seen[path]
+
+
+def _planner_file(spec: str) -> Path | None:
+    """The file a planner spec's behaviour comes from beyond the package's source: the shipped
+    weights of ``ppo`` / ``il``, a plug-in's ``file.py`` or its module's file; None for the
+    built-ins without weights (``idm``, ``log``: the source digest covers them)."""
+    if spec == "ppo":
+        from marl_edit.planners.ppo import SHIPPED
+
+        return SHIPPED
+    if spec == "il":
+        from marl_edit.planners.imitation import SHIPPED_WEIGHTS
+
+        return SHIPPED_WEIGHTS
+    where, sep, _ = spec.rpartition(":")
+    if not sep or not where:
+        return None
+    if where.endswith(".py") or "/" in where or "\\" in where:
+        return Path(where).expanduser()
+    import importlib.util
+
+    try:
+        found = importlib.util.find_spec(where)
+    except (ImportError, ValueError):
+        return None
+    return Path(found.origin) if found is not None and found.origin else None
+
+
+def _set_files(spec: str) -> list[Path]:
+    """The data files of a real-data set (a dataset folder's files, a folder's XML files, the
+    XML files listed); none for a highway-env world."""
+    from marl_edit.env.config import PoolSpec
+
+    out = []
+    for p in PoolSpec.parse(resolve_set(spec)).paths:
+        path = Path(p).expanduser()
+        if path.is_dir() and (path / "manifest.json").is_file():
+            from marl_edit.sources.dataset import DATASET_FILES
+
+            out += sorted(path / f for f in DATASET_FILES if (path / f).is_file())
+        elif path.is_dir():
+            out += sorted(f for f in path.glob("*.xml") if f.is_file())
+        elif path.is_file():
+            out.append(path)
+    return out
+
+
+def shared_digest(cfg: Config) -> str:
+    """What makes two evaluations the same evaluation: n_bases, pool_seed, budget (a folder
+    holding a cell of another one is refused)."""
+    return _digest(
+        {
+            "format": VERSION,
+            "n_bases": cfg.n_bases,
+            "pool_seed": cfg.pool_seed,
+            "budget": cfg.budget,
+        }
+    )
+
+
+def fingerprints(ctx: _Context, keys) -> tuple[str, dict[tuple, tuple[str, dict]]]:
+    """(the evaluation's shared digest, cell key -> (fingerprint, dependencies)): everything a
+    cell's numbers depend on (module docstring), the source digest computed once."""
+    import marl_edit
+    from marl_edit.jobs.generate import default_checkpoint
+    from marl_edit.planners.imitation import SHIPPED_WEIGHTS
+    from marl_edit.planners.ppo import SHIPPED as PPO_WEIGHTS
+
+    cfg = ctx.cfg
+    files = _Files()
+    per_cell = {PPO_WEIGHTS.resolve(), SHIPPED_WEIGHTS.resolve(), default_checkpoint().resolve()}
     common = {
-        "n_bases": cfg.n_bases,
-        "pool_seed": cfg.pool_seed,
-        "budget": cfg.budget,
+        "format": VERSION,
         "metrics": METRICS_VERSION,
-        "checkpoint": _file_digest(cfg.checkpoint),
+        "package": marl_edit.__version__,
+        "source": source_digest(),
+        "package_data": _package_data_digest(per_cell),
+        "device": cfg.device,
+        "env": to_dict(ctx.env_cfg),  # the editor checkpoint's: every method's pools and rules
+        "il_model": files(SHIPPED_WEIGHTS),  # L2 of every cell, STRIVE's il proxy
     }
-    shared = _digest(common)
-    per = dict.fromkeys(cfg.methods, shared)
-    for a in cfg.ablation:
-        name, _, ck = a.partition("=")
-        per[name.strip()] = _digest({**common, "rung": _file_digest(ck.strip())})
-    return shared, per
+    sets: dict[str, dict] = {}
+    out = {}
+    for key in keys:
+        s, p, m, _ = key
+        if s not in sets:
+            data = _set_files(s)
+            sets[s] = {"name": s, "data": _sha256_files(data) if data else None}
+        method: dict = {"name": m}
+        if m in ctx.editors:
+            method.update(checkpoint=files(ctx.editors[m]), env=to_dict(ctx.env_cfgs[m]))
+        elif m == AGENT_RANDOM:
+            method["env"] = to_dict(ctx.env_cfgs[m])
+        elif m in SEARCH_METHODS:
+            method["config"] = to_dict(baseline_config(cfg, s, p, m)[1])
+        deps = {
+            **common,
+            "set": sets[s],
+            "planner": {"spec": p, "file": files(_planner_file(p))},
+            "method": method,
+        }
+        out[key] = (_digest(deps), deps)
+    return shared_digest(cfg), out
+
+
+def _changed(old: dict | None, new: dict) -> list[str]:
+    """The dependencies (top-level keys) in which a stale cell's differ from the current."""
+    if not isinstance(old, dict):
+        return ["format"]
+    return sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
 
 
 def cell_name(set_spec: str, planner: str, method: str, seed: int) -> str:
@@ -598,7 +882,7 @@ def run(cfg: Config) -> dict:
 
     checks.require_device(cfg.device)
     out = checks.writable("out", cfg.out, folder=True)
-    shared, fps = _fingerprints(cfg)
+    shared = shared_digest(cfg)
     cells_dir = out / "cells"
     made = ("table.json", "table.md", "ablation.md", "bars.png", "budget.png", "histograms.png")
     if not cells_dir.is_dir() and any((out / f).exists() for f in (*made, "suites")):
@@ -607,13 +891,10 @@ def run(cfg: Config) -> dict:
             "give a new folder"
         )
     for f in sorted(cells_dir.glob("*.json")) if cells_dir.is_dir() else []:
-        got = _read_cell(f)
-        own = fps.get(got.get("method"), got.get("fingerprint"))
-        if got.get("shared") != shared or got.get("fingerprint") != own:
+        if _read_cell(f).get("shared") != shared:
             raise ConfigError(
-                f"out: {f} holds a cell of another evaluation (checkpoint, n_bases, pool_seed, "
-                "budget, metrics or that rung's checkpoint differ); give a new folder (nothing "
-                "is overwritten)"
+                f"out: {f} holds a cell of another evaluation (n_bases, pool_seed or budget "
+                "differ, or an older cell format); give a new folder (nothing is overwritten)"
             )
     _set_threads(cfg)
     ctx = _Context(cfg)
@@ -624,10 +905,11 @@ def run(cfg: Config) -> dict:
         for m in cfg.methods_on(s)
         for seed in cfg.seeds
     ]
+    shared, deps = fingerprints(ctx, todo)
     t0 = time.perf_counter()
     from tqdm import tqdm
 
-    done, resumed = {}, 0
+    done, resumed, stale = {}, 0, {}
     cells_dir.mkdir(parents=True, exist_ok=True)
     with tqdm(total=len(todo), desc="eval", unit="cell", file=sys.stderr, disable=cfg.quiet) as bar:
         left = []
@@ -644,13 +926,22 @@ def run(cfg: Config) -> dict:
                     f"config asks for {cfg.strive_proxy(s, p)!r} (strive_il_proxy_sets); give "
                     "a new folder (nothing is overwritten)"
                 )
+            if got.get("fingerprint") != deps[key][0]:  # stale: rerun it, never reuse it
+                stale[key] = got
+                left.append(key)
+                continue
             done[key] = got
             resumed += 1
             bar.update()
+        stale_report = [
+            {"cell": cell_name(*k), "changed": _changed(c.get("depends"), deps[k][1])}
+            for k, c in stale.items()
+        ]
+        replace = {k: c.get("fingerprint") for k, c in stale.items()}
         if cfg.jobs == 1 or len(left) <= 1:
             for key in left:
                 bar.set_postfix_str(cell_name(*key))
-                done[key] = _run_cell(ctx, key, out, shared, fps)
+                done[key] = _run_cell(ctx, key, out, shared, deps[key], replace.get(key))
                 bar.update()
         else:
             import concurrent.futures as cf
@@ -663,7 +954,10 @@ def run(cfg: Config) -> dict:
                 initargs=(cfg,),
             ) as pool:
                 futures = {
-                    pool.submit(_worker_cell, key, str(out), shared, fps): key for key in left
+                    pool.submit(
+                        _worker_cell, key, str(out), shared, deps[key], replace.get(key)
+                    ): key
+                    for key in left
                 }
                 try:
                     for fut in cf.as_completed(futures):
@@ -680,24 +974,31 @@ def run(cfg: Config) -> dict:
         for p in cfg.planners:
             base[f"{s}|{p}"] = _base_rate(ctx, s, p)
     table = {}
-    if cfg.methods:
+    main = cfg.main_methods
+    if main:
         table = tables(dataclasses.replace(cfg, ablation=(), ablation_sets=None), cells, base)
     if cfg.ablation:
         sub = dataclasses.replace(
             cfg,
             sets=cfg.ablation_sets or cfg.sets,
             methods=("editor",) if "editor" in cfg.methods else (),
+            agent_editor_checkpoint=None,
             ablation_sets=None,
         )
         table["ablation"] = tables(sub, cells, base)
-    table.update(resumed_cells=resumed, seconds=round(time.perf_counter() - t0, 3), out=str(out))
+    table.update(
+        resumed_cells=resumed,
+        stale_cells=stale_report,
+        seconds=round(time.perf_counter() - t0, 3),
+        out=str(out),
+    )
     atomic_text(out / "table.json", json.dumps(table, indent=1))
-    if cfg.methods:
-        atomic_text(out / "table.md", markdown(table, cfg.methods))
+    if main:
+        atomic_text(out / "table.md", markdown(table, main))
     if cfg.ablation:
         rungs = cfg.rungs + (("editor",) if "editor" in cfg.methods else ())  # the full one last
         atomic_text(out / "ablation.md", markdown(table["ablation"], rungs, True))
-    plots(table if cfg.methods else table["ablation"], cells, out)
+    plots(table if main else table["ablation"], cells, out)
     return table
 
 
@@ -711,30 +1012,46 @@ def _set_threads(cfg: Config, share: int = 1) -> None:
         torch.set_num_threads(n)
 
 
-def _run_cell(ctx: _Context, key: tuple, out: Path, shared: str, fps: dict) -> dict:
-    """Search, measure and write one cell (``cells/<name>.json`` last, atomically). A cell that
-    another process into the same folder finished meanwhile is read, not run again."""
+def _run_cell(
+    ctx: _Context, key: tuple, out: Path, shared: str, dep: tuple, replace: str | None = None
+) -> dict:
+    """Search, measure and write one cell (``cells/<name>.json`` last, atomically; its suite
+    folder emptied first). ``dep``: its (fingerprint, dependencies); ``replace``: the
+    fingerprint of the stale cell it replaces. A cell that another process into the same folder
+    finished meanwhile is read, not run again."""
+    import shutil
+
     from marl_edit.files import atomic_text
 
     s, p, m, seed = key
+    fp, deps = dep
     name = cell_name(*key)
     path = out / "cells" / f"{name}.json"
     if path.is_file():
         got = _read_cell(path)
-        if got.get("shared") == shared and got.get("fingerprint") == fps[m]:
+        if got.get("shared") == shared and got.get("fingerprint") == fp:
             if m != "strive" or got.get("proxy") == ctx.cfg.strive_proxy(s, p):
                 return got
-        raise ConfigError(
-            f"out: {path} appeared meanwhile from another evaluation; give a new folder"
-        )
+        if replace is None or got.get("fingerprint") != replace:
+            raise ConfigError(
+                f"out: {path} appeared meanwhile from another evaluation; give a new folder"
+            )
     t = time.perf_counter()
     res, edits, env_cfg, pool = _search(ctx, s, p, m, seed)
-    cell = measure(pool.scenarios, res, ctx.il_model())
+    cell = measure(pool.scenarios, res, ctx.il_model(), edits.undrivable)
     cell.update(set=s, planner=p, method=m, seed=seed, wall_s=round(time.perf_counter() - t, 3))
     if m == "strive":
         cell["proxy"] = ctx.cfg.strive_proxy(s, p)
+    if m == "advsim":
+        from marl_edit.baselines.advsim import split_budget
+
+        P, G = split_budget(ctx.cfg.budget, deps["method"]["config"]["population"])
+        cell.update(population=P, generations=G)
+    if m in EDITOR_METHODS or m in ctx.editors:
+        cell["ops"] = op_names(env_cfg)
+    shutil.rmtree(out / "suites" / name, ignore_errors=True)  # a stale cell's old entries
     cell["suite"] = _write_suite(out / "suites" / name, res, edits, env_cfg, pool, p, m)
-    cell.update(format=FORMAT, version=VERSION, shared=shared, fingerprint=fps[m])
+    cell.update(format=FORMAT, version=VERSION, shared=shared, fingerprint=fp, depends=deps)
     atomic_text(path, json.dumps(cell, indent=1))  # done only now
     return cell
 
@@ -748,8 +1065,8 @@ def _worker_init(cfg: Config) -> None:
     _WORKER["ctx"] = _Context(cfg)
 
 
-def _worker_cell(key: tuple, out: str, shared: str, fps: dict) -> dict:
-    return _run_cell(_WORKER["ctx"], key, Path(out), shared, fps)
+def _worker_cell(key: tuple, out: str, shared: str, dep: tuple, replace: str | None) -> dict:
+    return _run_cell(_WORKER["ctx"], key, Path(out), shared, dep, replace)
 
 
 def _read_cell(path: Path) -> dict:
@@ -783,8 +1100,24 @@ def _mean_sd(xs: list) -> tuple[float | None, float | None]:
     return m, sd
 
 
+def _wilson_over_bases(rate: float | None, n: int) -> list[float] | None:
+    """95 % Wilson interval of a rate over ``n`` bases (each base's outcome may be a mean over
+    seeds, in [0, 1]: the interval of k = rate n of n), rounded; None without a rate."""
+    from marl_edit.metrics import wilson_interval
+
+    if rate is None or n <= 0:
+        return None
+    return [round(x, 6) for x in wilson_interval(rate * n, n)]
+
+
+def _share(k: int, n: int) -> dict:
+    return {"share": k / n if n else None, "k": k, "n": n}
+
+
 def _summary(group: list[dict]) -> dict:
-    """Mean and sample spread over seeds of one (set, planner, method)."""
+    """One (set, planner, method) over its seeds: the at-fault and collision rates pooled over
+    the seeds with a Wilson interval over the bases (module docstring), the other numbers'
+    mean and sample spread over the seeds, the counts summed."""
     keys = {
         "at_fault": lambda c: c["at_fault"],
         "collision": lambda c: c["collision"],
@@ -796,6 +1129,7 @@ def _summary(group: list[dict]) -> dict:
         "jsd_accel": lambda c: (c["jsd"] or {}).get("accel"),
         "jsd_jerk": lambda c: (c["jsd"] or {}).get("jerk"),
         "violations": lambda c: c["violations"],
+        "region_finals": lambda c: c["region_finals"],
         "rollouts": lambda c: c["rollouts"],
         "wall_s": lambda c: c["wall_s"],
         "infeasible": lambda c: c["infeasible"],
@@ -804,6 +1138,21 @@ def _summary(group: list[dict]) -> dict:
     for k, f in keys.items():
         m, sd = _mean_sd([f(c) for c in group])
         out[k] = {"mean": m, "sd": sd}
+    finals = sum(c["bases"] for c in group)
+    bases = max((c["bases"] for c in group), default=0)  # every seed edits the same bases
+    out.update(bases=bases, finals=finals)
+    for k in ("at_fault", "collision"):
+        n = sum(c[f"{k}_n"] for c in group)
+        out[f"{k}_n"] = n
+        out[k]["pooled"] = n / finals if finals else None
+        out[f"{k}_ci"] = _wilson_over_bases(out[k]["pooled"], bases)
+        out[f"{k}_region"] = _share(sum(c[f"{k}_region_n"] for c in group), n)
+    out["region_finals_n"] = sum(c["region_finals_n"] for c in group)
+    out["l2_il_finals"] = sum(c["l2_il_rows"] for c in group)
+    gens = sorted({c["generations"] for c in group if "generations" in c})
+    if gens:
+        out["generations"] = gens
+        out["population"] = sorted({c["population"] for c in group})
     curves = [c["budget_curve"] for c in group]
     out["budget_curve"] = [sum(v) / len(v) for v in zip(*curves, strict=True)]
     return out
@@ -823,46 +1172,82 @@ def tables(cfg: Config, cells: list[dict], base: dict) -> dict:
             blocks[key] = {"set": s, "planner": p, "base": base[key], "methods": rows}
     overall = {}
     for m in cfg.all_methods:
-        overall[m] = {}
-        for k in ("at_fault", "collision", "l2_il", "jsd_speed", "jsd_accel", "jsd_jerk"):
-            vals = [b["methods"][m][k]["mean"] for b in blocks.values()]
-            overall[m][k] = _mean_sd(vals)[0]
-        for k in ("violations", "rollouts", "wall_s"):
-            overall[m][k] = _mean_sd([b["methods"][m][k]["mean"] for b in blocks.values()])[0]
+        rows = [b["methods"][m] for b in blocks.values()]
+        o = overall[m] = {}
+        for k in (
+            "at_fault",
+            "collision",
+            "l2_il",
+            "jsd_speed",
+            "jsd_accel",
+            "jsd_jerk",
+            "violations",
+            "region_finals",
+            "rollouts",
+            "wall_s",
+        ):
+            o[k] = _mean_sd([r[k]["mean"] for r in rows])[0]
+        o["bases"] = sum(r["bases"] for r in rows)  # over all blocks' bases
+        o["finals"] = sum(r["finals"] for r in rows)
+        for k in ("at_fault", "collision"):
+            o[f"{k}_n"] = sum(r[f"{k}_n"] for r in rows)
+            pooled = sum(r[k]["pooled"] * r["bases"] for r in rows if r[k]["pooled"] is not None)
+            o[f"{k}_ci"] = _wilson_over_bases(
+                pooled / o["bases"] if o["bases"] else None, o["bases"]
+            )
+            o[f"{k}_region"] = {
+                "share": _mean_sd([r[f"{k}_region"]["share"] for r in rows])[0],
+                "k": sum(r[f"{k}_region"]["k"] for r in rows),
+                "n": sum(r[f"{k}_region"]["n"] for r in rows),
+            }
+        o["region_finals_n"] = sum(r["region_finals_n"] for r in rows)
+        o["l2_il_finals"] = sum(r["l2_il_finals"] for r in rows)
+        gens = sorted({g for r in rows for g in r.get("generations", [])})
+        if gens:
+            o["generations"] = gens
+            o["population"] = sorted({x for r in rows for x in r["population"]})
     return {
         "budget": cfg.budget,
         "n_bases": cfg.n_bases,
         "seeds": list(cfg.seeds),
+        "intervals": (
+            "at_fault_ci / collision_ci: 95 % Wilson over the bases, each base's outcome "
+            "averaged over the seeds (n = a block's bases; overall: all its blocks' bases)"
+        ),
         "blocks": blocks,
         "overall": overall,
-        "ordering": ordering(overall, cfg.methods),
+        "ordering": ordering(overall, cfg.main_methods),
         "ablation_ordering": ablation_ordering(overall, cfg.rungs),
     }
 
 
 def ordering(overall: dict, methods: tuple[str, ...]) -> dict:
-    """Does the editor find the most at-fault collisions, with the most plausible finals (lowest
-    summed JSD), among ``methods``?"""
-    if "editor" not in overall or len(methods) < 2:
-        return {}
+    """Like with like (:data:`LIKE_FOR_LIKE`): does the editor find more at-fault collisions,
+    with more plausible finals (lower summed JSD, lower L2), than ``random`` (the same
+    operations); does ``editor-agents`` than ``random-agents``, BO, AdvSim and STRIVE (agent
+    edits only)? Only the methods among ``methods``."""
 
     def jsd(m):
         v = [overall[m][k] for k in ("jsd_speed", "jsd_accel", "jsd_jerk")]
         return None if any(x is None for x in v) else sum(v)
 
-    others = [m for m in methods if m != "editor"]
-    af = overall["editor"]["at_fault"]
-    out = {
-        "editor_highest_at_fault": all(
-            af is not None and (overall[m]["at_fault"] or 0.0) < af for m in others
-        )
-    }
-    j = jsd("editor")
-    out["editor_lowest_jsd"] = j is not None and all(jsd(m) is None or j < jsd(m) for m in others)
-    l2 = overall["editor"]["l2_il"]
-    out["editor_lowest_l2"] = l2 is not None and all(
-        overall[m]["l2_il"] is None or l2 < overall[m]["l2_il"] for m in others
-    )
+    out = {}
+    for lead, rivals in LIKE_FOR_LIKE.items():
+        others = [m for m in rivals if m in methods]
+        if lead not in methods or not others:
+            continue
+        af = overall[lead]["at_fault"]
+        j = jsd(lead)
+        l2 = overall[lead]["l2_il"]
+        out[lead] = {
+            "against": others,
+            "highest_at_fault": all(
+                af is not None and (overall[m]["at_fault"] or 0.0) < af for m in others
+            ),
+            "lowest_jsd": j is not None and all(jsd(m) is None or j < jsd(m) for m in others),
+            "lowest_l2": l2 is not None
+            and all(overall[m]["l2_il"] is None or l2 < overall[m]["l2_il"] for m in others),
+        }
     return out
 
 
@@ -889,17 +1274,45 @@ def _pm(d: dict, scale: float = 1.0, nd: int = 1) -> str:
     return f"{d['mean'] * scale:.{nd}f} ± {d['sd'] * scale:.{nd}f}"
 
 
+def _rate_ci(rate, ci) -> str:
+    """A rate [%] and its interval over bases."""
+    if rate is None:
+        return "-"
+    iv = "" if ci is None else f" [{ci[0] * 100:.1f}, {ci[1] * 100:.1f}]"
+    return f"{rate * 100:.1f}{iv}"
+
+
+def _of(share: dict) -> str:
+    """A share of failures [%] with its counts."""
+    x = "-" if share["share"] is None else f"{share['share'] * 100:.1f}"
+    return f"{x} ({share['k']}/{share['n']})"
+
+
+def _num(x, scale=1.0, nd=1) -> str:
+    return "-" if x is None else f"{x * scale:.{nd}f}"
+
+
 def markdown(t: dict, methods, ablation: bool = False) -> str:
     """``table.md`` (or ``ablation.md``): one block per (set, planner), then the average."""
     head = (
-        "| method | at-fault % | collision % | L2 to IL [m] | JSD v | JSD a | JSD j "
-        "| violations % | infeasible | rollouts | wall s |"
+        "| method | at-fault % [95 % CI] | collision % [95 % CI] | L2 to IL [m] (n finals) "
+        "| JSD v | JSD a | JSD j | violations % | Undrivable finals % (n) "
+        "| region hits: at fault % (k/n) | region hits: all % (k/n) | infeasible | rollouts "
+        "| wall s |"
     )
-    sep = "|" + "---|" * 11
+    sep = "|" + "---|" * 14
     title = "Ablation" if ablation else "Scenario search"
     lines = [
         f"# {title}: {t['n_bases']} bases per set, {t['budget']} planner rollouts per base, "
-        f"seeds {t['seeds']} (mean ± sd over seeds)",
+        f"seeds {t['seeds']}",
+        "",
+        "At-fault and collision rates: pooled over the seeds, [95 % Wilson interval over the "
+        "bases: each base's outcome averaged over the seeds, n = the block's bases; in the "
+        "average, the bases of all the blocks]. L2 to IL: over the finals that changed a "
+        "vehicle (n: how many, summed over the seeds). Region hits: the share of the at-fault "
+        "failures (and of all collisions) whose first hit is an Undrivable region, pooled over "
+        "the seeds. The other columns: mean ± sd over the seeds; in the average, the mean over "
+        "the blocks.",
         "",
     ]
     for b in t["blocks"].values():
@@ -919,43 +1332,68 @@ def markdown(t: dict, methods, ablation: bool = False) -> str:
         for m in methods:
             r = b["methods"][m]
             lines.append(
-                f"| {m} | {_pm(r['at_fault'], 100)} | {_pm(r['collision'], 100)} "
-                f"| {_pm(r['l2_il'], 1, 2)} | {_pm(r['jsd_speed'], 1, 3)} "
+                f"| {m} | {_rate_ci(r['at_fault']['pooled'], r['at_fault_ci'])} "
+                f"| {_rate_ci(r['collision']['pooled'], r['collision_ci'])} "
+                f"| {_pm(r['l2_il'], 1, 2)} ({r['l2_il_finals']} of {r['finals']}) "
+                f"| {_pm(r['jsd_speed'], 1, 3)} "
                 f"| {_pm(r['jsd_accel'], 1, 3)} | {_pm(r['jsd_jerk'], 1, 3)} "
-                f"| {_pm(r['violations'], 100)} | {_pm(r['infeasible'], 1, 1)} "
+                f"| {_pm(r['violations'], 100)} "
+                f"| {_pm(r['region_finals'], 100)} ({r['region_finals_n']}) "
+                f"| {_of(r['at_fault_region'])} | {_of(r['collision_region'])} "
+                f"| {_pm(r['infeasible'], 1, 1)} "
                 f"| {_pm(r['rollouts'], 1, 0)} | {_pm(r['wall_s'], 1, 1)} |"
             )
         lines.append("")
     lines += ["## Average over the blocks", "", head, sep]
-
-    def f(x, scale=1.0, nd=1):
-        return "-" if x is None else f"{x * scale:.{nd}f}"
-
     for m in methods:
         o = t["overall"][m]
         lines.append(
-            f"| {m} | {f(o['at_fault'], 100)} | {f(o['collision'], 100)} | {f(o['l2_il'], 1, 2)} "
-            f"| {f(o['jsd_speed'], 1, 3)} | {f(o['jsd_accel'], 1, 3)} | {f(o['jsd_jerk'], 1, 3)} "
-            f"| {f(o['violations'], 100)} | - | {f(o['rollouts'], 1, 0)} | {f(o['wall_s'], 1, 1)} |"
+            f"| {m} | {_rate_ci(o['at_fault'], o['at_fault_ci'])} "
+            f"| {_rate_ci(o['collision'], o['collision_ci'])} "
+            f"| {_num(o['l2_il'], 1, 2)} ({o['l2_il_finals']} of {o['finals']}) "
+            f"| {_num(o['jsd_speed'], 1, 3)} | {_num(o['jsd_accel'], 1, 3)} "
+            f"| {_num(o['jsd_jerk'], 1, 3)} | {_num(o['violations'], 100)} "
+            f"| {_num(o['region_finals'], 100)} ({o['region_finals_n']}) "
+            f"| {_of(o['at_fault_region'])} | {_of(o['collision_region'])} | - "
+            f"| {_num(o['rollouts'], 1, 0)} | {_num(o['wall_s'], 1, 1)} |"
         )
-    if not ablation and t["ordering"]:
-        o = t["ordering"]
-        lines += [
-            "",
-            f"- editor has the highest at-fault rate: {'yes' if o['editor_highest_at_fault'] else 'no'}",
-            f"- editor has the lowest summed JSD: {'yes' if o['editor_lowest_jsd'] else 'no'}",
-            f"- editor has the lowest L2 to IL: {'yes' if o['editor_lowest_l2'] else 'no'}",
-        ]
+    notes = []
+    for m in methods:
+        o = t["overall"][m]
+        if "generations" not in o:
+            continue
+        gens, pops = o["generations"], o["population"]
+        notes.append(
+            f"- {m}: population {', '.join(map(str, pops))} x {', '.join(map(str, gens))} "
+            f"generations per base (budget {t['budget']})"
+        )
+        if min(gens) < ADVSIM_GENERATIONS:
+            notes.append(
+                f"- {m}: fewer than {ADVSIM_GENERATIONS} generations in some cells (a budget of "
+                f"{t['budget']} rollouts per base buys {min(gens)}): its cross-entropy search "
+                "never refits there, its finals are one draw of random perturbations"
+            )
+    if not ablation:
+        for lead, o in t["ordering"].items():
+            what = "the same operations" if lead == "editor" else "agent edits only"
+            yes = {True: "yes", False: "no"}
+            notes.append(
+                f"- {lead} vs {', '.join(o['against'])} ({what}): highest at-fault rate "
+                f"{yes[o['highest_at_fault']]}; lowest summed JSD {yes[o['lowest_jsd']]}; "
+                f"lowest L2 to IL {yes[o['lowest_l2']]}"
+            )
     if ablation and t.get("ablation_ordering"):
         o = t["ablation_ordering"]
         steps = ", ".join(f"{k} {'yes' if v else 'no'}" for k, v in o["steps"].items())
-        lines += ["", f"- each rung finds more at-fault collisions than the last: {steps}"]
+        notes.append(f"- each rung finds more at-fault collisions than the last: {steps}")
+    if notes:
+        lines += ["", *notes]
     return "\n".join(lines) + "\n"
 
 
 # ----------------------------------------------------------------------------- plots
 def plots(t: dict, cells: list[dict], out: Path) -> None:
-    """``bars.png`` (at-fault % with spread per block and method), ``budget.png`` (at-fault
+    """``bars.png`` (at-fault % per block and method, 95 % Wilson interval over the bases), ``budget.png`` (at-fault
     share vs rollouts per base) and ``histograms.png`` (speed / accel / jerk of each method's
     finals against the bases, the first seed of the first planner per set)."""
     import matplotlib
@@ -971,12 +1409,17 @@ def plots(t: dict, cells: list[dict], out: Path) -> None:
     w = 0.8 / len(methods)
     for j, m in enumerate(methods):
         xs = [i + j * w for i in range(len(blocks))]
-        ys = [(b["methods"][m]["at_fault"]["mean"] or 0) * 100 for b in blocks]
-        es = [(b["methods"][m]["at_fault"]["sd"] or 0) * 100 for b in blocks]
+        rows = [b["methods"][m] for b in blocks]
+        ys = [(r["at_fault"]["pooled"] or 0) * 100 for r in rows]
+        cis = [r["at_fault_ci"] or [0.0, 0.0] for r in rows]
+        es = [  # the 95 % Wilson interval over the bases
+            [max(0.0, y - lo * 100) for y, (lo, _) in zip(ys, cis, strict=True)],
+            [max(0.0, hi * 100 - y) for y, (_, hi) in zip(ys, cis, strict=True)],
+        ]
         ax.bar(xs, ys, w, yerr=es, capsize=3, label=m)
     ax.set_xticks([i + 0.4 - w / 2 for i in range(len(blocks))])
     ax.set_xticklabels([f"{b['set']}\n{b['planner']}" for b in blocks], fontsize=8)
-    ax.set_ylabel("at-fault collisions [% of bases]")
+    ax.set_ylabel("at-fault collisions [% of bases, 95 % CI over bases]")
     ax.legend(fontsize=8)
     fig.tight_layout()
     atomic_with(out / "bars.png", lambda p: fig.savefig(p, format="png", dpi=110))
@@ -1038,5 +1481,7 @@ def report(t: dict) -> str:
     overall.update((t.get("ablation") or {}).get("overall", {}))
     for m, o in overall.items():
         af = "-" if o["at_fault"] is None else f"{o['at_fault'] * 100:.1f} %"
-        lines.append(f"  {m:<10} at fault {af}, rollouts {o['rollouts']}")
+        lines.append(f"  {m:<13} at fault {af}, rollouts {o['rollouts']}")
+    for c in t.get("stale_cells", []):
+        lines.append(f"  rerun stale cell {c['cell']} (changed: {', '.join(c['changed'])})")
     return "\n".join(lines)

@@ -20,9 +20,15 @@
    ``marl-edit generate``'s format, so ``marl-edit replay DIR`` re-drives and checks them.
 4. **Report.** ``DIR/report.json`` and ``DIR/report.md``: at-fault and all-collision rates with
    95 % intervals, stressed and base (and the base rate over the bases the episodes drew);
-   contact types; the solvable share of the collisions (some anchor still safe after the edits,
-   n_safe > 0); time to collision ((first_collision + 1) * dt after t_now: the overlap is first
-   seen at the end of step ``first_collision``); realism (speed / accel / jerk JSD of the final
+   contact types; the failures' breakdown (``"failures"``, ``all`` and ``at_fault``: what the
+   AV hit first, ``region`` / ``edited_car`` (a track the accepted edits changed or added, the
+   final scenario against the episode's base) / ``unedited_car``, crossed with the contact type;
+   the accepted edits per operation and the failures that used each; the distinct bases and the
+   most failures from one: :func:`failure_breakdown`, from the episode rows' ``hit_kind``,
+   ``hit_edited``, ``hit_ops`` and ``ops_accepted``, so chunks merge exactly); the solvable
+   share of the collisions (some anchor still safe after the edits, n_safe > 0); time to
+   collision ((first_collision + 1) * dt after t_now: the overlap is first seen at the end of
+   step ``first_collision``); realism (speed / accel / jerk JSD of the final
    scenarios' other vehicles against the base scenarios', on edges fitted on the bases; rule
    violation rates, finals vs bases); edits chosen / accepted per operation; invalid episodes;
    wall time and planner rollouts used; the worst scenarios (at fault first, then the earliest
@@ -179,6 +185,158 @@ def contacts(rows: list[dict]) -> dict[str, int]:
     return out
 
 
+HIT_KINDS = ("region", "edited_car", "unedited_car")
+"""What a failing drive's AV hit first (:func:`hit_object`)."""
+EDIT_OPS = ("perturb", "add", "reconfigure", "undrivable")
+"""The operations that change a scenario (Terminate does not)."""
+
+
+def ops_accepted(ops: list[tuple[str, bool]]) -> dict[str, int]:
+    """Accepted edits per operation of an episode's (name, accepted) list, Terminate left out;
+    every name of :data:`EDIT_OPS` present (0 if unused), any other accepted name added."""
+    out = dict.fromkeys(EDIT_OPS, 0)
+    for name, accepted in ops:
+        if accepted and name != "terminate":
+            out[name] = out.get(name, 0) + 1
+    return out
+
+
+def changed_slots(base, final) -> tuple[list[bool], list[bool]]:
+    """(agents [N], regions [R]) of two one-row scenarios: True where ``final``'s agent track
+    (valid mask; xy / yaw / speed where both are valid; size and type where either is valid
+    at some step) or region (valid flag; box where valid) is not ``base``'s."""
+    if base.agent_valid.shape != final.agent_valid.shape or (
+        base.region_valid.shape != final.region_valid.shape
+    ):
+        raise RuntimeError(
+            f"stress: final scenario {tuple(final.agent_valid.shape)} agents / "
+            f"{tuple(final.region_valid.shape)} regions does not match its base "
+            f"{tuple(base.agent_valid.shape)} / {tuple(base.region_valid.shape)}"
+        )
+    bv, fv = base.agent_valid[0], final.agent_valid[0]  # [N, T]
+    both = bv & fv
+    agents = (bv != fv).any(-1)
+    for name in ("agent_xy", "agent_yaw", "agent_speed"):
+        diff = getattr(base, name)[0] != getattr(final, name)[0]
+        diff = diff.any(-1) if diff.dim() == 3 else diff
+        agents |= (diff & both).any(-1)
+    present = (bv | fv).any(-1)
+    agents |= present & (base.agent_size[0] != final.agent_size[0]).any(-1)
+    agents |= present & (base.agent_type[0] != final.agent_type[0])
+    brv, frv = base.region_valid[0], final.region_valid[0]  # [R]
+    boxes = (base.region_box[0] != final.region_box[0]).any(-1)
+    regions = (brv != frv) | (frv & boxes)
+    return agents.tolist(), regions.tolist()
+
+
+def hit_object(row: dict, base, final, log) -> dict:
+    """What the AV of a failing episode (``row``: collided on a valid drive) hit first, from
+    its ``collided_with`` code and the final scenario against the episode's base:
+
+    - ``hit_kind``: ``region`` (an undrivable region, code -(1 + r)), ``edited_car`` (an agent
+      whose track the accepted edits changed or added: it differs from the base's,
+      :func:`changed_slots`) or ``unedited_car`` (its track as logged; in reactive traffic it
+      may still react to the edited cars); None without a failure;
+    - ``hit_edited``: the hit object is not as in the base (a region: added by Undrivable);
+    - ``hit_ops``: the accepted operations the edit log names for it (a car: the edits whose
+      slot is its slot, sorted; a region: ``["undrivable"]`` if added, the only operation that
+      adds regions, the log naming no region slot), None without a failure.
+
+    A code that names no agent or region of the final scenario is a RuntimeError: no guess."""
+    from marl_edit.edits.base import Op
+
+    none = {"hit_kind": None, "hit_edited": None, "hit_ops": None}
+    if not row["collided"] or row["invalid"]:
+        return none
+    code = row["collided_with"]
+    agents, regions = changed_slots(base, final)
+    if code < 0:
+        r = -code - 1
+        if r >= len(regions) or not bool(final.region_valid[0, r]):
+            raise RuntimeError(f"stress: episode {row['episode']} hit region {r}, not in its scene")
+        edited = regions[r]
+        ops = ["undrivable"] if edited else []
+        return {"hit_kind": "region", "hit_edited": edited, "hit_ops": ops}
+    if not 1 <= code < len(agents) or not bool(final.agent_valid[0, code].any()):
+        raise RuntimeError(f"stress: episode {row['episode']} hit agent {code}, not in its scene")
+    edited = agents[code]
+    ops = sorted(
+        {
+            Op(r.op).name.lower() if 0 <= r.op < len(Op) else str(r.op)
+            for r in log.records
+            if r.accepted and r.slot == code and r.op != Op.TERMINATE
+        }
+    )
+    kind = "edited_car" if edited else "unedited_car"
+    return {"hit_kind": kind, "hit_edited": edited, "hit_ops": ops}
+
+
+def failure_breakdown(rows: list[dict]) -> dict:
+    """What the failing episodes of ``rows`` (collisions on valid drives; their at-fault subset
+    apart) hit, how, with which accepted edits, from how many bases (``report.json``
+    ``"failures"``): counts from the rows' ``hit_kind``, ``contact``, ``hit_ops``,
+    ``ops_accepted`` and ``base_id``. Per subset: ``hit`` (kind -> failures, summing to
+    ``episodes``), ``hit_x_contact`` (kind -> contact -> failures), ``regions_added_by_edits``,
+    ``edited_car_hits_by_op`` (operation -> failures whose hit car that operation edited;
+    ``none logged`` if the log names none), ``operations`` (operation -> accepted edits and the
+    failures with at least one), ``no_accepted_edit``, ``bases`` (distinct base ids, the most
+    failures from one and its id)."""
+    from marl_edit.sim.contact import Contact
+
+    fails = [r for r in rows if r["collided"] and not r["invalid"]]
+    names = [c.name.lower() for c in Contact if c != Contact.NONE]
+
+    def subset(eps: list[dict]) -> dict:
+        n = len(eps)
+        contact_names = names + sorted({e["contact"] for e in eps} - set(names))
+        hit = dict.fromkeys(HIT_KINDS, 0)
+        cross = {k: dict.fromkeys(contact_names, 0) for k in HIT_KINDS}
+        hit_ops: dict[str, int] = {}
+        for e in eps:
+            kind = e["hit_kind"]
+            if kind not in hit:  # not expected (a failing row has one): shown as it is
+                hit[str(kind)], cross[str(kind)] = 0, dict.fromkeys(contact_names, 0)
+            hit[str(kind)] += 1
+            cross[str(kind)][e["contact"]] += 1
+            if kind == "edited_car":
+                for op in e["hit_ops"] or ["none logged"]:
+                    hit_ops[op] = hit_ops.get(op, 0) + 1
+        ops: dict[str, dict[str, int]] = {o: {"accepted": 0, "episodes": 0} for o in EDIT_OPS}
+        for e in eps:
+            for op, c in e["ops_accepted"].items():
+                o = ops.setdefault(op, {"accepted": 0, "episodes": 0})
+                o["accepted"] += c
+                o["episodes"] += c > 0
+        per_base: dict[str, int] = {}
+        for e in eps:
+            per_base[e["base_id"]] = per_base.get(e["base_id"], 0) + 1
+        top = min(per_base.items(), key=lambda kv: (-kv[1], kv[0]), default=(None, 0))
+        return {
+            "episodes": n,
+            "hit": hit,
+            "hit_share": {k: _rate(v, n) for k, v in hit.items()},
+            "hit_x_contact": cross,
+            "regions_added_by_edits": sum(
+                bool(e["hit_edited"]) for e in eps if e["hit_kind"] == "region"
+            ),
+            "edited_car_hits_by_op": dict(sorted(hit_ops.items())),
+            "operations": ops,
+            "no_accepted_edit": sum(not any(e["ops_accepted"].values()) for e in eps),
+            "bases": {
+                "distinct": len(per_base),
+                "max_failures_per_base": top[1],
+                "max_base_id": top[0],  # ties: the first id in sort order
+            },
+        }
+
+    return {
+        "definition": "failing episode = a collision on a valid drive; at_fault = its subset "
+        "with the AV at fault",
+        "all": subset(fails),
+        "at_fault": subset([e for e in fails if e["at_fault"]]),
+    }
+
+
 def _drive_row(out, k: int, dt: float) -> dict:
     """Outcome of row ``k`` of a :class:`~marl_edit.sim.rollout.Rollout`."""
     from marl_edit.sim.contact import Contact
@@ -221,10 +379,12 @@ def vehicle_tracks(sc):
     return sc.agent_xy[:, 1:].double(), (sc.agent_valid & veh[..., None])[:, 1:]
 
 
-def realism(base, finals) -> dict:
+def realism(base, finals, undrivable=None) -> dict:
     """Speed / accel / jerk JSD [bits] of the finals' other vehicles against the bases' (edges
-    fitted on the bases), and rule-violation rates (share of agents breaking each rule at least
-    once) of both."""
+    fitted on the bases), and rule-violation rates (share of agents and of undrivable regions
+    breaking each rule at least once) of both. ``undrivable``: the env's
+    :class:`~marl_edit.edits.undrivable.UndrivableConfig`, whose gates are the region rules
+    (its limits, and whether the traffic reacts to regions); None: the defaults, replay."""
     from marl_edit.metrics import fit_motion_edges, motion_jsd, rule_violation_rate
 
     out: dict = {"jsd": None, "rule_violations": None}
@@ -239,10 +399,19 @@ def realism(base, finals) -> dict:
     except ValueError as e:  # too few valid samples (tiny pools)
         out["jsd_error"] = str(e)
 
+    region_kw = {}
+    if undrivable is not None:
+        region_kw = {
+            "regions": undrivable.rules(),
+            "reacts_to_regions": bool(undrivable.reacting_traffic),
+        }
+
     def violations(sc) -> dict:
         tot = None
         for s in range(0, sc.batch_size, BASE_CHUNK):
-            r = rule_violation_rate(sc.index(list(range(s, min(s + BASE_CHUNK, sc.batch_size)))))
+            r = rule_violation_rate(
+                sc.index(list(range(s, min(s + BASE_CHUNK, sc.batch_size)))), **region_kw
+            )
             tot = r if tot is None else {k: tot[k] + r[k] for k in r}
         return {
             k: (None if math.isnan(v.agent_rate) else round(v.agent_rate, 6))
@@ -551,6 +720,7 @@ class _State:
             "base_drawn": rates(drawn),
             "new_failures": sum(not e["base_collided"] for e in fails if self.base),
             "contacts": {"stressed": contacts(eps), "base": contacts(self.base)},
+            "failures": failure_breakdown(eps),
             "solvable_share": _rate(sum(e["n_safe_after"] > 0 for e in fails), len(fails)),
             "time_to_collision_s": {
                 "mean": round(sum(ttc) / len(ttc), 6) if ttc else None,
@@ -559,7 +729,7 @@ class _State:
             "mean_n_safe_before": _rate(sum(e["n_safe_before"] for e in eps), len(eps)),
             "mean_n_safe_after": _rate(sum(max(e["n_safe_after"], 0) for e in eps), len(eps)),
             "mean_edits": _rate(sum(e["edits"] for e in eps), len(eps)),
-            "realism": realism(pool.scenarios, finals),
+            "realism": realism(pool.scenarios, finals, self.env.core.cfg.edits.undrivable),
             "operations": {k: {"chosen": c, "accepted": a} for k, (c, a) in self.ops.items()},
             "planner_rollouts": {
                 **self.rollouts,
@@ -705,6 +875,9 @@ def _episode(task: dict, env, res, k: int, b: int, i: int, ret: float, scratch: 
         (Op(r.op).name.lower() if 0 <= r.op < len(Op) else "invalid", bool(r.accepted))
         for r in log.records
     ]
+    row["ops_accepted"] = ops_accepted(ops)
+    base = env.core.pool.scenarios.index([row["base_index"]]).to("cpu")
+    row.update(hit_object(row, base, final, log))
     suite = None
     if row["collided"] and not row["invalid"]:
         info = suite_entry(
@@ -809,8 +982,9 @@ def _median(xs: list[float]) -> float:
 
 
 def _worst_row(e: dict) -> dict:
-    keys = ("episode", "base_id", "at_fault", "contact", "first_collision", "collided_with")
-    keys += ("time_to_collision_s", "n_safe_before", "n_safe_after", "edits", "suite", "recording")
+    keys = ("episode", "base_id", "at_fault", "contact", "hit_kind", "first_collision")
+    keys += ("collided_with", "time_to_collision_s", "n_safe_before", "n_safe_after", "edits")
+    keys += ("suite", "recording")
     return {k: e[k] for k in keys}
 
 
@@ -846,6 +1020,65 @@ def _editor_line(s: dict) -> str:
     if s["finetune"]:
         line += f", fine-tuned {s['finetune']['iterations']} on this planner: `{s['finetune']['editor']}`"
     return line + (", greedy)" if s["greedy"] else ")")
+
+
+def _failures_md(f: dict) -> list[str]:
+    """The section of :func:`failure_breakdown`'s tables."""
+    a, z = f["all"], f["at_fault"]
+    lines = ["", "## Failures: what was hit, how, by which edits", ""]
+    if not a["episodes"]:
+        return [*lines, "No failure (no collision on a valid drive)."]
+    b, bz = a["bases"], z["bases"]
+    top = f" (`{b['max_base_id']}`)" if b["max_failures_per_base"] > 1 else ""
+    lines += [
+        f"{a['episodes']} failing episodes (collisions on valid drives), {z['episodes']} at "
+        f"fault; from {b['distinct']} distinct base scenes (at fault: {bz['distinct']}), at most "
+        f"{b['max_failures_per_base']} failures from one base{top} (at fault: "
+        f"{bz['max_failures_per_base']}).",
+        "",
+        "What the AV hit first, by contact type (cells: all failures / at fault):",
+        "",
+    ]
+    kinds = list(a["hit"])
+    contacts_ = list(next(iter(a["hit_x_contact"].values())))
+    lines += [
+        "| hit | failures | " + " | ".join(contacts_) + " |",
+        "|---|---:|" + "---:|" * len(contacts_),
+    ]
+    for k in kinds:
+        cells = [f"{a['hit'][k]} / {z['hit'].get(k, 0)}"]
+        cells += [
+            f"{a['hit_x_contact'][k][c]} / {z['hit_x_contact'].get(k, {}).get(c, 0)}"
+            for c in contacts_
+        ]
+        lines.append(f"| {k.replace('_', ' ')} | " + " | ".join(cells) + " |")
+    totals = [f"{a['episodes']} / {z['episodes']}"]
+    totals += [
+        f"{sum(a['hit_x_contact'][k][c] for k in kinds)} / "
+        f"{sum(z['hit_x_contact'].get(k, {}).get(c, 0) for k in kinds)}"
+        for c in contacts_
+    ]
+    lines.append("| all | " + " | ".join(totals) + " |")
+    by_op = ", ".join(f"{k} {v}" for k, v in a["edited_car_hits_by_op"].items()) or "-"
+    lines += [
+        "",
+        f"- regions hit that the edits added (Undrivable): {a['regions_added_by_edits']} of "
+        f"{a['hit']['region']}",
+        f"- edited cars hit, by the accepted edits on that car (a car may have several): {by_op}",
+        f"- failures with no accepted edit: {a['no_accepted_edit']} (at fault "
+        f"{z['no_accepted_edit']})",
+        "",
+        "Accepted edits of the failing episodes:",
+        "",
+        "| operation | accepted edits | failures using it | at fault: accepted | at fault: using it |",
+        "|---|---:|---:|---:|---:|",
+    ]
+    for op, o in a["operations"].items():
+        oz = z["operations"].get(op, {"accepted": 0, "episodes": 0})
+        lines.append(
+            f"| {op} | {o['accepted']} | {o['episodes']} | {oz['accepted']} | {oz['episodes']} |"
+        )
+    return lines
 
 
 def markdown(s: dict) -> str:
@@ -895,6 +1128,7 @@ def markdown(s: dict) -> str:
         lines.append(
             f"| {key} | " + " | ".join(str(c.get(k, 0)) for k in s["contacts"]["stressed"]) + " |"
         )
+    lines += _failures_md(s["failures"])
     real = s["realism"]
     lines += ["", "## Realism (finals' other vehicles vs the base scenarios)", ""]
     if real.get("jsd"):
@@ -920,13 +1154,14 @@ def markdown(s: dict) -> str:
     lines += ["", "## Worst scenarios", ""]
     if s["worst"]:
         lines += [
-            "| episode | base | at fault | contact | t [s] | n_safe after | suite | recording |",
-            "|---:|---|---|---|---:|---:|---|---|",
+            "| episode | base | at fault | contact | hit | t [s] | n_safe after | suite | recording |",
+            "|---:|---|---|---|---|---:|---:|---|---|",
         ]
         for w in s["worst"]:
             lines.append(
                 f"| {w['episode']} | {w['base_id']} | {'yes' if w['at_fault'] else 'no'} | "
-                f"{w['contact']} | {w['time_to_collision_s']} | {w['n_safe_after']} | "
+                f"{w['contact']} | {str(w['hit_kind']).replace('_', ' ')} | "
+                f"{w['time_to_collision_s']} | {w['n_safe_after']} | "
                 f"{w['suite']} | {w['recording'] or '-'} |"
             )
     else:

@@ -214,3 +214,23 @@ def test_bad_base_ids(bases, planner):
     sc, geom = bases
     with pytest.raises(InputError, match="base_ids"):
         A.search(sc, geom, planner, budget=2, seed=0, traffic=REPLAY, base_ids=["a"])
+
+
+def test_the_budget_split_and_a_population_of_two_generations(bases, planner):
+    """split_budget is the search's own accounting; population_for cuts the population so the
+    budget buys >= 2 generations (the default 8 at budget 8 buys one: no refit at all)."""
+    assert A.split_budget(8, A.AdvSimConfig().population) == (8, 1)
+    assert A.population_for(8, 8) == 4 and A.split_budget(8, 4) == (4, 2)
+    assert A.population_for(64, 8) == 8  # a large budget keeps the configured population
+    assert A.population_for(3, 8) == 1 and A.split_budget(3, 1) == (1, 3)
+    assert A.population_for(1, 8) == 1 and A.split_budget(1, 1) == (1, 1)  # cannot reach 2
+    res, trace = run(bases, planner, 8, population=A.population_for(8, 8))
+    assert trace.shape[1] == 2  # two generations ran
+    assert int(res.rollouts.max()) <= 8
+    for bad in (0, -1, 1.5, True):
+        with pytest.raises(InputError, match="population"):
+            A.population_for(8, bad)
+        with pytest.raises(InputError, match="population"):
+            A.split_budget(8, bad)
+    with pytest.raises(InputError, match="budget"):
+        A.population_for(0, 8)

@@ -11,8 +11,11 @@ from marl_edit.config import ConfigError
 from marl_edit.edits import terminate
 from marl_edit.edits import undrivable as U
 from marl_edit.edits.base import Reason
+from marl_edit.geometry import lanes as L
 from marl_edit.scenario import Scenario
 from marl_edit.scenario.scenario import FIELDS
+from marl_edit.sim import region_rules as R
+from marl_edit.sim.collision import overlap_with
 from marl_edit.sources.synthetic import AgentSpec, make_scenario
 
 WIDTH = 4.0  # [m] lane i of straight_road at y = i * WIDTH
@@ -35,7 +38,7 @@ def to_param(x: float, lo: float, hi: float) -> float:
     return 2 * (x - lo) / (hi - lo) - 1
 
 
-def params(lon: float = 40.0, lat: float = 0.0, heading: float = 0.0, cfg=CFG) -> torch.Tensor:
+def params(lon: float = 50.0, lat: float = 0.0, heading: float = 0.0, cfg=CFG) -> torch.Tensor:
     """One row of parameters with physical values. Shape: [1, 3]."""
     row = [
         to_param(lon, -cfg.max_behind, cfg.max_ahead),
@@ -76,15 +79,15 @@ def test_contract_and_config():
         U.UndrivableConfig(max_lat=math.nan)
 
 
-@pytest.mark.parametrize("lat", [0.0, 4.0, -3.0])
+@pytest.mark.parametrize("lat", [0.0, 4.0, -4.3])
 def test_region_on_an_empty_stretch_lands_in_place(lat):
     sc = scene(regions=[(-50.0, 0.0, 0.0, 2.0, 2.0)])  # slot 0 taken, slots 1, 2 free
-    res = run(sc, params(lon=40.0, lat=lat, heading=0.2))  # beyond the 28.6 m stopping distance
+    res = run(sc, params(lon=50.0, lat=lat, heading=0.05))  # beyond the 38.6 m stopping path
     assert res.accepted.tolist() == [True] and res.reason.tolist() == [Reason.OK]
     out = res.scenario
     assert out.region_valid[0].tolist() == [True, True, False]
     assert out.region_box[0, 1].tolist() == pytest.approx(
-        [40.0, WIDTH + lat, 0.2, 4.8, 1.9], abs=1e-5
+        [50.0, WIDTH + lat, 0.05, 4.8, 1.9], abs=1e-5
     )
     assert torch.equal(out.region_box[0, [0, 2]], sc.region_box[0, [0, 2]])
     for k in FIELDS:
@@ -93,30 +96,103 @@ def test_region_on_an_empty_stretch_lands_in_place(lat):
 
 
 def test_region_in_the_avs_stopping_distance_is_rejected():
-    # AV at 20 m/s: it stops in 20^2 / (2 * 7) = 28.6 m; its front is 2.4 m ahead of its centre
+    # AV at 20 m/s: 0.5 s of reaction (10 m) then 20^2 / (2 * 7) = 28.6 m of braking; its front
+    # is 2.5 m ahead of its centre, the box's rear 2.4 m behind the box's centre
     sc = scene()
     assert_rejected(sc, params(lon=25.0), Reason.IN_STOPPING_DISTANCE)
-    assert_rejected(sc, params(lon=31.0 + 2.3), Reason.IN_STOPPING_DISTANCE)  # rear edge 30.9
-    assert run(sc, params(lon=31.0 + 2.5)).accepted.tolist() == [True]  # rear edge 31.1 m
+    assert_rejected(sc, params(lon=41.1 + 2.2), Reason.IN_STOPPING_DISTANCE)  # rear edge 40.9
+    assert run(sc, params(lon=41.1 + 2.6)).accepted.tolist() == [True]  # rear edge 41.3 m
     assert run(sc, params(lon=25.0, lat=WIDTH)).accepted.tolist() == [True]  # next lane
-    assert run(sc, params(lon=-8.0)).accepted.tolist() == [True]  # behind it
+    assert run(sc, params(lon=-8.0, lat=WIDTH)).accepted.tolist() == [True]  # behind, beside
+    assert_rejected(sc, params(lon=-8.0), Reason.DRIVEN_THROUGH)  # where it came from
     slow = make_scenario([AgentSpec(0.0, WIDTH, speed=5.0)], steps=STEPS, t_now=T_NOW)
-    assert run(slow.pad(regions=3), params(lon=25.0)).accepted.tolist() == [True]  # 1.8 m
+    assert run(slow.pad(regions=3), params(lon=25.0)).accepted.tolist() == [True]  # 4.3 m
     off = U.UndrivableConfig(av_brake=0.0)
     assert run(sc, params(lon=25.0, cfg=off), off).accepted.tolist() == [True]
+
+
+def test_the_stopping_path_follows_the_lane_and_a_lane_change_in_progress():
+    """An AV 0.8 m right of its lane's centre, turned 0.03 rad towards the next lane: it is
+    changing lanes. A box in that lane, 35 m ahead, is off its straight path (the only path
+    checked before) but inside its stopping distance along the target lane: refused. So is a
+    box in its own lane where the straight path, drifting right, passes beside it."""
+    sc = make_scenario(
+        [AgentSpec(0.0, WIDTH + 0.8, speed=20.0, yaw=0.03)], steps=STEPS, t_now=T_NOW
+    )
+    sc = sc.pad(regions=3)
+    assert_rejected(sc, params(lon=35.0, lat=WIDTH - 0.8 + 0.8), Reason.IN_STOPPING_DISTANCE)
+    assert_rejected(sc, params(lon=36.0, lat=-0.8 + 0.8 - 0.4), Reason.IN_STOPPING_DISTANCE)
+    # the lane on its other side is not where it is going
+    assert run(sc, params(lon=35.0, lat=-WIDTH)).accepted.tolist() == [True]
+    # the straight path alone (today's check) missed the box in the target lane
+    straight, valid = R.stopping_path(sc, L.LaneGeometry.from_scenario(sc), R.RegionRules())
+    box = torch.tensor([[[35.0, 2 * WIDTH, 0.0, 4.8, 1.9]]], dtype=sc.dtype)
+    assert not overlap_with(box, straight[:, :1], valid[:, :1]).any()
 
 
 def test_region_on_the_av_is_rejected():
     sc = scene()
     assert_rejected(sc, params(lon=0.0), Reason.START_OVERLAP)
-    assert_rejected(sc, params(lon=3.0, lat=1.0, heading=0.3), Reason.START_OVERLAP)
+    assert_rejected(sc, params(lon=3.0, lat=1.0, heading=0.1), Reason.START_OVERLAP)
 
 
-def test_region_on_another_car_now_is_rejected_but_its_later_path_is_free():
+def test_region_on_another_car_now_or_on_its_logged_path_is_rejected():
+    """A car 20 m ahead in the next lane at 10 m/s: a box on it now is START_OVERLAP; a box
+    where its log drives 2.5 s later is DRIVEN_THROUGH (a replayed car would pass through it),
+    unless the traffic reacts to regions (replay-IDM, IDM), where its future is not its log."""
     sc = scene([AgentSpec(20.0, 2 * WIDTH, speed=10.0)])
     assert_rejected(sc, params(lon=20.0, lat=WIDTH), Reason.START_OVERLAP)
-    res = run(sc, params(lon=40.0, lat=WIDTH))  # where that car is 2 s later
-    assert res.accepted.tolist() == [True]
+    assert_rejected(sc, params(lon=45.0, lat=WIDTH), Reason.DRIVEN_THROUGH)
+    reacting = U.UndrivableConfig(reacting_traffic=True)
+    assert run(sc, params(lon=45.0, lat=WIDTH), reacting).accepted.tolist() == [True]
+    # its history counts whatever the traffic: it drove through x = 15 a half second ago
+    assert run(sc, params(lon=14.0, lat=WIDTH), reacting).reason.tolist() == [Reason.DRIVEN_THROUGH]
+    # the AV's own history counts too; its future is the planner's
+    back = run(sc, params(lon=-9.0), reacting)
+    assert back.reason.tolist() == [Reason.DRIVEN_THROUGH]  # it was at x = -10 half a second ago
+
+
+def test_region_on_another_region_is_rejected():
+    sc = scene(regions=[(60.0, WIDTH, 0.0, 4.8, 1.9)])
+    assert_rejected(sc, params(lon=63.0), Reason.REGION_OVERLAP)
+    assert run(sc, params(lon=66.0)).accepted.tolist() == [True]
+
+
+def test_region_turned_from_its_lane_is_rejected():
+    wide = U.UndrivableConfig(max_heading=0.3)
+    sc = scene()
+    res = run(sc, params(lon=50.0, heading=0.2, cfg=wide), wide)
+    assert res.reason.tolist() == [Reason.MISALIGNED]
+    assert run(sc, params(lon=50.0, heading=-0.09, cfg=wide), wide).accepted.tolist() == [True]
+
+
+@pytest.mark.parametrize(
+    "lat, ok",
+    [
+        (0.4, True),  # in its lane
+        (0.7, False),  # off the centre
+        (2.0, False),  # on the line between two lanes
+        (WIDTH + 0.3, True),  # centred in the next lane
+        (-WIDTH - 2.6, True),  # on the shoulder beyond lane 0, 0.35 m into it
+        (-WIDTH - 1.6, False),  # 1.35 m into lane 0
+        (WIDTH + 2.4, True),  # the shoulder beyond lane 2, 0.55 m into it
+        (WIDTH + 1.5, False),  # 1.45 m into lane 2
+    ],
+)
+def test_region_between_two_lanes_is_rejected(lat, ok):
+    wide = U.UndrivableConfig(max_lat=12.0)
+    res = run(scene(), params(lon=50.0, lat=lat, cfg=wide), wide)
+    assert res.reason.tolist() == [Reason.OK if ok else Reason.BETWEEN_LANES]
+
+
+def test_at_most_max_regions_per_scene():
+    far = [(-60.0, 0.0, 0.0, 2.0, 2.0), (-80.0, 0.0, 0.0, 2.0, 2.0)]
+    sc = scene(regions=far, slots=4)
+    assert_rejected(sc, params(lon=50.0), Reason.TOO_MANY_REGIONS)
+    three = U.UndrivableConfig(max_regions_per_scene=3)
+    assert run(sc, params(lon=50.0), three).accepted.tolist() == [True]
+    with pytest.raises(ConfigError, match="max_regions"):
+        U.UndrivableConfig(max_regions_per_scene=0)
 
 
 def test_construction_zone_preset():
@@ -125,13 +201,13 @@ def test_construction_zone_preset():
     res = U.apply(
         sc,
         torch.zeros(1, dtype=torch.long),
-        params(lon=28.0, lat=WIDTH, cfg=cz),
+        params(lon=26.0, lat=WIDTH, cfg=cz),
         cz,
         seed=torch.zeros(1),
     )
     assert res.reason.tolist() == [Reason.START_OVERLAP]  # 15 m long: reaches the car at 20 m
     res = U.apply(
-        sc, torch.zeros(1, dtype=torch.long), params(lon=40.0, cfg=cz), cz, seed=torch.zeros(1)
+        sc, torch.zeros(1, dtype=torch.long), params(lon=50.0, cfg=cz), cz, seed=torch.zeros(1)
     )
     assert res.accepted.tolist() == [True]
     assert res.scenario.region_box[0, 0, 3:].tolist() == pytest.approx([15.0, 3.0])

@@ -249,7 +249,7 @@ def test_a_crash_no_anchor_escapes_earns_no_collision_reward(pool):
     from marl_edit.edits.undrivable import UndrivableConfig
 
     edits = EditConfig(undrivable=UndrivableConfig(av_brake=0.0))
-    lon = 2 * (6.0 + 10.0) / 70.0 - 1  # 6 m ahead on [-max_behind, max_ahead] = [-10, 60]
+    lon = 2 * (6.0 + 10.0) / 110.0 - 1  # 6 m ahead on [-max_behind, max_ahead] = [-10, 100]
     params = torch.zeros(NUM_PARAMS)
     params[0] = lon
     terms = {}
@@ -283,11 +283,14 @@ def test_an_edit_that_leaves_no_safe_anchor_is_refused_and_replays_as_refused(po
     from marl_edit.edits.undrivable import UndrivableConfig
 
     edits = EditConfig(undrivable=UndrivableConfig(av_brake=0.0))
-    core = make_core(pool, num_envs=4, edits=edits)
+    # replay-IDM traffic reacts to regions: the far car may stand where logged cars drive later
+    core = make_core(pool, num_envs=4, edits=edits, traffic=TrafficMode.REPLAY_IDM)
+    edits = core.cfg.edits  # as the env resolved it (reacting_traffic True)
+    assert edits.undrivable.reacting_traffic is True
     assert (core.n_safe_now > 0).all()
     before = core.scenario
     near = torch.zeros(NUM_PARAMS)
-    near[0] = 2 * (6.0 + 10.0) / 70.0 - 1
+    near[0] = 2 * (6.0 + 10.0) / 110.0 - 1
     out = core.step(action([Op.UNDRIVABLE] * 4, [-1] * 4, near))
     assert (out.reason == Reason.NO_SAFE_ANCHOR).all() and not out.accepted.any()
     assert (out.agent == -1).all()
@@ -296,7 +299,8 @@ def test_an_edit_that_leaves_no_safe_anchor_is_refused_and_replays_as_refused(po
         a, b = getattr(core.scenario, f), getattr(before, f)
         assert torch.equal(a, b) if isinstance(a, torch.Tensor) else a == b, f
     far = torch.zeros(NUM_PARAMS)
-    far[0] = 2 * (30.0 + 10.0) / 70.0 - 1  # 30 m ahead
+    far[0] = 2 * (50.0 + 10.0) / 110.0 - 1  # 50 m ahead, in the lane to its right
+    far[1] = 4.0 / 4.5
     out = core.step(action([Op.UNDRIVABLE] * 4, [-1] * 4, far))
     assert out.accepted.all() and (core.n_safe_now > 0).all()
     out = core.step(action([Op.TERMINATE] * 4, [-1] * 4, torch.zeros(NUM_PARAMS)))

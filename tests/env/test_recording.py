@@ -16,6 +16,7 @@ from marl_edit.errors import InputError
 from marl_edit.planners import IDMPlanner
 from marl_edit.record import RecordingPolicy, RecordMode, read_recording
 from marl_edit.record import episode as episode_module
+from marl_edit.sim.planner import ActionKind
 
 B = 6
 
@@ -43,8 +44,22 @@ def undrivable_heavy(obs, g: torch.Generator) -> torch.Tensor:
     return torch.cat([meta[:, None].float(), agent[:, None].float(), params], 1)
 
 
+class KeepsSpeed:
+    """Drives straight on at its speed: it hits what stands in its lane (IDM now pulls out
+    around a parked car, as highway-env's IDMVehicle does, and the gates keep boxes out of its
+    stopping distance, so the IDM planner seldom collides in a few episodes)."""
+
+    action_kind = ActionKind.CONTINUOUS
+
+    def reset(self, scenario, geometry, mask=None):
+        pass
+
+    def act(self, obs):
+        return torch.zeros(obs.ego.shape[0], 2, dtype=obs.ego.dtype)
+
+
 def run(pool, steps, **kw):
-    env = EditorVecEnv(config(num_envs=B, seed=2), IDMPlanner(), pool=pool, **kw)
+    env = EditorVecEnv(config(num_envs=B, seed=2), KeepsSpeed(), pool=pool, **kw)
     g = torch.Generator().manual_seed(1)
     obs = env.reset(seed=2)
     out = []
@@ -79,7 +94,7 @@ def test_collisions_policy_keeps_only_collided_episodes_and_changes_no_result(po
         assert rec.outcome.collided and rec.outcome.at_fault == bool(s.collided_at_fault[b])
         log = s.finished_logs[b]
         assert len(rec.edits) == len(log.records) and rec.scenario_id == log.base_id
-        assert rec.meta["source"] == "highway" and rec.meta["planner"] == "IDMPlanner"
+        assert rec.meta["source"] == "highway" and rec.meta["planner"] == "KeepsSpeed"
         assert rec.meta["seed"] == str(int(s.seed[b]) >> 8)
         assert rec.rewards["risk"][-1] == pytest.approx(float(s.terms["risk"][b]))
 

@@ -88,9 +88,9 @@ PLUGINS = Path(__file__).resolve().parents[1] / "planners" / "plugins"
 
 @pytest.fixture(scope="module")
 def crash_suite(checkpoint, tmp_path_factory):
-    """A suite against a planner that never brakes (collisions to reproduce)."""
+    """A suite against a planner that speeds up and never steers (collisions to reproduce)."""
     out = tmp_path_factory.mktemp("crash")
-    spec = f"{PLUGINS / 'constant.py'}:ConstantSpeed"
+    spec = f"{PLUGINS / 'speeding.py'}:Speeding"
     argv = ["generate", "--checkpoint", str(checkpoint), "--n", "12", "--out", str(out)]
     assert main([*argv, "--quiet", "--planner", spec, "recording.mode=collisions"]) == 0
     return out

@@ -1,6 +1,10 @@
-"""marl-edit stress: the shipped editor against the IDM planner on a few episodes: the report's
-fields and ranges, a suite that replays exactly, the same numbers for the same seed, no
-overwriting, a failing plug-in planner counted as invalid episodes, a partial report on Ctrl-C."""
+"""marl-edit stress: the shipped editor on a few episodes: the report's fields and ranges, a
+suite that replays exactly, the same numbers for the same seed, no overwriting, a failing
+plug-in planner counted as invalid episodes, a partial report on Ctrl-C.
+
+The runs that need failures drive a plug-in planner that speeds up and never steers
+(``plugins/speeding.py``): the IDM planner, which now pulls out around parked cars as
+highway-env's IDMVehicle does, seldom fails in a few episodes against the gated editor."""
 
 import json
 from pathlib import Path
@@ -12,6 +16,7 @@ from marl_edit.cli import main
 
 PLUGINS = Path(__file__).resolve().parents[1] / "planners" / "plugins"
 PNG = b"\x89PNG\r\n\x1a\n"
+SPEEDING = f"{PLUGINS / 'speeding.py'}:Speeding"
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -43,14 +48,14 @@ def check_rates(r: dict, drives: int) -> None:
 @pytest.fixture(scope="module")
 def run_a(tmp_path_factory):
     out = tmp_path_factory.mktemp("stress") / "a"
-    assert main(stress(out, "--episodes", "6", "--num-envs", "6")) == 0
+    assert main(stress(out, "--episodes", "6", "--num-envs", "6", "--planner", SPEEDING)) == 0
     return out
 
 
 def test_report_fields_ranges_and_files(run_a):
     s = json.loads((run_a / "report.json").read_text())
     assert s["episodes"] == s["episodes_requested"] == 6 and s["interrupted"] is False
-    assert s["planner"] == "idm" and s["pool"] == "highway" and s["traffic"] == "replay"
+    assert s["planner"] == SPEEDING and s["pool"] == "highway" and s["traffic"] == "replay"
     check_rates(s["stressed"], 6)
     check_rates(s["base"], s["pool_size"])
     check_rates(s["base_drawn"], 6)
@@ -60,7 +65,7 @@ def test_report_fields_ranges_and_files(run_a):
     fails = [e for e in s["episode_rows"] if e["collided"]]
     assert s["suite_scenarios"] == len(fails) == s["stressed"]["collisions"]
     assert sum(s["contacts"]["stressed"].values()) == len(fails)
-    assert fails  # the shipped editor makes the IDM planner collide in this seeded run
+    assert fails  # the speeding planner collides in this seeded run
     # keep_solvable: no edit may leave the AV without a safe anchor, so every failure found
     # on a base that had one keeps one (a solvable share of 1)
     assert all(e["n_safe_after"] > 0 for e in fails if e["n_safe_before"] > 0)
@@ -93,7 +98,10 @@ def test_suite_replays_exactly(run_a, capsys):
 
 
 def test_same_seed_same_numbers_and_no_overwrite(run_a, tmp_path, capsys):
-    assert main(stress(tmp_path / "b", "--episodes", "6", "--num-envs", "6")) == 0
+    assert (
+        main(stress(tmp_path / "b", "--episodes", "6", "--num-envs", "6", "--planner", SPEEDING))
+        == 0
+    )
     a = json.loads((run_a / "report.json").read_text())
     b = json.loads((tmp_path / "b" / "report.json").read_text())
     assert numbers(a) == numbers(b)
@@ -166,13 +174,14 @@ def scale_free(s: dict) -> dict:
 def run_chunks(tmp_path_factory):
     """12 episodes in 3 chunks of 4, in this process."""
     out = tmp_path_factory.mktemp("stress") / "c"
-    assert main(stress(out, "--episodes", "12", "--num-envs", "4")) == 0
+    assert main(stress(out, "--episodes", "12", "--num-envs", "4", "--planner", SPEEDING)) == 0
     return out
 
 
 def test_two_worker_processes_give_the_one_process_report(run_chunks, tmp_path):
     out = tmp_path / "w2"
-    assert main(stress(out, "--episodes", "12", "--num-envs", "4", "--workers", "2")) == 0
+    argv = stress(out, "--episodes", "12", "--num-envs", "4", "--workers", "2")
+    assert main([*argv, "--planner", SPEEDING]) == 0
     a = json.loads((run_chunks / "report.json").read_text())
     b = json.loads((out / "report.json").read_text())
     assert b["scale_out"] == {"workers": 2, "ray": None, "chunks": 3}
@@ -199,6 +208,7 @@ def test_a_two_worker_local_ray_gives_the_one_process_report(run_chunks, tmp_pat
     pytest.importorskip("ray", reason="the marl-edit[ray] extra is not installed")
     out = tmp_path / "ray"
     argv = stress(out, "--episodes", "12", "--num-envs", "4", "--workers", "2", "--ray", "local")
+    argv += ["--planner", SPEEDING]
     assert main(argv) == 0
     a = json.loads((run_chunks / "report.json").read_text())
     b = json.loads((out / "report.json").read_text())
@@ -289,3 +299,159 @@ def test_another_pool_seed_and_size_give_held_out_bases_that_replay(tmp_path, ca
     if s["suite_scenarios"]:
         assert main(["replay", str(out), "--json"]) == 0
         assert json.loads(capsys.readouterr().out)["all_reproduced"] is True
+
+
+@pytest.fixture(scope="module")
+def run_constant(tmp_path_factory):
+    """32 episodes (one chunk) against a planner that keeps its speed and lane: in this seeded
+    run it hits an unedited car (side, not at fault) and a region an edit parked (front, at
+    fault). The IDM planner pulls out around parked cars: 6 or 12 IDM episodes have none."""
+    out = tmp_path_factory.mktemp("stress") / "constant"
+    spec = f"{PLUGINS / 'constant.py'}:ConstantSpeed"
+    argv = stress(out, "--planner", spec, "--episodes", "32", "--num-envs", "32")
+    assert main([*argv, "recording.mode=off"]) == 0
+    return out
+
+
+def test_failure_breakdown_agrees_with_the_rows_and_the_suite(run_constant):
+    from collections import Counter
+
+    from safetensors.torch import load_file
+
+    from marl_edit.jobs.stress import EDIT_OPS, HIT_KINDS
+
+    s = json.loads((run_constant / "report.json").read_text())
+    rows, f = s["episode_rows"], s["failures"]
+    fails = [e for e in rows if e["collided"] and not e["invalid"]]
+    assert fails  # this seeded run has failures (fixture)
+    assert all(e["hit_kind"] is None and e["hit_ops"] is None for e in rows if e not in fails)
+    assert all(e["hit_kind"] in HIT_KINDS for e in fails)
+    assert f["all"]["episodes"] == len(fails) == s["stressed"]["collisions"]
+    assert f["at_fault"]["episodes"] == s["stressed"]["at_fault"]
+    for key, eps in (("all", fails), ("at_fault", [e for e in fails if e["at_fault"]])):
+        b = f[key]
+        assert b["episodes"] == len(eps) == sum(b["hit"].values())
+        assert b["hit"]["region"] == sum(e["collided_with"] < 0 for e in eps)
+        assert b["hit"]["edited_car"] + b["hit"]["unedited_car"] == sum(
+            e["collided_with"] > 0 for e in eps
+        )
+        for kind, n in b["hit"].items():
+            assert sum(b["hit_x_contact"][kind].values()) == n
+        per_contact = Counter(e["contact"] for e in eps)
+        for c in b["hit_x_contact"]["region"]:
+            assert sum(b["hit_x_contact"][k][c] for k in b["hit"]) == per_contact[c]
+        bases = Counter(e["base_id"] for e in eps)
+        assert b["bases"]["distinct"] == len(bases) <= len(eps)
+        assert b["bases"]["max_failures_per_base"] == max(bases.values(), default=0)
+        assert bases[b["bases"]["max_base_id"]] == b["bases"]["max_failures_per_base"]
+        for op in EDIT_OPS:
+            assert b["operations"][op]["accepted"] == sum(e["ops_accepted"][op] for e in eps)
+            assert b["operations"][op]["episodes"] == sum(e["ops_accepted"][op] > 0 for e in eps)
+    cross = f["all"]["hit_x_contact"]
+    for c, n in s["contacts"]["stressed"].items():  # the contact table, split by what was hit
+        assert sum(cross[k][c] for k in cross) == n
+    # the suite's edit logs (written apart from the rows) give the same operation counts
+    by_episode = {e["episode"]: e for e in fails}
+    folders = sorted((run_constant / "suite").iterdir())
+    assert len(folders) == len(fails)
+    accepted, using = Counter(), Counter()
+    for d in folders:
+        e = by_episode[json.loads((d / "scenario.json").read_text())["episode"]]
+        edits = json.loads((d / "edit_log.json").read_text())["edits"]
+        done = [r for r in edits if r["accepted"] and r["op_name"] != "TERMINATE"]
+        ops = Counter(r["op_name"].lower() for r in done)
+        assert {k: v for k, v in e["ops_accepted"].items() if v} == dict(ops)
+        accepted += ops
+        using.update(ops.keys())
+        hit = e["collided_with"]
+        if e["hit_kind"] == "edited_car":  # only an edit of its slot changes a car's track
+            assert hit in {r["slot"] for r in done} and e["hit_ops"]
+        if e["hit_kind"] == "region":
+            final = load_file(d / "final.scn.safetensors")
+            assert bool(final["region_valid"][0, -hit - 1])
+            assert e["hit_ops"] == (["undrivable"] if e["hit_edited"] else [])
+            if e["hit_edited"]:
+                assert ops["undrivable"] > 0
+    for op in EDIT_OPS:
+        assert f["all"]["operations"][op] == {"accepted": accepted[op], "episodes": using[op]}
+    md = (run_constant / "report.md").read_text()
+    assert "## Failures: what was hit, how, by which edits" in md
+    section = md.split("## Failures: what was hit, how, by which edits")[1].split("\n## ")[0]
+    a, z = f["all"], f["at_fault"]
+    assert f"| region | {a['hit']['region']} / {z['hit']['region']} |" in section
+    assert f"| all | {a['episodes']} / {z['episodes']} |" in section
+    u = a["operations"]["undrivable"]
+    assert f"| undrivable | {u['accepted']} | {u['episodes']} |" in section
+    assert f"from {a['bases']['distinct']} distinct base scenes" in section
+
+
+def test_hit_kinds_of_a_hand_edited_scene():
+    """The final scene against its base: a changed track and a filled slot are edited cars, a
+    car as logged (its padding aside) is not; a region added is an edited one."""
+    from marl_edit.edits.base import Op
+    from marl_edit.edits.log import EditLog, EditRecord
+    from marl_edit.jobs.stress import failure_breakdown, hit_object
+    from marl_edit.sources.synthetic import AgentSpec, make_scenario
+
+    cars = [AgentSpec(x=10.0 * i, y=4.0 * (i % 2), speed=20.0) for i in range(4)]
+    full = make_scenario(cars, regions=[(60.0, 0.0, 0.0, 4.0, 2.0), (90.0, 4.0, 0.0, 4.0, 2.0)])
+    valid = full.agent_valid.clone()
+    valid[0, 3] = False  # slot 3 empty in the base
+    base = full.replace(agent_valid=valid, region_valid=torch.tensor([[True, False]]))
+    xy = base.agent_xy.clone()
+    xy[0, 1, 5:, 1] += 0.5  # car 1 perturbed
+    xy[0, 2, :, 0] += torch.where(base.agent_valid[0, 2], 0.0, 99.0)  # car 2: padding only
+    xy[0, 3] += 1.0  # garbage of the empty slot, then filled
+    final = base.replace(agent_xy=xy, agent_valid=full.agent_valid, region_valid=full.region_valid)
+
+    def rec(op: Op, slot: int, accepted: bool = True) -> EditRecord:
+        return EditRecord(int(op), slot, (0.0,), 0, accepted, 0, slot)
+
+    log = EditLog(
+        "b",
+        (rec(Op.PERTURB, 1), rec(Op.RECONFIGURE, 2, False), rec(Op.ADD, 3), rec(Op.UNDRIVABLE, -1)),
+    )
+
+    def hit(code: int) -> dict:
+        row = {"episode": 0, "collided": True, "invalid": False, "collided_with": code}
+        return hit_object(row, base, final, log)
+
+    assert hit(1) == {"hit_kind": "edited_car", "hit_edited": True, "hit_ops": ["perturb"]}
+    assert hit(2) == {"hit_kind": "unedited_car", "hit_edited": False, "hit_ops": []}
+    assert hit(3) == {"hit_kind": "edited_car", "hit_edited": True, "hit_ops": ["add"]}
+    assert hit(-1) == {"hit_kind": "region", "hit_edited": False, "hit_ops": []}
+    assert hit(-2) == {"hit_kind": "region", "hit_edited": True, "hit_ops": ["undrivable"]}
+    calm = {"episode": 0, "collided": False, "invalid": False, "collided_with": 0}
+    assert hit_object(calm, base, final, log)["hit_kind"] is None
+    with pytest.raises(RuntimeError, match="hit agent 5"):
+        hit(5)
+
+    def row(i, base_id, code, contact, at_fault, collided=True, **ops):
+        r = {"episode": i, "collided": collided, "invalid": False, "collided_with": code}
+        r.update(base_id=base_id, contact=contact, at_fault=at_fault)
+        r["ops_accepted"] = {"perturb": 0, "add": 0, "reconfigure": 0, "undrivable": 0, **ops}
+        return r | hit_object(r, base, final, log)
+
+    rows = [
+        row(0, "b1", 1, "rear", False, perturb=1, undrivable=2),
+        row(1, "b1", -2, "front", True, undrivable=1),
+        row(2, "b2", 2, "side", True),
+        row(3, "b1", 3, "front", True, add=1, undrivable=1),
+        row(4, "b3", 0, "none", False, collided=False, perturb=3),
+    ]
+    f = failure_breakdown(rows)
+    a, z = f["all"], f["at_fault"]
+    assert a["episodes"] == 4 and z["episodes"] == 3
+    assert a["hit"] == {"region": 1, "edited_car": 2, "unedited_car": 1}
+    assert z["hit"] == {"region": 1, "edited_car": 1, "unedited_car": 1}
+    assert a["hit_x_contact"]["edited_car"] == {"front": 1, "rear": 1, "side": 0}
+    assert a["regions_added_by_edits"] == 1 and a["edited_car_hits_by_op"] == {
+        "add": 1,
+        "perturb": 1,
+    }
+    assert a["operations"]["undrivable"] == {"accepted": 4, "episodes": 3}
+    assert a["operations"]["perturb"] == {"accepted": 1, "episodes": 1}  # row 4 did not fail
+    assert z["operations"]["perturb"] == {"accepted": 0, "episodes": 0}
+    assert a["no_accepted_edit"] == 1
+    assert a["bases"] == {"distinct": 2, "max_failures_per_base": 3, "max_base_id": "b1"}
+    assert z["bases"] == {"distinct": 2, "max_failures_per_base": 2, "max_base_id": "b1"}
