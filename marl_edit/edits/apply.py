@@ -3,7 +3,9 @@
 Rows are grouped by meta-action (at most five groups, one host sync per step); each group runs
 its operation on its own rows (operations are row-independent: a row's result does not depend
 on the batch it runs in), and the results are scattered back. An invalid meta-action (-1) or a
-disabled one is rejected (BAD_INDEX / DISABLED) with the row unchanged.
+disabled one is rejected (BAD_INDEX / DISABLED) with the row unchanged. An accepted edit of a
+car whose track then runs through an undrivable region is refused (DRIVEN_THROUGH,
+:func:`through_regions`), whichever operation made it.
 """
 
 from __future__ import annotations
@@ -14,9 +16,10 @@ import torch
 
 from marl_edit.edits import add_agent, perturb, reconfigure, terminate, undrivable
 from marl_edit.edits.action import OP_MODULES, HybridAction
-from marl_edit.edits.base import EditResult, Op, Reason, scatter_rows
+from marl_edit.edits.base import EditResult, Op, Reason, merge_rows, scatter_rows
 from marl_edit.geometry import lanes as L
 from marl_edit.scenario import Scenario
+from marl_edit.sim.collision import overlap_with
 
 
 @dataclasses.dataclass(frozen=True)
@@ -90,4 +93,30 @@ def apply_edit(
         out = res.scenario if full else scatter_rows(out, rows, res.scenario)
         reason = reason.index_copy(0, rows, res.reason)
         agent = agent.index_copy(0, rows, res.agent)
+    # the Undrivable gate the other way round: no edited car drives through a region
+    through = (reason == Reason.OK) & through_regions(out, agent, cfg.undrivable.reacting_traffic)
+    if bool(through.any()):
+        out = merge_rows(scenario, out, ~through)
+        reason = torch.where(through, int(Reason.DRIVEN_THROUGH), reason)
+        agent = torch.where(through, -1, agent)
     return EditResult(out, reason == Reason.OK, reason, agent)
+
+
+def through_regions(sc: Scenario, agent: torch.Tensor, reacting: bool | None) -> torch.Tensor:
+    """Rows whose agent slot ``agent`` [B] (-1: none) has its box on an undrivable region at a
+    step that counts: every valid step, or, where the traffic reacts to regions (``reacting``),
+    only its history (t <= t_now) if it drives at t_now (a reacting car brakes or pulls out;
+    one entering later replays its log). A PerturbAgent, AddAgent or Reconfigure that sends a
+    car through a parked car is refused with ``Reason.DRIVEN_THROUGH``, as an Undrivable box on
+    a car's path is (:mod:`marl_edit.sim.region_rules`). Shape: [B] bool."""
+    B, N, T = sc.agent_valid.shape
+    if sc.region_valid.shape[1] == 0:
+        return torch.zeros(B, dtype=torch.bool, device=sc.device)
+    idx = agent.clamp(min=0)
+    box = sc.agent_box.gather(1, idx[:, None, None, None].expand(B, 1, T, 5))[:, 0]  # [B, T, 5]
+    valid = sc.agent_valid.gather(1, idx[:, None, None].expand(B, 1, T))[:, 0]  # [B, T]
+    if reacting:
+        history = torch.arange(T, device=sc.device) <= sc.t_now
+        valid = valid & (history | ~valid[:, sc.t_now, None])
+    hit = overlap_with(box, sc.region_box, sc.region_valid) & valid[..., None]
+    return hit.flatten(1).any(-1) & (agent > 0)

@@ -263,3 +263,32 @@ def test_terminate_returns_the_input():
     assert res.accepted.tolist() == [True] * 3
     assert res.reason.tolist() == [Reason.OK] * 3 and res.agent.tolist() == [-1] * 3
     assert terminate.NUM_PARAMS == len(terminate.PARAM_NAMES) == 0
+
+
+def test_an_agent_edit_that_drives_a_car_through_a_region_is_refused():
+    """The gate the other way round (``apply.through_regions``): a car added 20 m ahead of the
+    AV in the next lane at 10 m/s reaches a parked box 50 m further on within the window: the
+    edit is refused (DRIVEN_THROUGH) and the row is unchanged; the same car without the box, or
+    where the traffic reacts to regions (it brakes), is accepted."""
+    from marl_edit.edits import add_agent as A
+    from marl_edit.edits.action import NUM_PARAMS, HybridAction
+    from marl_edit.edits.apply import EditConfig, apply_edit
+    from marl_edit.edits.base import Op
+
+    def add(sc, cfg=EditConfig()):
+        a = A.AddAgentConfig()
+        p = torch.zeros(1, NUM_PARAMS)
+        p[0, 0] = 0.4  # the lane to the AV's right (y = 8)
+        p[0, 1] = 2 * (20.0 + a.max_behind) / (a.max_ahead + a.max_behind) - 1
+        p[0, 4] = 2 * 10.0 / a.max_speed - 1
+        act = HybridAction(torch.tensor([int(Op.ADD)]), torch.tensor([-1]), p)
+        return apply_edit(sc, act, cfg, seed=torch.zeros(1, dtype=torch.long))
+
+    clear = scene(slots=3).pad(agents=4)
+    assert add(clear).accepted.tolist() == [True]
+    boxed = scene(regions=[(48.0, 2 * WIDTH, 0.0, 4.8, 1.9)], slots=3).pad(agents=4)
+    res = add(boxed)
+    assert res.reason.tolist() == [Reason.DRIVEN_THROUGH] and res.agent.tolist() == [-1]
+    assert same(res.scenario, boxed)
+    reacting = EditConfig(undrivable=U.UndrivableConfig(reacting_traffic=True))
+    assert add(boxed, reacting).accepted.tolist() == [True]
