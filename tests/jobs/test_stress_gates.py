@@ -1,6 +1,7 @@
 """Every final of a ``marl-edit stress`` suite passes every Undrivable gate: the suite files are
 read back and each region of each final scenario is judged by the region rules
-(:mod:`marl_edit.sim.region_rules`) with the env config the suite records.
+(:mod:`marl_edit.sim.region_rules`) with the env config the suite records; and the report's
+region rule shares over every final (failing or not) are 0.
 
 Runs: the shipped editor against the default IDM planner and against ``il``, and the
 uniform-random editor (which places regions on a fifth of its edits) against a planner that
@@ -64,5 +65,9 @@ def test_every_suite_final_passes_every_gate(tmp_path, args):
     assert bad == []
     s = json.loads((out / "report.json").read_text())
     assert finals == s["suite_scenarios"]
+    # every final, failing or not: the report's region rule shares over all of them are 0
+    stressed = s["realism"]["rule_violations"]["stressed"]
+    region = {k: v for k, v in stressed.items() if k.startswith("region_")}
+    assert len(region) == 6 and all(v in (0.0, None) for v in region.values()), region
     if "random" in args:  # this run has failures and regions to judge: the check bites
         assert finals >= 1 and regions >= 1, (finals, regions)
