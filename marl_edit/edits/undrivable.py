@@ -31,7 +31,7 @@ import dataclasses
 
 import torch
 
-from marl_edit.config.fields import check_number
+from marl_edit.config.fields import check_int, check_number
 from marl_edit.edits import base
 from marl_edit.edits.add_agent import av_lane
 from marl_edit.edits.base import EditResult, Reason
@@ -85,6 +85,11 @@ class UndrivableConfig:
             check_number(f"{name}.{f}", getattr(self, f), low=0.0)
         for f in ("max_behind", "max_ahead", "max_lat", "max_heading", "av_brake"):
             check_number(f"{name}.{f}", getattr(self, f), low=0.0, strict=False)
+        for f in ("av_reaction_time", "shoulder_intrusion"):
+            check_number(f"{name}.{f}", getattr(self, f), low=0.0, strict=False)
+        for f in ("max_heading_error", "lane_centre_tolerance"):
+            check_number(f"{name}.{f}", getattr(self, f), low=0.0)
+        check_int(f"{name}.max_regions_per_scene", self.max_regions_per_scene, 1)
         if self.reacting_traffic is not None and not isinstance(self.reacting_traffic, bool):
             raise ValueError(
                 f"{name}.reacting_traffic must be a bool or None, got {self.reacting_traffic!r}"

@@ -77,6 +77,17 @@ def test_contract_and_config():
         U.UndrivableConfig(width=0.0)
     with pytest.raises(ConfigError, match="max_lat"):
         U.UndrivableConfig(max_lat=math.nan)
+    for field, bad in (
+        ("av_reaction_time", -1.0),
+        ("max_heading_error", 0.0),
+        ("shoulder_intrusion", math.nan),
+        ("lane_centre_tolerance", math.inf),
+        ("max_regions_per_scene", 1.5),
+    ):
+        with pytest.raises(ConfigError, match=f"UndrivableConfig.{field}"):
+            U.UndrivableConfig(**{field: bad})
+    with pytest.raises(ValueError, match="reacting_traffic"):
+        U.UndrivableConfig(reacting_traffic="yes")
 
 
 @pytest.mark.parametrize("lat", [0.0, 4.0, -4.3])
