@@ -31,6 +31,7 @@ import dataclasses
 
 import torch
 
+from marl_edit.config import ConfigError
 from marl_edit.config.fields import check_int, check_number
 from marl_edit.edits import base
 from marl_edit.edits.add_agent import av_lane
@@ -91,7 +92,7 @@ class UndrivableConfig:
             check_number(f"{name}.{f}", getattr(self, f), low=0.0)
         check_int(f"{name}.max_regions_per_scene", self.max_regions_per_scene, 1)
         if self.reacting_traffic is not None and not isinstance(self.reacting_traffic, bool):
-            raise ValueError(
+            raise ConfigError(
                 f"{name}.reacting_traffic must be a bool or None, got {self.reacting_traffic!r}"
             )
         self.rules()  # the gate limits' own checks, named by field

@@ -86,7 +86,7 @@ def test_contract_and_config():
     ):
         with pytest.raises(ConfigError, match=f"UndrivableConfig.{field}"):
             U.UndrivableConfig(**{field: bad})
-    with pytest.raises(ValueError, match="reacting_traffic"):
+    with pytest.raises(ConfigError, match="reacting_traffic"):
         U.UndrivableConfig(reacting_traffic="yes")
 
 
