@@ -206,12 +206,8 @@ class Config:
                 raise ConfigError(
                     f"agent_editor_checkpoint: expected a checkpoint path (or null), got {ck!r}"
                 )
-            from marl_edit.jobs.generate import checkpoint_path
-
-            if not checkpoint_path(ck.strip()).is_file():
-                raise ConfigError(
-                    f"agent_editor_checkpoint: no such checkpoint {checkpoint_path(ck.strip())}"
-                )
+            # its file is checked when the run starts, as the ablation's (a config layer may
+            # name a file a later override replaces)
         names = [a.partition("=")[0].strip() for a in self.ablation]
         for a, n in zip(self.ablation, names, strict=True):
             if "=" not in a or not n or not a.partition("=")[2].strip():

@@ -194,7 +194,6 @@ def test_a_folder_of_another_evaluation_is_refused_and_left_alone(ci_run, capsys
         ({"sets": ("nowhere",)}, "pool"),
         ({"planners": ("no_such_planner",)}, "planners"),
         ({"methods": ("editor", "editor-agents")}, "methods"),
-        ({"agent_editor_checkpoint": "no/such/editor.pt"}, "agent_editor_checkpoint"),
         ({"agent_editor_checkpoint": 3}, "agent_editor_checkpoint"),
         ({"agent_editor_checkpoint": " "}, "agent_editor_checkpoint"),
         ({"ablation": ("editor-agents=x.pt",)}, "ablation"),
@@ -503,6 +502,13 @@ def test_the_agent_only_rows_run_like_for_like(tmp_path, capsys):
     assert main(bad) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "agent_editor_checkpoint" in err[0] and "junk.pt" in err[0]
+    bad[-1] = f"agent_editor_checkpoint={tmp_path / 'no' / 'such.pt'}"
+    assert main(bad) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "agent_editor_checkpoint" in err[0] and "such.pt" in err[0]
+    assert not (tmp_path / "bad").exists()  # refused before any output
+    # a config file naming a missing checkpoint that an override replaces runs
+    assert evaluate.Config(agent_editor_checkpoint="no/such/editor.pt").agent_editor_checkpoint
 
 
 def test_measure_counts_the_failures_that_hit_a_region():
