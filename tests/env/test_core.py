@@ -316,3 +316,15 @@ def test_an_edit_that_leaves_no_safe_anchor_is_refused_and_replays_as_refused(po
     core = make_core(pool, num_envs=4, edits=edits, keep_solvable=False)
     out = core.step(action([Op.UNDRIVABLE] * 4, [-1] * 4, near))
     assert out.accepted.all()
+
+
+def test_the_env_tells_undrivable_whether_its_traffic_reacts_to_regions():
+    from marl_edit.edits.apply import EditConfig
+    from marl_edit.edits.undrivable import UndrivableConfig
+
+    assert EnvConfig(pool="highway").edits.undrivable.reacting_traffic is False  # replay
+    for mode in (TrafficMode.REPLAY_IDM, TrafficMode.IDM):
+        assert EnvConfig(pool="highway", traffic=mode).edits.undrivable.reacting_traffic is True
+    given = EditConfig(undrivable=UndrivableConfig(reacting_traffic=False))
+    cfg = EnvConfig(pool="highway", traffic=TrafficMode.IDM, edits=given)
+    assert cfg.edits.undrivable.reacting_traffic is False  # a given value is kept
