@@ -95,7 +95,6 @@ class UndrivableConfig:
             raise ConfigError(
                 f"{name}.reacting_traffic must be a bool or None, got {self.reacting_traffic!r}"
             )
-        self.rules()  # the gate limits' own checks, named by field
 
     def rules(self) -> RegionRules:
         """The region rules this config's gates apply."""

@@ -161,11 +161,14 @@ def stopping_path(sc: Scenario, geom: L.LaneGeometry, rules: RegionRules):
 
 
 def _half_width_towards(
-    geom: L.LaneGeometry, lane: torch.Tensor, xy: torch.Tensor, right: torch.Tensor
+    geom: L.LaneGeometry,
+    lane: torch.Tensor,
+    s: torch.Tensor,
+    seg: torch.Tensor,
+    right: torch.Tensor,
 ) -> torch.Tensor:
-    """The lane's half-width [m] at the projection of xy, on its right (+lat) side where
-    ``right``, else its left. lane [B, K], xy [B, K, 2], right [B, K] -> [B, K]."""
-    s, _, seg = L.project(geom, lane, xy)
+    """The lane's half-width [m] at arc length s on segment seg (a point's projection), on its
+    right (+lat) side where ``right``, else its left. lane, s, seg, right [B, K] -> [B, K]."""
     ext = L.gather_lane(geom.extent, lane)  # [B, K, Q, 5]
     row = ext.gather(-2, seg[..., None, None].expand(*seg.shape, 1, 5))[..., 0, :]
     s0 = L.gather_lane(geom.s0, lane).gather(-1, seg[..., None])[..., 0]
@@ -221,14 +224,14 @@ def check_regions(
     # alignment and placement on the lane the box stands on
     xy, yaw = box[..., :2], box[..., 2]
     lane = L.closest_lane(geom, xy)  # [B, K]
-    s, lat, _ = L.project(geom, lane, xy)
+    s, lat, seg = L.project(geom, lane, xy)
     heading = L.heading_at(geom, lane, s)
     misaligned = wrap_angle(2.0 * (yaw - heading)).abs() / 2.0 > rules.max_heading_error
     right = lat > 0
     neighbour = torch.where(
         right, L.gather_lane(sc.lane_right, lane), L.gather_lane(sc.lane_left, lane)
     )
-    h = _half_width_towards(geom, lane, xy, right)
+    h = _half_width_towards(geom, lane, s, seg, right)
     intrusion = h - (lat.abs() - box[..., 4] / 2)
     in_lane = lat.abs() <= rules.lane_centre_tolerance
     shoulder = (neighbour < 0) & (intrusion <= rules.shoulder_intrusion)
