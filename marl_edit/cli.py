@@ -4,6 +4,8 @@
     marl-edit check-config JOB FILE.yaml [key.sub=value ...]
 
 Each job (``marl_edit.jobs``) is a typed frozen ``Config`` dataclass and ``run(cfg) -> dict``.
+:data:`JOBS` names each job's module and imports it only when that job runs or shows its
+``--help``, so ``marl-edit --help`` imports no job (nor torch).
 The flags of a job are generated from its ``Config`` by tyro (nested dataclasses become
 ``--traffic.n-agents``, enums take their values, help text comes from the attribute docstrings).
 A config is resolved in this order, later winning: the dataclass defaults, the ``--config``
@@ -18,6 +20,7 @@ anything else is a bug and keeps its traceback.
 from __future__ import annotations
 
 import dataclasses
+import importlib
 import json
 import re
 import sys
@@ -27,24 +30,6 @@ from pathlib import Path
 
 from marl_edit.config import ConfigError, load_config, parse_override, to_dict
 from marl_edit.errors import MarlEditError
-from marl_edit.jobs import (
-    cotrain,
-    data_build,
-    evaluate,
-    generate,
-    planner_eval,
-    play,
-    pretrain_anchors,
-    pretrain_forecast,
-    pretrain_planner_il,
-    pretrain_planner_ppo,
-    pretrain_plausibility,
-    recordings,
-    replay,
-    simulate,
-    stress,
-    train,
-)
 
 PROG = "marl-edit"
 OVERRIDE = re.compile(r"[A-Za-z_]\w*(\.[A-Za-z_]\w*)*=")
@@ -62,64 +47,126 @@ class UsageError(MarlEditError):
 
 @dataclasses.dataclass(frozen=True)
 class Job:
-    """One ``marl-edit`` command."""
+    """One ``marl-edit`` command, by name: the table imports nothing, and a job's module (with
+    torch and the rest of its stack) is imported only when that job runs or shows its --help."""
 
-    config: type
-    """The job's frozen config dataclass; its fields become the flags."""
-    run: Callable[[typing.Any], dict]
-    """Runs the job; returns its summary (``--json`` prints it as one line)."""
-    report: Callable[[dict], str]
-    """The summary as text (printed without ``--json``)."""
-    default_config: Path | None = None
-    """The YAML file used when ``--config`` is not given (if it exists)."""
+    module: str
+    """The job's module, e.g. ``marl_edit.jobs.stress``."""
+    summary: str
+    """Its line in ``marl-edit --help``: the first line of the config's docstring (a test keeps
+    the two equal)."""
+    config_name: str = "Config"
+    """The module's frozen config dataclass; its fields become the flags."""
+    run_name: str = "run"
+    """The module's ``run(cfg) -> dict``: its summary (``--json`` prints it as one line)."""
+    report_name: str = "report"
+    """The module's ``report(summary) -> str``: the summary as text (printed without --json)."""
+    default_config_name: str | None = None
+    """The module's path of the YAML file used when ``--config`` is not given (if it exists)."""
+
+    def _attr(self, name: str):
+        return getattr(importlib.import_module(self.module), name)
 
     @property
-    def summary(self) -> str:
-        return (self.config.__doc__ or "").strip().splitlines()[0]
+    def config(self) -> type:
+        return self._attr(self.config_name)
+
+    @property
+    def run(self) -> Callable[[typing.Any], dict]:
+        return self._attr(self.run_name)
+
+    @property
+    def report(self) -> Callable[[dict], str]:
+        return self._attr(self.report_name)
+
+    @property
+    def default_config(self) -> Path | None:
+        return None if self.default_config_name is None else self._attr(self.default_config_name)
 
 
 JOBS: dict[str, Job] = {
-    "simulate": Job(simulate.Config, simulate.run, simulate.report),
-    "data build": Job(data_build.Config, data_build.run, data_build.report),
-    "pretrain anchors": Job(pretrain_anchors.Config, pretrain_anchors.run, pretrain_anchors.report),
+    "simulate": Job(
+        "marl_edit.jobs.simulate", "Roll the IDM planner out on generated highway-env scenarios."
+    ),
+    "data build": Job("marl_edit.jobs.data_build", "Cut recordings into cached window datasets."),
+    "pretrain anchors": Job(
+        "marl_edit.jobs.pretrain_anchors",
+        "Fit k-means anchor prototypes on the futures of a train dataset.",
+    ),
     "pretrain plausibility": Job(
-        pretrain_plausibility.Config,
-        pretrain_plausibility.run,
-        pretrain_plausibility.report,
-        default_config=pretrain_plausibility.DEFAULT_CONFIG,
+        "marl_edit.jobs.pretrain_plausibility",
+        "Train the CVAE and/or the autoregressive plausibility model.",
+        default_config_name="DEFAULT_CONFIG",
     ),
     "pretrain forecast": Job(
-        pretrain_forecast.Config,
-        pretrain_forecast.run,
-        pretrain_forecast.report,
-        default_config=pretrain_forecast.DEFAULT_CONFIG,
+        "marl_edit.jobs.pretrain_forecast",
+        "Pretrain the VectorNet encoder on multi-modal motion forecasting.",
+        default_config_name="DEFAULT_CONFIG",
     ),
     "pretrain planner-il": Job(
-        pretrain_planner_il.Config,
-        pretrain_planner_il.run,
-        pretrain_planner_il.report,
-        default_config=pretrain_planner_il.DEFAULT_CONFIG,
+        "marl_edit.jobs.pretrain_planner_il",
+        "Train the imitation (behaviour-cloning) planner on the AV's logged futures.",
+        default_config_name="DEFAULT_CONFIG",
     ),
     "pretrain planner-ppo": Job(
-        pretrain_planner_ppo.Config,
-        pretrain_planner_ppo.run,
-        pretrain_planner_ppo.report,
-        default_config=pretrain_planner_ppo.DEFAULT_CONFIG,
+        "marl_edit.jobs.pretrain_planner_ppo",
+        "Train the PPO AV planner (rsl-rl) in our simulator on highway-env scenes.",
+        default_config_name="DEFAULT_CONFIG",
     ),
-    "play": Job(play.Config, play.run, play.report, default_config=play.DEFAULT_CONFIG),
-    "generate": Job(generate.Config, generate.run, generate.report),
-    "replay": Job(replay.Config, replay.run, replay.report),
-    "stress": Job(stress.Config, stress.run, stress.report),
-    "cotrain": Job(cotrain.Config, cotrain.run, cotrain.report),
-    "eval": Job(evaluate.Config, evaluate.run, evaluate.report),
-    "train": Job(train.Config, train.run, train.report, default_config=train.DEFAULT_CONFIG),
-    "view": Job(recordings.ViewConfig, recordings.run_view, recordings.report_view),
+    "play": Job(
+        "marl_edit.jobs.play",
+        "Play AEC episodes: a random editor edits, then a frozen planner drives the result.",
+        default_config_name="DEFAULT_CONFIG",
+    ),
+    "generate": Job("marl_edit.jobs.generate", "Generate a scenario suite with a trained editor."),
+    "replay": Job(
+        "marl_edit.jobs.replay",
+        "Re-drive suite scenarios and check that the recorded outcomes reproduce.",
+    ),
+    "stress": Job(
+        "marl_edit.jobs.stress",
+        "Stress-test a planner: the editor's failing scenarios and rates vs the unedited base.",
+    ),
+    "cotrain": Job(
+        "marl_edit.jobs.cotrain", "Co-train the editor and the PPO planner in alternating rounds."
+    ),
+    "eval": Job(
+        "marl_edit.jobs.evaluate",
+        "Evaluate scenario-search methods on the same bases, planners and rollout budget.",
+    ),
+    "train": Job(
+        "marl_edit.jobs.train",
+        "Train the editor with PPO (rsl-rl) against a frozen planner.",
+        default_config_name="DEFAULT_CONFIG",
+    ),
+    "view": Job(
+        "marl_edit.jobs.recordings",
+        "Open a recording (or a folder's newest) in the Rerun viewer that ships with rerun-sdk.",
+        config_name="ViewConfig",
+        run_name="run_view",
+        report_name="report_view",
+    ),
     "recordings summarize": Job(
-        recordings.SummarizeConfig, recordings.run_summarize, recordings.report_summarize
+        "marl_edit.jobs.recordings",
+        "Tabulate the recordings of a folder: scenario, episode, outcome, edits, collisions.",
+        config_name="SummarizeConfig",
+        run_name="run_summarize",
+        report_name="report_summarize",
     ),
-    "recordings png": Job(recordings.PngConfig, recordings.run_png, recordings.report_png),
-    "planner eval": Job(planner_eval.Config, planner_eval.run, planner_eval.report),
+    "recordings png": Job(
+        "marl_edit.jobs.recordings",
+        "Draw a recording's final bird's-eye view (lanes, regions, boxes, anchors, drive) as a PNG.",
+        config_name="PngConfig",
+        run_name="run_png",
+        report_name="report_png",
+    ),
+    "planner eval": Job(
+        "marl_edit.jobs.planner_eval",
+        "Drive a planner in real highway-env and in our simulator on the same seeds.",
+    ),
 }
+"""Command -> job. Each ``summary`` is typed here (not read from the config's docstring) so
+that ``marl-edit --help`` imports no job; ``tests/test_cli.py`` checks that they match."""
 
 
 # ----------------------------------------------------------------------------- command line
@@ -225,15 +272,15 @@ def _event_message(event) -> str | None:
 
 
 def parse_flags(name: str, cls, default, flags: Sequence[str]):
-    """``cls`` built by tyro from ``flags`` over ``default``; errors raise :class:`UsageError`
-    naming the flag (``name``: the command, e.g. ``data build``)."""
+    """``cls`` built by tyro from ``flags`` over ``default`` (None: the dataclass's defaults);
+    errors raise :class:`UsageError` naming the flag (``name``: the command, e.g. ``data build``)."""
     import tyro
 
     prog = f"{PROG} {name}"
     appended = _appended_flags(cls)
     for tok in flags:  # a repeatable flag replaces the file's list instead of extending it
         field = appended.get(tok.partition("=")[0])
-        if field is not None and getattr(default, field):
+        if field is not None and default is not None and getattr(default, field):
             default = dataclasses.replace(default, **{field: ()})
 
     def hook(event):
@@ -257,12 +304,25 @@ def parse_flags(name: str, cls, default, flags: Sequence[str]):
         return tyro.cli(cls, **kwargs)
 
 
+def _default_file(job: Job) -> Path | None:
+    """The job's default YAML file, if it has one and it exists."""
+    path = job.default_config
+    return path if path is not None and path.is_file() else None
+
+
 def resolve(job: Job, args: _Args):
     """The job's config from ``--config`` (or its default file) and the dotted overrides."""
-    path = args.config
-    if path is None and job.default_config is not None and job.default_config.is_file():
-        path = job.default_config
+    path = args.config if args.config is not None else _default_file(job)
     return load_config(path, job.config, args.overrides)
+
+
+def _help_of_defaults(job: Job, args: _Args) -> bool:
+    """Is ``--help`` asked with nothing to resolve (no ``--config``, no default file, no
+    override)? Then tyro shows the dataclass's own defaults, the same text as over ``Config()``,
+    without building one: a config's checks can cost seconds (a planner spec builds the
+    planner, and so imports torch)."""
+    asks = any(tok in ("-h", "--help") for tok in args.flags)
+    return asks and args.config is None and not args.overrides and _default_file(job) is None
 
 
 # ----------------------------------------------------------------------------- commands
@@ -289,7 +349,7 @@ def _usage() -> str:
 def cmd_job(name: str, argv: Sequence[str]) -> int:
     job = JOBS[name]
     args = _split(argv, job.config)
-    cfg = resolve(job, args)
+    cfg = None if _help_of_defaults(job, args) else resolve(job, args)
     cfg = parse_flags(name, job.config, cfg, args.flags)
     summary = job.run(cfg)
     print(json.dumps(summary) if args.json else job.report(summary))

@@ -195,6 +195,75 @@ def test_help_lists_the_commands(capsys):
     assert "simulate" in capsys.readouterr().err
 
 
+def test_job_summaries_are_the_first_docstring_line_of_each_config():
+    for name, job in JOBS.items():
+        assert job.module.startswith("marl_edit.jobs."), name
+        assert job.summary == (job.config.__doc__ or "").strip().splitlines()[0], name
+        assert callable(job.run) and callable(job.report), name
+        assert job.default_config is None or job.default_config.suffix == ".yaml", name
+
+
+LOADED = """
+import json, sys
+heavy = [m for m in ("torch", "scipy", "botorch") if m in sys.modules]
+jobs = sorted(m for m in sys.modules if m.startswith("marl_edit.jobs."))
+print(json.dumps({"heavy": heavy, "jobs": jobs}))
+"""
+"""Prints which heavy libraries and job modules the interpreter has imported."""
+
+
+def _loaded_after(code: str) -> dict:
+    """``{"heavy": [...], "jobs": [...]}`` imported by a fresh interpreter that ran ``code``."""
+    r = subprocess.run(
+        [sys.executable, "-c", code + LOADED], capture_output=True, text=True, timeout=300
+    )
+    assert r.returncode == 0, r.stderr
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def _main_quietly(*argv: str) -> str:
+    """Code that runs ``main(argv)`` with its stdout dropped and checks its exit code is 0."""
+    return (
+        "import contextlib, io\nfrom marl_edit.cli import main\n"
+        f"with contextlib.redirect_stdout(io.StringIO()):\n    assert main({list(argv)!r}) == 0\n"
+    )
+
+
+def test_importing_the_cli_imports_no_job_and_no_torch():
+    assert _loaded_after("import marl_edit.cli") == {"heavy": [], "jobs": []}
+
+
+def test_top_level_help_imports_no_job():
+    assert _loaded_after(_main_quietly("--help")) == {"heavy": [], "jobs": []}
+
+
+def test_stress_help_in_a_subprocess_lists_its_flags(tmp_path):
+    r = _run("stress", "--help", env_cache=str(tmp_path))
+    assert r.returncode == 0, r.stderr
+    assert "--planner" in r.stdout and "--recording.mode" in r.stdout and "--json" in r.stdout
+
+
+def test_stress_help_builds_no_config_and_imports_no_torch():
+    """``stress --help`` over the bare defaults builds no ``Config`` (its planner check would
+    build the IDM planner, and so import torch): the 2 s budget of ``marl-edit stress --help``."""
+    assert _loaded_after(_main_quietly("stress", "--help"))["heavy"] == []
+
+
+def test_help_with_a_config_file_or_override_shows_their_values(tmp_path, capsys):
+    def episodes_default() -> str:
+        out = " ".join(capsys.readouterr().out.split())  # rich wraps and boxes the lines
+        return out.partition("Stressed editing episodes. (default: ")[2].partition(")")[0]
+
+    cfg = tmp_path / "stress.yaml"
+    cfg.write_text("episodes: 7\n")
+    assert main(["stress", "--config", str(cfg), "--help"]) == 0
+    assert episodes_default() == "7"
+    assert main(["stress", "episodes=9", "--help"]) == 0
+    assert episodes_default() == "9"
+    assert main(["stress", "--help"]) == 0
+    assert episodes_default() == "128"
+
+
 def test_simulate_help_shows_flags_defaults_and_units(capsys):
     assert main(["simulate", "--help"]) == 0
     out = capsys.readouterr().out
