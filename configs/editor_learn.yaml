@@ -18,7 +18,7 @@ ppo:
   num_steps_per_env: 8
   num_learning_epochs: 2
   num_mini_batches: 2
-  learning_rate: 0.003
+  learning_rate: 0.01     # 0.003 learned on 1 of 3 seeds in 30 iterations under a fair evaluation
   entropy_coef: 0.0
 policy:
   encoder: {hidden: 16, subgraph_layers: 1, global_layers: 1, heads: 2, ffn: 16}

@@ -3,8 +3,9 @@
 Layers, lowest first (a module may import its own layer's package and any lower layer):
 
     errors, files, config, checkpoint   <- geometry <- scenario <- sim
-        <- {risk, plausibility, metrics} <- sources <- models <- planners <- edits <- record
-        <- env <- baselines <- {jobs, testing} <- cli
+        <- {risk, plausibility, metrics} <- sources <- models <- planners <- edits
+        <- record <- env <- suite <- search <- evaluation <- report
+        <- {jobs, testing} <- cli
 
 Imports are read from the source (module level and inside functions alike), so a lazy import
 that hides a cycle or an upward dependency is caught too.
@@ -31,7 +32,11 @@ LAYERS = (
     ("edits",),
     ("record",),
     ("env",),
-    ("baselines",),
+    ("suite",),
+    ("search",),
+    ("evaluation",),
+    ("training",),
+    ("report",),
     ("jobs", "testing"),
     ("cli",),
 )

@@ -28,8 +28,10 @@ import torch
 
 from marl_edit.edits.action import NUM_PARAMS
 from marl_edit.env import EditorVecEnv, EnvConfig, RewardConfig
-from marl_edit.jobs import editor_eval, editor_weights
+from marl_edit.evaluation.editors import editor_statistics
+from marl_edit.models import editor_weights
 from marl_edit.planners import IDMPlanner
+from marl_edit.search.editors import actor_editor, perturb_only_editor, random_editor
 
 NGSIM_HELDOUT = Path("/work/shared/data/commonroad-ngsim/heldout")
 
@@ -62,14 +64,14 @@ def evaluate_set(name: str, env_cfg: EnvConfig, ckpt: Path, episodes: int, seed:
     env = EditorVecEnv(env_cfg, IDMPlanner())
     actor, _ = editor_weights.load_actor(ckpt, env.get_observations())
     editors = {
-        "trained": editor_eval.actor_editor(actor),
-        "random": editor_eval.random_editor(NUM_PARAMS),
-        "perturb-only (M0)": editor_eval.perturb_only_editor(NUM_PARAMS),
+        "trained": actor_editor(actor),
+        "random": random_editor(NUM_PARAMS),
+        "perturb-only (M0)": perturb_only_editor(NUM_PARAMS),
     }
     out = {}
     for label, editor in editors.items():
         t0 = time.perf_counter()
-        r = editor_eval.evaluate(env, editor, episodes, seed)
+        r = editor_statistics(env, editor, episodes, seed)
         r["seconds"] = round(time.perf_counter() - t0, 1)
         out[label] = r
         print(f"  {name} / {label}: {r['seconds']} s", flush=True)
@@ -118,6 +120,7 @@ def main() -> None:
         "edits": EnvConfig().edits,
         "reward": unit,
         "seed": args.seed,
+        "keep_logs": True,  # the editor statistics count the edits from the logs
     }
     sets = {
         f"highway (pool seed {args.pool_seed})": EnvConfig(

@@ -45,7 +45,7 @@ def stage(config: str, out: Path, overrides: list[str], log: Path) -> None:
     """One ``marl-edit train`` stage into ``out``: skipped if its ``editor.pt`` has every
     iteration, resumed from it if a killed run left one part way (train saves it every
     ``save_interval`` iterations)."""
-    from marl_edit.jobs import editor_weights
+    from marl_edit.models import editor_weights
 
     want = _iterations(overrides)
     ck = out / "editor.pt"

@@ -11,7 +11,7 @@ None = zeros: the decoder mean, a smooth path), then turned into world states (x
 by :func:`~marl_edit.plausibility.base.displacements_to_states` and written at steps
 t_now + 1 .. t_now + min(H, F) (F = T - 1 - t_now; steps past H are left invalid). Under grad
 mode the written positions, yaws and speeds are differentiable in eps_z (and eps_d): this is the
-latent space a STRIVE-style search optimises (:mod:`marl_edit.baselines.strive`). Since
+latent space a STRIVE-style search optimises (:mod:`marl_edit.search.strive`). Since
 z = mu_p + sigma_p eps_z, 0.5 ||eps_z||^2 is the latent's negative log prior density up to a
 constant; eps_z = 0 decodes the prior mean.
 

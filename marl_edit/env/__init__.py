@@ -1,4 +1,5 @@
-"""The editing environment: its config, the scenario pool and the batched editing core.
+"""The editing environment: its config, the scenario pool, the batched editing core and the one
+driving core (:mod:`marl_edit.env.drive`) that the planner's views share.
 
 from marl_edit.env import EditorCore, EditorVecEnv, EnvConfig
 from marl_edit.planners import IDMPlanner
@@ -8,11 +9,13 @@ out = core.step(action)          # action: edits.action.HybridAction with B rows
 env = aec_env(EnvConfig(pool="highway"), IDMPlanner())   # PettingZoo AEC view, B = 1
 env = EditorVecEnv(core=core)    # the rsl-rl view: flat actions, TensorDict observations
 env = PlannerVecEnv(PlannerEnvConfig(EnvConfig(pool="highway")))  # the planner's rsl-rl view
+d = decide(state, action, length, DriveRules())   # one decision of B drives (both views use it)
 """
 
 from marl_edit.env.aec import EditPlannerAEC, PlannerPolicy, aec_env
 from marl_edit.env.config import EnvConfig, PoolKind, PoolSpec, RewardConfig
 from marl_edit.env.core import TERMS, EditorCore, StepResult, edit_seed
+from marl_edit.env.drive import Decision, DriveReward, DriveRules, DriveTraces, decide
 from marl_edit.env.planner_vec_env import PlannerEnvConfig, PlannerVecEnv, ScenarioBuffer
 from marl_edit.env.pool import Pool, load_pool
 from marl_edit.env.vec_env import OBS_GROUPS, EditorVecEnv
@@ -20,6 +23,10 @@ from marl_edit.env.vec_env import OBS_GROUPS, EditorVecEnv
 __all__ = [
     "OBS_GROUPS",
     "TERMS",
+    "Decision",
+    "DriveReward",
+    "DriveRules",
+    "DriveTraces",
     "EditPlannerAEC",
     "EditorCore",
     "EditorVecEnv",
@@ -34,6 +41,7 @@ __all__ = [
     "ScenarioBuffer",
     "StepResult",
     "aec_env",
+    "decide",
     "edit_seed",
     "load_pool",
 ]

@@ -18,12 +18,13 @@
 Turn order (DESIGN.md, "Multi-agent shape"): the ``editor`` acts once per edit, through one
 :class:`~marl_edit.env.core.EditorCore` with B = 1, until it plays Terminate or has made
 L_max edits. The core scores the edited scene (plausibility, feasibility, common sense, risk) but
-never drives it here: its ``RewardConfig.use_collision`` is switched off and the drive is this
-env's own. The ``planner`` then acts once per 0.1 s through :func:`marl_edit.sim.engine.reset` /
-``observe`` / ``step`` on the edited scenario, the other agents moving in the config's traffic
-mode (``EnvConfig.traffic_mode``), until the horizon (the end of the logged window) or its first
-collision. Then both agents are done: the editor ``terminated``; the planner ``terminated`` on a
-collision, ``truncated`` at the horizon.
+never drives it here: its ``RewardConfig.use_collision`` is switched off, it is built without a
+planner, and the drive is this env's own. The ``planner`` then acts once per 0.1 s: one decision
+of the drive core (:func:`marl_edit.env.drive.decide`, ``decision_period`` 1, no end off road)
+on the edited scenario from :func:`marl_edit.sim.engine.reset`, the other agents moving in the
+config's traffic mode (``EnvConfig.traffic_mode``), until the horizon (the end of the logged
+window) or its first collision. Then both agents are done: the editor ``terminated``; the
+planner ``terminated`` on a collision, ``truncated`` at the horizon (the drive core's time-out).
 
 Spaces (the same objects on every call):
 
@@ -49,14 +50,9 @@ Rewards (every term also in ``infos[agent]["terms"]``):
   on the finishing edit, is held back); at the end of the drive: risk (the core's, from the
   finishing edit) + collision = ``w_col`` x [the planner collided at fault in the drive]
   (0 when ``RewardConfig.use_collision`` is off);
-- planner, per step, highway-env's ``HighwayEnv._rewards`` without the right-lane term
-  (:class:`DriveReward`):
-
-      r = on_road * lmap(c * crashed + h * clip((v_fwd - v_lo) / (v_hi - v_lo), 0, 1),
-                         [c, h], [0, 1])
-
-  with c = -1, h = 0.4, [v_lo, v_hi] = [20, 30] m/s, v_fwd = v cos(yaw - lane heading)
-  (highway-env: v cos(heading) on its x-aligned roads) and ``lmap`` only when ``normalize``.
+- planner, per step, the drive core's reward (:mod:`marl_edit.env.drive`): highway-env's
+  ``HighwayEnv._rewards`` without the right-lane term (:class:`~marl_edit.env.drive.DriveReward`;
+  collision, high speed, on road).
 
 ``reset(seed)`` seeds the core's generator (base draws, edit seeds); the drive has no randomness.
 A given seed and the same actions give identical observations, rewards and infos.
@@ -78,82 +74,31 @@ from marl_edit.edits.base import Reason
 from marl_edit.edits.log import EditLog
 from marl_edit.env.config import EnvConfig
 from marl_edit.env.core import EDIT_INDEX_BITS, EditorCore, scene_observation
+from marl_edit.env.drive import (
+    MAX_ACCEL,
+    MAX_STEER,
+    NUM_META,
+    DriveReward,
+    DriveRules,
+    DriveTraces,
+    decide,
+)
 from marl_edit.env.pool import Pool
 from marl_edit.env.recording import episode_writer
 from marl_edit.errors import InputError
-from marl_edit.geometry import lanes as L
-from marl_edit.planners import IDMPlanner
 from marl_edit.record.policy import RecordingPolicy
 from marl_edit.scenario import Scenario
 from marl_edit.sim import engine
-from marl_edit.sim.controllers import MetaAction
 from marl_edit.sim.planner import ActionKind, Observation, Planner
 from marl_edit.sim.rollout import Rollout
 
 EDITOR = "editor"
 PLANNER = "planner"
 AGENTS = (EDITOR, PLANNER)
-NUM_META = len(MetaAction)
-"""highway-env's DiscreteMetaAction: LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER."""
-MAX_ACCEL = 5.0
-"""highway-env ``ContinuousAction.ACCELERATION_RANGE`` = (-5, 5) [m/s^2]."""
-MAX_STEER = float(np.pi / 4)
-"""highway-env ``ContinuousAction.STEERING_RANGE`` = (-pi/4, pi/4) [rad]."""
 EDIT_TERMS = ("plausibility", "feasibility", "commonsense")
 """The core's per-edit terms, paid to the editor when it acts."""
 FINAL_TERMS = ("risk", "collision")
 """The editor's terms paid when the drive ends."""
-DRIVE_TERMS = ("collision", "high_speed", "on_road")
-"""The planner's per-step terms (:class:`DriveReward`)."""
-
-
-@dataclasses.dataclass(frozen=True)
-class DriveReward:
-    """The planner's per-step reward: highway-env ``HighwayEnv`` defaults, right lane left out
-    (module docstring for the equation)."""
-
-    collision: float = -1.0
-    """highway-env ``collision_reward``: weight of ``crashed`` (the AV overlaps a box)."""
-    high_speed: float = 0.4
-    """highway-env ``high_speed_reward``: weight of the forward speed mapped on ``speed_range``."""
-    speed_range: tuple[float, float] = (20.0, 30.0)
-    """highway-env ``reward_speed_range`` [m/s]."""
-    normalize: bool = True
-    """highway-env ``normalize_reward``: map [collision, high_speed] onto [0, 1]."""
-
-    def __post_init__(self):
-        lo, hi = self.speed_range
-        if not hi > lo:
-            raise ValueError(f"DriveReward.speed_range must rise, got {self.speed_range}")
-        if self.normalize and not self.high_speed > self.collision:
-            raise ValueError("DriveReward: normalize needs high_speed > collision")
-
-
-def drive_reward(
-    crashed: torch.Tensor, forward_speed: torch.Tensor, on_road: torch.Tensor, cfg: DriveReward
-) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """(reward [B], terms [B] each) of one step (module docstring). crashed, on_road: bool [B];
-    forward_speed [m/s] [B]."""
-    lo, hi = cfg.speed_range
-    speed = ((forward_speed - lo) / (hi - lo)).clamp(0.0, 1.0)
-    terms = {
-        "collision": cfg.collision * crashed.float(),
-        "high_speed": cfg.high_speed * speed.float(),
-        "on_road": on_road.float(),
-    }
-    r = terms["collision"] + terms["high_speed"]
-    if cfg.normalize:  # highway-env utils.lmap(r, [c, h], [0, 1])
-        r = (r - cfg.collision) / (cfg.high_speed - cfg.collision)
-    return r * terms["on_road"], terms
-
-
-def forward_speed(state: engine.SimState) -> torch.Tensor:
-    """v cos(yaw - lane heading) of the AV on its current lane [m/s]. Shape: [B]."""
-    ego = state.agent_state[:, 0]
-    lane = state.ego_lane[:, None]
-    s, _, _ = L.project(state.geometry, lane, ego[:, None, :2])
-    heading = L.heading_at(state.geometry, lane, s)[:, 0]
-    return ego[:, 3] * torch.cos(ego[:, 2] - heading)
 
 
 def _numpy(t: torch.Tensor) -> np.ndarray:
@@ -200,11 +145,13 @@ class EditPlannerAEC(AECEnv):
         """The core's config: B = 1, no closed-loop rollout inside the core."""
         self.planner = planner
         self.drive_reward = drive_reward
+        self.rules = DriveRules(reward=drive_reward)
+        """The drive core's rules: one 0.1 s step per planner action, no end off road."""
         kind = ActionKind(planner.action_kind) if planner is not None else ActionKind.CONTINUOUS
         self.sim_config = engine.SimConfig(kind)
         """The drive's engine settings: the frozen planner's action kind (CONTINUOUS without
         one)."""
-        self.core = EditorCore(self.config, IDMPlanner(), pool=pool)
+        self.core = EditorCore(self.config, pool=pool)
         self.render_mode = None
         self.possible_agents = list(AGENTS)
         obs = {k: _numpy(v) for k, v in self.core.observation().items()}
@@ -370,9 +317,7 @@ class EditPlannerAEC(AECEnv):
             self.sim_state = engine.reset(final, self.sim_config, traffic=self.config.traffic_mode)
         self._base_index = int(out.base_index[0])
         self._episode_seed = int(out.seed[0]) >> EDIT_INDEX_BITS
-        self._trace = {"state": [self.sim_state.agent_state], "valid": [self.sim_state.agent_valid]}
-        for k in ("action", "collision", "offroad", "off_map"):
-            self._trace[k] = []
+        self._traces = DriveTraces(self.sim_state)
         self.drive_id += 1
         self._planner_obs = None
         self.phase = "drive"
@@ -380,7 +325,8 @@ class EditPlannerAEC(AECEnv):
         self.agent_selection = PLANNER
 
     def _planner_action(self, action) -> torch.Tensor:
-        """The engine's action [1, 2] (clipped accel, steer) or [1] (a meta-action index)."""
+        """The drive core's action: [1, 2] (accel, steer: float64, the core clips it) or [1]
+        (a meta-action index)."""
         space = self._action_spaces[PLANNER]
         a = np.asarray(action, dtype=np.float64).reshape(-1)
         if isinstance(space, gym.spaces.Discrete):
@@ -397,37 +343,23 @@ class EditPlannerAEC(AECEnv):
             return torch.tensor([int(a[0])], dtype=torch.long)
         if a.shape != (2,) or not np.all(np.isfinite(a)):
             raise ValueError(f"EditPlannerAEC: planner action must be 2 finite numbers, got {a}")
-        a = np.clip(a, space.low, space.high)
-        return torch.tensor(a[None], dtype=self.sim_state.scenario.dtype)
+        return torch.tensor(a[None])
 
     def _drive(self, action) -> None:
         act = self._planner_action(action)
+        state = self.sim_state
         with torch.no_grad():
-            state, info = engine.step(self.sim_state, act)
-            r, terms = drive_reward(
-                info.collision, forward_speed(state), ~info.offroad, self.drive_reward
-            )
-        self.sim_state = state
+            d = decide(state, act, state.step, self.rules, traces=self._traces)
+        self.sim_state = state = d.state
         self._planner_obs = None
-        tr = self._trace
-        tr["state"].append(state.agent_state)
-        tr["valid"].append(state.agent_valid)
-        for k, v in (
-            ("action", info.action),
-            ("collision", info.collision),
-            ("offroad", info.offroad),
-            ("off_map", info.off_map),
-        ):
-            tr[k].append(v)
-        self.rewards[PLANNER] = float(r[0])
-        step = int(state.step[0])
+        self.rewards[PLANNER] = float(d.reward[0])
         self.infos[PLANNER] = {
-            "terms": {k: float(v[0]) for k, v in terms.items()},
-            "step": step,
-            "collided": bool(info.collision[0]),
-            "offroad": bool(info.offroad[0]),
+            "terms": {k: float(v[0]) for k, v in d.terms.items()},
+            "step": int(state.step[0]),
+            "collided": bool(d.collision[0]),
+            "offroad": bool(d.offroad[0]),
         }
-        if bool(state.done[0]):
+        if bool(d.done[0]):
             self._finish(state)
 
     def _finish(self, state: engine.SimState) -> None:
@@ -476,27 +408,7 @@ class EditPlannerAEC(AECEnv):
         driven): what :func:`~marl_edit.sim.rollout.rollout` returns for a drive of that length."""
         if self.sim_state is None:
             raise RuntimeError("EditPlannerAEC.drive_rollout: no drive has started")
-        tr, state = self._trace, self.sim_state
-        contact, at_fault = engine.contacts(state)
-        states = torch.stack(tr["state"], 2)
-        empty = torch.zeros(1, 0, dtype=torch.bool)
-
-        def steps(k, like):
-            return torch.stack(tr[k], 1) if tr[k] else like
-
-        return Rollout(
-            ego=states[:, 0],
-            ego_action=steps("action", torch.zeros(1, 0, 2)),
-            agent_state=states,
-            agent_valid=torch.stack(tr["valid"], 2),
-            collision=steps("collision", empty),
-            offroad=steps("offroad", empty),
-            off_map=steps("off_map", empty),
-            first_collision=state.first_collision,
-            collided_with=state.collided_with,
-            contact=contact,
-            at_fault=at_fault,
-        )
+        return self._traces.rollout(0, self.sim_state)
 
     def close(self) -> None:
         pass

@@ -150,20 +150,27 @@ def scene_observation(
 class EditorCore:
     """B editing episodes over the pool of ``cfg`` (module docstring).
 
-    ``planner`` drives the final closed-loop rollout (:class:`~marl_edit.sim.planner.Planner`).
-    ``pool`` may be passed to share one loaded pool between cores.
+    ``planner`` drives the final closed-loop rollout (:class:`~marl_edit.sim.planner.Planner`);
+    None for a core that never drives (``RewardConfig.use_collision`` off: a view that drives the
+    final scenes itself, as the AEC env does). ``pool`` may be passed to share one loaded pool
+    between cores.
     """
 
     def __init__(
         self,
         cfg: EnvConfig,
-        planner: Planner,
+        planner: Planner | None = None,
         *,
         pool: Pool | None = None,
         risk_config: RiskConfig = RiskConfig(),
     ):
         if not isinstance(cfg, EnvConfig):
             raise InputError(f"EditorCore: cfg must be an EnvConfig, got {type(cfg).__name__}")
+        if planner is None and cfg.reward.use_collision:
+            raise InputError(
+                "EditorCore: a planner is needed to drive the final scenes "
+                "(RewardConfig.use_collision); give one, or switch use_collision off"
+            )
         self.cfg = cfg
         self.planner = planner
         self.device = torch.device(cfg.device)

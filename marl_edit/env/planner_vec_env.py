@@ -8,13 +8,12 @@ co-training view of DESIGN.md, "Multi-agent shape").
     train_cfg = {..., "obs_groups": OBS_GROUPS}      # actor and critic both read "policy"
     OnPolicyRunner(env, train_cfg, log_dir=None).learn(100)
 
-Each of the B envs drives one scenario closed-loop with :mod:`marl_edit.sim.engine`: the AV
-(agent 0) by the policy's (acceleration [m/s^2], steering [rad]), clipped to highway-env's
-``ContinuousAction`` ranges (:data:`~marl_edit.env.aec.MAX_ACCEL`,
-:data:`~marl_edit.env.aec.MAX_STEER`), the other agents in ``EnvConfig.traffic_mode`` (replay for
-highway-env pools, replay with IDM braking for real data). The rules are those of the AEC view's
-drive (:mod:`marl_edit.env.aec`): the same reward (:class:`~marl_edit.env.aec.DriveReward`), the
-same ends.
+Each of the B envs drives one scenario closed-loop with :mod:`marl_edit.sim.engine` through the
+drive core (:mod:`marl_edit.env.drive`, the rules of the AEC view's drive too): the AV (agent 0)
+by the policy's (acceleration [m/s^2], steering [rad]), clipped to highway-env's
+``ContinuousAction`` ranges (:data:`~marl_edit.env.drive.MAX_ACCEL`,
+:data:`~marl_edit.env.drive.MAX_STEER`), the other agents in ``EnvConfig.traffic_mode`` (replay
+for highway-env pools, replay with IDM braking for real data).
 
 Observations (a ``TensorDict`` with batch size [B]):
 
@@ -22,29 +21,29 @@ Observations (a ``TensorDict`` with batch size [B]):
   (``engine.observe(state).kinematics``, normalised and clipped), flattened per env;
 - ``"kinematics"`` [B, V, F] float32: the same table, structured.
 
-Reward per step: :func:`~marl_edit.env.aec.drive_reward` (collision, high speed, on road).
+One :meth:`PlannerVecEnv.step` is one decision of the drive core
+(:func:`~marl_edit.env.drive.decide`): ``decision_period`` 0.1 s steps (default 1), a
+meta-action at the first and IDLE at the others (``decision_period`` 10 = highway-env's default
+``policy_frequency`` of 1 Hz), a continuous action held. Its reward is the decision's
+(:func:`~marl_edit.env.drive.drive_reward`: collision, high speed, on road; the mean of the
+steps' rewards, a drive that ends inside the period: the sum up to its end over the period).
 
-One :meth:`PlannerVecEnv.step` is one decision: ``decision_period`` 0.1 s steps (default 1). A
-meta-action is applied at the first of them and IDLE at the others, as highway-env applies one
-meta-action per policy step (``decision_period`` 10 = its default ``policy_frequency`` of 1 Hz);
-a continuous action is held. The reward of a decision is the mean of its steps' rewards (a drive
-that ends inside the period: the sum up to its end over the period).
-
-Episode ends (``dones`` [B] long, 1 where the env ended and was reset):
+Episode ends (``dones`` [B] long, 1 where the env ended and was reset): those of the drive core,
+with ``max_episode_length`` 0.1 s steps (the horizon) as the time-out (``extras["time_outs"]``
+True there) and ``end_on_offroad`` from the config:
 
 - a collision of the AV (a terminal state);
 - the AV off the drivable area after the step, with ``end_on_offroad`` (a terminal state);
-- ``max_episode_length`` 0.1 s steps (the horizon): a time-out, ``extras["time_outs"]`` True there
-  (the drive is cut, not ended, so PPO bootstraps it with gamma * V(s)).
+- ``max_episode_length`` steps: a time-out (PPO bootstraps it with gamma * V(s)).
 
 Finished rows restart at once (:func:`marl_edit.sim.engine.reset_where`, batched) from new draws
 of the buffer; the other rows go on untouched. :attr:`PlannerVecEnv.reset_mask` says which rows
 restarted in the last step (a planner-protocol driver resets exactly those rows).
 
 Extras ``"log"`` (0-dim float32 tensors; rsl-rl averages each key over an iteration's steps and
-skips steps where a key is absent):
+skips steps where a key is absent): the decision's log (:func:`~marl_edit.env.drive.step_log`):
 
-- ``reward/<term>`` (:data:`~marl_edit.env.aec.DRIVE_TERMS`) and ``reward/total``: means over
+- ``reward/<term>`` (:data:`~marl_edit.env.drive.DRIVE_TERMS`) and ``reward/total``: means over
   all B rows; ``drive/speed``: mean AV speed [m/s] after the step;
 - over the rows that finished this step (absent when none did): ``episode/collision``,
   ``episode/collision_at_fault`` (:func:`marl_edit.sim.engine.contacts`), ``episode/offroad``
@@ -65,25 +64,17 @@ from tensordict import TensorDict
 from marl_edit.config import ConfigError
 from marl_edit.config.fields import check_int
 from marl_edit.edits.log import EditLog
-from marl_edit.env.aec import (
-    DRIVE_TERMS,
-    MAX_ACCEL,
-    MAX_STEER,
-    NUM_META,
-    DriveReward,
-    drive_reward,
-)
-from marl_edit.env.aec import forward_speed as av_forward_speed
 from marl_edit.env.config import EnvConfig
+from marl_edit.env.drive import NUM_META, DriveReward, DriveRules, DriveTraces, decide
 from marl_edit.env.pool import Pool, load_pool
-from marl_edit.env.recording import DriveTraces, timestamp
+from marl_edit.env.recording import timestamp
 from marl_edit.errors import InputError
 from marl_edit.record.episode import EpisodeWriter, config_hash
 from marl_edit.record.policy import RecordingPolicy, RecordMode, default_folder
 from marl_edit.scenario import Scenario
 from marl_edit.sim import engine
-from marl_edit.sim.controllers import MetaAction
 from marl_edit.sim.planner import ActionKind, Observation
+from marl_edit.sim.rollout import Rollout
 from marl_edit.sim.traffic import TrafficMode
 
 POLICY_GROUP = "policy"
@@ -227,21 +218,6 @@ class PlannerEnvConfig:
 
 
 # ---------------------------------------------------------------------------------- env
-def _merge_logs(logs: list[dict], counts: list[torch.Tensor]) -> dict[str, torch.Tensor]:
-    """The ``extras["log"]`` of one decision from those of its steps: per-step means averaged
-    over the steps; ``episode/...`` rates weighted by the drives that ended at each step
-    (absent when none did)."""
-    out = {}
-    for key in dict.fromkeys(k for log in logs for k in log):
-        if key.startswith("episode/"):
-            w = [(log[key], c) for log, c in zip(logs, counts, strict=True) if key in log]
-            n = sum(c for _, c in w)
-            out[key] = (sum(v * c for v, c in w) / n).to(torch.float32)
-        else:
-            out[key] = torch.stack([log[key] for log in logs]).mean()
-    return out
-
-
 def _mode():
     """Run the simulation in inference mode (the engine refreshes scratch tables in place, which
     must always happen in one mode); a no-op when the caller (rsl-rl's rollout) is in it."""
@@ -305,8 +281,8 @@ class PlannerVecEnv(VecEnv):
                 f"({window} steps)"
             )
         self.max_episode_length = cfg.horizon if cfg.horizon is not None else window
-        self._low = torch.tensor([-MAX_ACCEL, -MAX_STEER], device=self.device)
-        self._high = torch.tensor([MAX_ACCEL, MAX_STEER], device=self.device)
+        self.rules = DriveRules(cfg.decision_period, cfg.end_on_offroad, cfg.reward)
+        """The drive core's rules (:mod:`marl_edit.env.drive`) of ``cfg``."""
         if not isinstance(record, RecordingPolicy):
             raise InputError(f"PlannerVecEnv: record must be a RecordingPolicy, got {record!r}")
         self.recorder = None
@@ -350,7 +326,9 @@ class PlannerVecEnv(VecEnv):
                 self.num_envs, dtype=torch.long, device=self.device
             )
             self.reset_mask = torch.ones(self.num_envs, dtype=torch.bool, device=self.device)
-            self._traces = DriveTraces(self.state) if self.recorder is not None else None
+            self._traces = (
+                DriveTraces(self.state, keep_ended=True) if self.recorder is not None else None
+            )
         self._obs = None
         return self.get_observations()
 
@@ -391,88 +369,41 @@ class PlannerVecEnv(VecEnv):
                 raise InputError("PlannerVecEnv.step: actions must be finite")
             if self.meta:  # a float index column: rounded, clipped to the 5 meta-actions
                 act = act.round().clamp(0, NUM_META - 1).long().view(-1)
-                hold = torch.full_like(act, int(MetaAction.IDLE))
-            else:
-                act = torch.minimum(torch.maximum(act, self._low), self._high)
-                hold = act
-            period = self.cfg.decision_period
-            state, length = self.state, self.episode_length_buf
-            ended = torch.zeros(self.num_envs, dtype=torch.bool, device=self.device)
-            time_outs = torch.zeros_like(ended)
-            total = torch.zeros(self.num_envs, dtype=torch.float64, device=self.device)
-            logs, counts = [], []
-            for k in range(period):
-                state, info = engine.step(state, act if k == 0 else hold)
-                r, terms = drive_reward(
-                    info.collision, av_forward_speed(state), ~info.offroad, self.cfg.reward
-                )
-                live = ~ended
-                total = total + torch.where(live, r.to(torch.float64), 0.0)
-                length = torch.where(live, length + 1, length)
-                terminal = state.collided
-                if self.cfg.end_on_offroad:
-                    terminal = terminal | info.offroad
-                time_out = (length >= self.max_episode_length) & ~terminal
-                done = (terminal | time_out) & live
-                logs.append(self._log(state, r, terms, done, time_out, length))
-                counts.append(done.sum())
-                if self._traces is not None:
-                    self._traces.append(state, info)
-                time_outs |= time_out & done
-                ended |= done
-                if bool(done.any()):
-                    finished = done.nonzero()[:, 0].tolist()
-                    if self._traces is not None:
-                        self._record(state, finished)
-                    self.episodes_finished += len(finished)
-            r = total / period if period > 1 else total
-            log = logs[0] if period == 1 else _merge_logs(logs, counts)
+            d = decide(
+                self.state, act, self.episode_length_buf, self.rules, traces=self._traces, log=True
+            )
+            ended, state = d.done, d.state
+            if self._traces is not None and self._traces.ended:
+                self._record(state, self._traces.ended)
+                self._traces.ended.clear()
+            n = int(ended.sum())
+            self.episodes_finished += n
             self.reset_mask = ended
-            if bool(ended.any()):
-                finished = ended.nonzero()[:, 0].tolist()
+            if n:
                 draw = torch.zeros(self.num_envs, dtype=torch.long)
-                rows = ended.cpu()
-                draw[rows] = self.buffer.draw(self.generator, int(rows.sum()))
+                draw[ended.cpu()] = self.buffer.draw(self.generator, n)
                 state = engine.reset_where(
                     state, ended, self.buffer.rows(draw), traffic=self.traffic
                 )
                 if self._traces is not None:
-                    self._traces.restarted(finished, state)
+                    self._traces.restarted(ended, state)
             self.state = state
-            self.episode_length_buf = torch.where(ended, 0, length)
+            self.episode_length_buf = torch.where(ended, 0, d.length)
             self._obs = None
             obs = self.get_observations()
-            extras = {"time_outs": _out(time_outs), "log": {k: _out(v) for k, v in log.items()}}
-            return obs, _out(r.to(torch.float32)), _out(ended.long()), extras
+            extras = {
+                "time_outs": _out(d.time_out),
+                "log": {k: _out(v) for k, v in d.log.items()},
+            }
+            return obs, _out(d.reward.to(torch.float32)), _out(ended.long()), extras
 
-    def _record(self, state, finished: list[int]) -> None:
-        """Hand the drives of rows ``finished`` (ended this step, ``state`` before the reset)
-        to the recorder, as episodes without edits."""
-        contact, at_fault = engine.contacts(state)
-        for k, b in enumerate(finished):
+    def _record(self, state, ended: list[tuple[int, Rollout]]) -> None:
+        """Hand the drives that ended in this decision ((row, drive) in the order they ended;
+        ``state`` before the restart) to the recorder, as episodes without edits."""
+        for k, (b, drive) in enumerate(ended):
             base = state.scenario.index([b])
             ids = base.scenario_id
             log = EditLog(ids[0] if ids else f"buffer-row-{b}")
-            drive = self._traces.rollout(b, state, contact, at_fault)
             self.recorder.finished(
                 self.episodes_finished + k, base, log, drive=drive, meta={"row": str(b)}
             )
-
-    def _log(self, state, r, terms, done, time_out, length) -> dict[str, torch.Tensor]:
-        """The ``extras["log"]`` scalars of one step (module docstring), before the reset."""
-        log = {f"reward/{k}": terms[k].to(torch.float32).mean() for k in DRIVE_TERMS}
-        log["reward/total"] = r.to(torch.float32).mean()
-        log["drive/speed"] = state.agent_state[:, 0, 3].to(torch.float32).mean()
-        rows = done.nonzero()[:, 0]
-        if rows.numel():
-            _, at_fault = engine.contacts(state)
-
-            def rate(x: torch.Tensor) -> torch.Tensor:
-                return x[rows].to(torch.float32).mean()
-
-            log["episode/collision"] = rate(state.collided)
-            log["episode/collision_at_fault"] = rate(state.collided & at_fault)
-            log["episode/offroad"] = rate(state.went_offroad)
-            log["episode/time_out"] = rate(time_out)
-            log["episode/length"] = rate(length)
-        return log

@@ -35,20 +35,11 @@ class DataSource(enum.Enum):
 
 
 def check_planner(field: str, spec: str | None) -> None:
-    """A job's planner spec (``idm``, ``log``, ``module:Class``, ``file.py:Class``; see
-    :func:`marl_edit.planners.load`) must give a planner: the loader builds one now, so an
-    unknown name, a missing file or class, or a class without ``act`` is a config error naming
-    the spec before any work starts. None passes (a job's "default planner")."""
-    if spec is None:
-        return
-    from marl_edit.planners import PlannerSpecError, load
+    """:func:`marl_edit.planners.loader.check_planner` (imported when a config is checked, so
+    that a job's ``--help`` loads no planner)."""
+    from marl_edit.planners.loader import check_planner as check
 
-    if not isinstance(spec, str):
-        raise ConfigError(f"{field}: expected a planner spec string, got {spec!r}")
-    try:
-        load(spec)
-    except PlannerSpecError as e:  # its message names the spec: "planner 'x': ..."
-        raise ConfigError(str(e) if field == "planner" else f"{field}: {e}") from None
+    check(field, spec)
 
 
 @dataclasses.dataclass(frozen=True)

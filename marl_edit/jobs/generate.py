@@ -4,8 +4,10 @@
 
 The editor of ``checkpoint`` (``marl-edit train``; ``default`` = the shipped one) edits base
 scenarios of the pool (the one it was trained on unless ``--scenarios`` names another) in a
-batched ``EditorVecEnv``; the frozen planner drives each final scene closed-loop. The first
-``n`` finished episodes are written, each to ``DIR/suite/<NNNN>_<base id>/``:
+batched ``EditorVecEnv``; the frozen planner drives each final scene closed-loop. ``n``
+episodes run in chunks of ``num_envs``, one episode per row (a finished row waits:
+:func:`~marl_edit.search.episodes.run_chunk`, so no episode length is favoured), chunk j
+seeded by (seed, j); each is written (:mod:`marl_edit.suite`) to ``DIR/suite/<NNNN>_<base id>/``:
 
 - ``scenario.json``: the base scenario id, pool, pool index and episode seed, the env config
   (``env_config``: it rebuilds the pool) and traffic mode, the outcome (collided, at fault,
@@ -34,7 +36,7 @@ from marl_edit.config import ConfigError, to_dict
 from marl_edit.config.fields import check_int
 from marl_edit.jobs import checks
 from marl_edit.jobs.choices import RecordConfig, check_planner
-from marl_edit.record.policy import RecordMode, sanitise
+from marl_edit.record.policy import RecordMode
 
 
 @dataclasses.dataclass(frozen=True)
@@ -72,97 +74,16 @@ class Config:
             raise ConfigError("out: give a folder")
 
 
-def default_checkpoint() -> Path:
-    """The shipped editor (``marl_edit/assets/editor_highway_idm.pt``)."""
-    return Path(__file__).resolve().parents[1] / "assets" / "editor_highway_idm.pt"
-
-
-def checkpoint_path(spec: str) -> Path:
-    return default_checkpoint() if spec == "default" else Path(spec).expanduser()
-
-
-def build(
-    cfg_checkpoint: str,
-    scenarios,
-    num_envs,
-    seed,
-    device,
-    planner,
-    record,
-    record_dir,
-    *,
-    pool_size: int | None = None,
-    pool_seed: int | None = None,
-):
-    """(EditorVecEnv, actor, checkpoint, planner spec) for a checkpoint: the trained env config,
-    with the pool (and its size and seed, None = the checkpoint's) / batch / seed / device
-    given; ``planner`` None = the checkpoint's."""
-    import torch
-
-    from marl_edit.config import build as build_config
-    from marl_edit.env import EditorVecEnv, EnvConfig
-    from marl_edit.jobs import editor_weights
-    from marl_edit.planners import load
-
-    path = checkpoint_path(cfg_checkpoint)
-    if not path.is_file():
-        raise ConfigError(f"checkpoint: no such file {path}")
-    ck = editor_weights.load(path)
-    env_cfg = build_config(EnvConfig, ck["env"], f"{path}: env")
-    changes = {"num_envs": num_envs, "seed": seed, "device": device, "keep_logs": True}
-    if scenarios is not None:
-        changes["pool"] = scenarios
-    if pool_size is not None:
-        changes["pool_size"] = pool_size
-    if pool_seed is not None:
-        changes["pool_seed"] = pool_seed
-    env_cfg = dataclasses.replace(env_cfg, **changes)
-    spec = planner if planner is not None else str(ck["planner"])
-    frozen = load(spec, device)
-    torch.manual_seed(seed)
-    env = EditorVecEnv(env_cfg, frozen, record=record, record_dir=record_dir)
-    actor, ck = editor_weights.load_actor(path, env.get_observations(), device)
-    return env, actor, ck, spec
-
-
-def suite_entry(env, res, b: int, k: int, *, planner, checkpoint, greedy, ret, recording) -> dict:
-    """``scenario.json`` of finished row ``b`` (row ``k`` of ``res.final_scenario``) of an
-    ``EditorVecEnv`` step result: the base, the env config and traffic (they rebuild and
-    re-drive it: ``marl-edit replay``), the outcome and the recording (module docstring)."""
-    from marl_edit.env.core import EDIT_INDEX_BITS
-
-    log, drive = res.finished_logs[b], res.final_rollout
-    return {
-        "base_id": log.base_id,
-        "pool": str(env.cfg.pool_spec),
-        "base_index": int(res.base_index[b]),
-        "episode_seed": int(res.seed[b]) >> EDIT_INDEX_BITS,
-        "planner": planner,
-        "checkpoint": str(checkpoint),
-        "greedy": greedy,
-        "collided": bool(res.collided[b]),
-        "at_fault": bool(res.collided_at_fault[b]),
-        "invalid": bool(res.invalid[b]),
-        "traffic": env.core.traffic.value,
-        "first_collision": int(drive.first_collision[k]) if drive is not None else -1,
-        "collided_with": int(drive.collided_with[k]) if drive is not None else 0,
-        "env_config": to_dict(env.cfg),
-        "n_safe_before": int(res.n_safe_base[b]),
-        "n_safe_after": int(res.n_safe[b]),
-        "return": round(ret, 6),
-        "edits": len(log.records),
-        "recording": str(recording) if recording is not None else None,
-    }
-
-
 def run(cfg: Config) -> dict:
     """Generate ``cfg.n`` episodes; returns the summary."""
     import torch
     from tqdm import tqdm
 
+    from marl_edit import suite as suite_io
     from marl_edit.edits.base import Op
     from marl_edit.files import atomic_text
-    from marl_edit.scenario import io as scenario_io
+    from marl_edit.search.editors import actor_editor, checkpoint_path, editor_env
+    from marl_edit.search.episodes import chunk_seed, edit_ops, plan_chunks, run_chunk
 
     checks.require_device(cfg.device)
     out = Path(cfg.out).expanduser()
@@ -173,60 +94,53 @@ def run(cfg: Config) -> dict:
         )
     checks.writable("out", out, folder=True)
     rec = cfg.recording
-    env, actor, ck, planner = build(
-        cfg.checkpoint,
-        cfg.scenarios,
-        min(cfg.num_envs, cfg.n),
-        cfg.seed,
-        cfg.device,
-        cfg.planner,
-        rec.policy,
-        rec.dir if rec.dir is not None else out / "recordings",
-    )
+    record_dir = rec.dir if rec.dir is not None else out / "recordings"
+    chunks = plan_chunks(cfg.n, cfg.num_envs)
+
+    def chunk_env(j: int, pool):
+        return editor_env(
+            cfg.checkpoint,
+            scenarios=cfg.scenarios,
+            num_envs=chunks[j][2],
+            seed=chunk_seed(cfg.seed, j),
+            device=cfg.device,
+            planner=cfg.planner,
+            record=rec.policy,
+            record_dir=record_dir,
+            pool=pool,
+        )
+
+    first = chunk_env(0, None)  # a bad checkpoint or planner fails before anything is written
     suite.mkdir(parents=True)
-    obs = env.get_observations()
-    returns = torch.zeros(env.num_envs, dtype=torch.float64)
     written: list[dict] = []
     ops = {o.name.lower(): [0, 0] for o in Op}
     t0 = time.perf_counter()
     bar = tqdm(total=cfg.n, desc="generate", unit="scn", file=sys.stderr, disable=cfg.quiet)
-    with torch.inference_mode():
-        while len(written) < cfg.n:
-            actions = actor(obs, stochastic_output=not cfg.greedy)
-            obs, reward, _, _ = env.step(actions)
-            res = env.last_result
-            returns += reward.double()
-            metas = actions[:, 0].long().tolist()
-            for meta, ok in zip(metas, res.accepted.tolist(), strict=True):
-                if 0 <= meta < len(Op):
-                    name = Op(meta).name.lower()
+    for j, start, _ in chunks:
+        seed = chunk_seed(cfg.seed, j)
+        env, actor, ck, planner = first if j == 0 else chunk_env(j, first[0].core.pool)
+        env.episodes_finished = start
+        editor = actor_editor(actor, cfg.greedy)
+        for ep in run_chunk(env, editor, torch.Generator().manual_seed(seed), start=start):
+            for name, ok in edit_ops(ep.log):
+                if name in ops:
                     ops[name][0] += 1
-                    ops[name][1] += bool(ok)
-            for k, b in enumerate(res.finished.tolist()):
-                if len(written) >= cfg.n:
-                    break
-                i = len(written)
-                log = res.finished_logs[b]
-                folder = suite / f"{i:04d}_{sanitise(log.base_id)}"
-                folder.mkdir()
-                rec_file = env.last_recordings.get(b)
-                info = suite_entry(
-                    env,
-                    res,
-                    b,
-                    k,
-                    planner=planner,
-                    checkpoint=checkpoint_path(cfg.checkpoint),
-                    greedy=cfg.greedy,
-                    ret=float(returns[b]),
-                    recording=rec_file,
-                )
-                atomic_text(folder / "edit_log.json", log.to_json())
-                scenario_io.save(res.final_scenario.index([k]), folder / "final.scn.safetensors")
-                atomic_text(folder / "scenario.json", json.dumps(info, indent=1))
-                written.append(info)
-                bar.update(1)
-            returns[res.finished] = 0.0
+                    ops[name][1] += ok
+            info = suite_io.entry(
+                env,
+                ep.result,
+                ep.row,
+                ep.k,
+                planner=planner,
+                checkpoint=checkpoint_path(cfg.checkpoint),
+                greedy=cfg.greedy,
+                ret=ep.ret,
+                recording=env.last_recordings.get(ep.row),
+            )
+            name = suite_io.folder_name(ep.index, ep.log.base_id)
+            suite_io.write(suite, name, info, ep.log.to_json(), ep.final())
+            written.append(info)
+            bar.update(1)
     bar.close()
     n = len(written)
     valid = [w for w in written if not w["invalid"]]  # invalid drives: not in the rates

@@ -63,7 +63,7 @@ def run(cfg: Config) -> dict:
     """Run the chosen simulator(s); returns ``{"sims": {name: metrics}, ...}``."""
     import torch
 
-    from marl_edit.metrics import wilson_interval as wilson
+    from marl_edit.evaluation.stats import Rate
     from marl_edit.planners import load
     from marl_edit.planners.highway_env import evaluate, evaluate_marl_edit
 
@@ -77,8 +77,7 @@ def run(cfg: Config) -> dict:
     for choice in chosen:
         name, fn = runs[choice]
         out = fn(load(cfg.planner), cfg.env, cfg.episodes, cfg.seed)  # a fresh planner each
-        lo, hi = wilson(out["collisions"], out["episodes"])
-        out["collision_ci95"] = [max(0.0, round(lo, 4)), min(1.0, round(hi, 4))]
+        out["collision_ci95"] = Rate(out["collisions"], out["episodes"]).ci95_rounded(4)
         sims[name] = out
     summary = {
         "planner": cfg.planner,

@@ -123,15 +123,15 @@ class Config:
 
 
 class TrainedEditor:
-    """A trained editor (:mod:`marl_edit.jobs.editor_weights`) acting in the AEC env: its actor
+    """A trained editor (:mod:`marl_edit.models.editor_weights`) acting in the AEC env: its actor
     reads the env core's observation (the EditorVecEnv view of it, B = 1) and samples (or, with
     ``greedy``, takes the mode of) the hybrid action, seeded by ``seed``."""
 
     def __init__(self, path, env, greedy: bool, seed: int):
         import torch
 
-        from marl_edit.jobs import editor_weights
-        from marl_edit.jobs.editor_eval import actor_editor
+        from marl_edit.models import editor_weights
+        from marl_edit.search.editors import actor_editor
 
         self.env, self.greedy = env, greedy
         self.generator = torch.Generator().manual_seed(seed)
@@ -287,7 +287,7 @@ def run(cfg: Config) -> dict:
     if cfg.editor == EditorKind.RANDOM.value:
         editor = RandomEditor(cfg.random, env.num_slots, NUM_PARAMS, cfg.seed)
     else:
-        from marl_edit.jobs.generate import checkpoint_path
+        from marl_edit.search.editors import checkpoint_path
 
         editor = TrainedEditor(checkpoint_path(cfg.editor), env, cfg.greedy, cfg.seed)
     records = []

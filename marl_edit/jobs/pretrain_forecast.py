@@ -22,7 +22,6 @@ written into ``marl_edit/assets``.
 from __future__ import annotations
 
 import dataclasses
-import math
 import sys
 import time
 from collections.abc import Mapping
@@ -44,8 +43,9 @@ from marl_edit.models.forecast import (
     save_encoder,
 )
 from marl_edit.models.polylines import SCENE_KEYS
-from marl_edit.models.vectornet import VectorNetConfig
+from marl_edit.models.vectornet import SHIPPED_ENCODER, VectorNetConfig
 from marl_edit.scenario import Scenario
+from marl_edit.training.epochs import fit_epochs
 
 DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "forecast.yaml"
 """The config file used when none is given (if present: a source checkout)."""
@@ -61,8 +61,6 @@ NOT_FINGERPRINTED = (
     "eval_batch_size",
     "install",
 )
-SHIPPED_ENCODER = Path(__file__).resolve().parents[1] / "assets" / "vectornet_forecast.pt"
-"""The pretrained encoder the package ships (written by ``--install``)."""
 """Config fields a resumed run may change."""
 OBS_KEYS = SCENE_KEYS
 """The observation keys (``EditorCore.observation``) the encoder reads, besides ``t_now``."""
@@ -295,15 +293,6 @@ def build_model(cfg: Config) -> Forecaster:
         return Forecaster(cfg.encoder, cfg.forecast)
 
 
-def cosine_lr(cfg, epoch: int) -> float:
-    """Cosine schedule: lr_min + (lr - lr_min) (1 + cos(pi min(e, E) / E)) / 2 at epoch e,
-    E = ``lr_schedule_epochs`` (constant ``lr`` if E = 0)."""
-    E = cfg.lr_schedule_epochs
-    if E == 0:
-        return cfg.lr
-    return cfg.lr_min + (cfg.lr - cfg.lr_min) * 0.5 * (1 + math.cos(math.pi * min(epoch, E) / E))
-
-
 @torch.no_grad()
 def evaluate(model: Forecaster, windows: Scenario, cfg: Config) -> dict:
     """minADE_K / minFDE_K of the model and of constant velocity on every target of
@@ -334,69 +323,6 @@ def evaluate(model: Forecaster, windows: Scenario, cfg: Config) -> dict:
         "cv_ADE": round(m[2], 4),
         "cv_FDE": round(m[3], 4),
     }
-
-
-def fit_epochs(
-    cfg, *, name: str, model, opt, gen, windows: Scenario, batch_loss, fingerprint: dict, out, log
-) -> tuple[list[dict], float]:
-    """Train ``model`` to ``cfg.epochs`` epochs over ``windows``, resuming from
-    ``out/checkpoint-<name>.pt`` when it is there; returns (history, seconds this run).
-
-    Each epoch: every param group's lr = :func:`cosine_lr` x its ``"scale"`` (default 1); the
-    windows in an order drawn from ``gen``, ``cfg.batch_size`` at a time;
-    ``batch_loss(part) -> (loss, {part: float})`` or None to skip a batch without targets; Adam
-    with ``cfg.grad_clip``; then a checkpoint (the model, the optimizer, ``gen``, the history)."""
-    ck_path = out / f"checkpoint-{name}.pt"
-    start, history = 0, []
-    if ck_path.is_file():
-        ck = checkpoint.load(ck_path, name=name, fingerprint=fingerprint)
-        ck.restore(model, opt, {"batches": gen})
-        start, history = ck.epoch, list(ck.extra.get("history", []))
-        log(f"{name}: resumed from {ck_path} at epoch {start}")
-    t0 = time.perf_counter()
-    W = windows.batch_size
-    model.train()
-    for epoch in range(start, cfg.epochs):
-        for g in opt.param_groups:
-            g["lr"] = cosine_lr(cfg, epoch) * g.get("scale", 1.0)
-        order = torch.randperm(W, generator=gen)
-        tot: dict[str, float] = {"loss": 0.0}
-        steps = 0
-        te = time.perf_counter()
-        for lo in range(0, W, cfg.batch_size):
-            out_loss = batch_loss(windows.index(order[lo : lo + cfg.batch_size]))
-            if out_loss is None:
-                continue
-            loss, parts = out_loss
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            if cfg.grad_clip:
-                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-            opt.step()
-            tot["loss"] += float(loss.detach())
-            for k, v in parts.items():
-                tot[k] = tot.get(k, 0.0) + v
-            steps += 1
-        row = {"epoch": epoch + 1, **{k: round(v / max(steps, 1), 5) for k, v in tot.items()}}
-        row["seconds"] = round(time.perf_counter() - te, 2)
-        history.append(row)
-        checkpoint.save(
-            ck_path,
-            name=name,
-            epoch=epoch + 1,
-            fingerprint=fingerprint,
-            model=model,
-            optimizer=opt,
-            generators={"batches": gen},
-            extra={"history": history},
-        )
-        extra = ", ".join(f"{k} {row[k]:.4f}" for k in tot if k != "loss")
-        log(
-            f"{name}: epoch {epoch + 1}/{cfg.epochs} loss {row['loss']:.4f}"
-            + (f" ({extra})" if extra else "")
-            + f" {row['seconds']:.1f} s"
-        )
-    return history, time.perf_counter() - t0
 
 
 def train(cfg: Config, data: Data, out: Path, log=print) -> tuple[Forecaster, list[dict], float]:

@@ -53,14 +53,15 @@ from marl_edit.jobs.pretrain_forecast import (
     Data,
     WindowData,
     crop,
-    fit_epochs,
     load_data,
     to_device,
 )
 from marl_edit.metrics import ade, fde
 from marl_edit.models.forecast import constant_velocity, load_encoder
+from marl_edit.models.vectornet import SHIPPED_ENCODER
 from marl_edit.planners import imitation as IL
 from marl_edit.scenario import Scenario
+from marl_edit.training.epochs import fit_epochs
 
 DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "planner_il.yaml"
 """The config file used when none is given (if present: a source checkout)."""
@@ -244,7 +245,7 @@ def build_model(cfg: Config) -> IL.ILModel:
 
         enc_cfg = VectorNetConfig()
     else:
-        enc = load_encoder(Path(cfg.encoder_path) if cfg.encoder_path else IL.SHIPPED_ENCODER)
+        enc = load_encoder(Path(cfg.encoder_path) if cfg.encoder_path else SHIPPED_ENCODER)
         enc_cfg = enc.cfg
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(cfg.seed)

@@ -29,11 +29,8 @@ Reproducible: the same config gives the same weights on the CPU with the same th
 
 from __future__ import annotations
 
-import contextlib
-import copy
 import dataclasses
 import json
-import os
 import shutil
 import sys
 import time
@@ -44,7 +41,14 @@ from marl_edit.config import ConfigError
 from marl_edit.config.fields import check_int
 from marl_edit.files import atomic_text, atomic_with
 from marl_edit.jobs import checks
-from marl_edit.jobs.train import PPOConfig
+from marl_edit.training.hooked_env import HookedVecEnv
+from marl_edit.training.planner import (
+    HIGHWAY_POOL_SEED,
+    DriveStats,
+    highway_planner_env,
+    planner_train_cfg,
+)
+from marl_edit.training.ppo import PPOConfig, rsl_rl_prints
 
 DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "planner_ppo.yaml"
 """The config file used when none is given (if present: a source checkout)."""
@@ -67,7 +71,7 @@ class Config:
     """highway-env env ids whose reset states form the pool: highway-v0 | merge-v0."""
     pool_size: int = 256
     """Reset states per env id."""
-    pool_seed: int = 100_000
+    pool_seed: int = HIGHWAY_POOL_SEED
     """First highway-env seed of the pool (evaluation uses 0 .. N - 1)."""
     num_envs: int = 64
     """Parallel drives (B)."""
@@ -143,97 +147,18 @@ class Config:
         return default_cache_dir() / "train" / NAME
 
 
-def train_cfg(cfg: Config) -> dict:
-    """The rsl-rl train config: MLP actor (categorical over 5 meta-actions) and critic, both
-    with empirical observation normalisation."""
-    from marl_edit.env.planner_vec_env import OBS_GROUPS
-    from marl_edit.models.categorical_distribution import CategoricalDistribution
-
-    mlp = {
-        "class_name": "MLPModel",
-        "hidden_dims": list(cfg.hidden_dims),
-        "activation": cfg.activation,
-        "obs_normalization": True,
-    }
-    return {
-        "algorithm": cfg.ppo.algorithm(),
-        "actor": {**mlp, "distribution_cfg": {"class_name": CategoricalDistribution}},
-        "critic": dict(mlp),
-        "obs_groups": copy.deepcopy(OBS_GROUPS),
-        "num_steps_per_env": cfg.ppo.num_steps_per_env,
-        "save_interval": 10**9,  # rsl-rl's own pickled saves: only its final one (ours below)
-        "logger": "tensorboard",
-    }
-
-
 def build_env(cfg: Config):
     """The training :class:`PlannerVecEnv` over the pool of highway-env reset states."""
-    from marl_edit.env import EnvConfig
-    from marl_edit.env.planner_vec_env import PlannerEnvConfig, PlannerVecEnv, ScenarioBuffer
-    from marl_edit.planners.highway_env import initial_scenarios
-    from marl_edit.scenario import Scenario
-    from marl_edit.sim.planner import ActionKind
-    from marl_edit.sim.traffic import TrafficMode
-
-    rows = [
-        initial_scenarios(e, ActionKind.META, cfg.pool_size, cfg.pool_seed)[0] for e in cfg.envs
-    ]
-    pool = Scenario.stack(rows) if len(rows) > 1 else rows[0]
-    env_cfg = PlannerEnvConfig(
-        EnvConfig(
-            pool="highway",
-            num_envs=cfg.num_envs,
-            traffic=TrafficMode.IDM,
-            seed=cfg.seed,
-            device=cfg.device,
-        ),
-        buffer_capacity=pool.batch_size,
+    return highway_planner_env(
+        cfg.envs,
+        pool_size=cfg.pool_size,
+        pool_seed=cfg.pool_seed,
+        num_envs=cfg.num_envs,
         horizon=cfg.horizon,
-        action_kind=ActionKind.META,
         decision_period=cfg.decision_period,
+        seed=cfg.seed,
+        device=cfg.device,
     )
-    return PlannerVecEnv(env_cfg, buffer=ScenarioBuffer(pool, pool.batch_size))
-
-
-class DriveStats:
-    """Means over the drives ended since the last :meth:`take`, from each step's extras."""
-
-    def __init__(self):
-        self.ended = self.collided = self.length = 0.0
-        self.speed = self.reward = 0.0
-        self.steps = 0
-
-    def step(self, rewards, dones, extras) -> None:
-        log = extras["log"]
-        self.speed += float(log["drive/speed"])
-        self.reward += float(rewards.mean())
-        self.steps += 1
-        n = float(dones.sum())
-        if n and "episode/collision" in log:
-            self.ended += n
-            self.collided += float(log["episode/collision"]) * n
-            self.length += float(log["episode/length"]) * n
-
-    def take(self) -> dict:
-        n, s = self.ended, max(self.steps, 1)
-        out = {
-            "episodes": int(round(n)),
-            "collision": round(self.collided / n, 6) if n else None,
-            "length": round(self.length / n, 2) if n else None,
-            "speed": round(self.speed / s, 4),
-            "reward": round(self.reward / s, 5),
-        }
-        self.__init__()
-        return out
-
-
-def _quiet(progress: bool):
-    """rsl-rl prints a table per iteration on stdout: send it to stderr (or nowhere)."""
-    sink = sys.stderr if progress else open(os.devnull, "w")  # noqa: SIM115
-    stack = contextlib.ExitStack()
-    stack.callback(lambda: sink is sys.stderr or sink.close())
-    stack.enter_context(contextlib.redirect_stdout(sink))
-    return stack
 
 
 def run(cfg: Config) -> dict:
@@ -258,8 +183,14 @@ def run(cfg: Config) -> dict:
         torch.manual_seed(cfg.seed)
         log(f"{NAME}: pool of {cfg.pool_size} reset states of {', '.join(cfg.envs)}")
         env = build_env(cfg)
-        with _quiet(cfg.progress):
-            runner = OnPolicyRunner(env, train_cfg(cfg), log_dir=str(out / "tb"), device=cfg.device)
+        stats = DriveStats()
+        with rsl_rl_prints(cfg.progress):
+            runner = OnPolicyRunner(
+                HookedVecEnv(env, stats.step),
+                planner_train_cfg(cfg.ppo, cfg.hidden_dims, cfg.activation),
+                log_dir=str(out / "tb"),
+                device=cfg.device,
+            )
         alg = runner.alg
         both = torch.nn.ModuleDict({"actor": alg.actor, "critic": alg.critic})
         gens = {"torch": torch.default_generator, "env": env.generator}
@@ -270,15 +201,6 @@ def run(cfg: Config) -> dict:
             runner.current_learning_iteration = start - 1
             env.reset()
             log(f"{NAME}: resumed from {ck_path} at iteration {start}")
-        stats = DriveStats()
-        step = env.step
-
-        def counted(actions):
-            o, r, d, ex = step(actions)
-            stats.step(r, d, ex)
-            return o, r, d, ex
-
-        env.step = counted
         tl = time.perf_counter()
 
         def save(done: int) -> None:
@@ -313,7 +235,7 @@ def run(cfg: Config) -> dict:
         runner.iteration_callbacks.append(on_iteration)
         todo = cfg.iterations - start
         if todo > 0:
-            with _quiet(cfg.progress):
+            with rsl_rl_prints(cfg.progress):
                 runner.learn(todo)
         train_s = time.perf_counter() - tl
         weights = ppo.save_weights(

@@ -27,29 +27,12 @@ from typing import Annotated
 
 import tyro
 
+from marl_edit import suite
 from marl_edit.config import ConfigError
-from marl_edit.errors import MarlEditError
+from marl_edit.suite import SCENARIO_FILE, SuiteError
 
-SCENARIO_FILE = "scenario.json"
-REQUIRED = (
-    "base_id",
-    "base_index",
-    "planner",
-    "traffic",
-    "collided",
-    "at_fault",
-    "invalid",
-    "first_collision",
-    "collided_with",
-    "env_config",
-)
-"""Fields of ``scenario.json`` that replay reads."""
 OUTCOME = ("collided", "at_fault", "first_collision", "collided_with")
 """The outcome fields that must agree with the recorded planner."""
-
-
-class SuiteError(MarlEditError):
-    """A suite folder or file cannot be replayed; the message names it and the field."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -64,36 +47,6 @@ class Config:
     """Also replay each edit log on its base scenario and require the final scenario bit for
     bit (loads the recorded pool)."""
     device: str = "cpu"
-
-
-def scenario_folders(path: Path) -> list[Path]:
-    """The scenario folders ``path`` names: itself, its children, or ``path/suite``'s."""
-    if (path / SCENARIO_FILE).is_file():
-        return [path]
-    for root in (path, path / "suite"):
-        found = sorted(p for p in root.glob("*") if (p / SCENARIO_FILE).is_file())
-        if found:
-            return found
-    if not path.exists():
-        raise SuiteError(f"path: no such folder {path}")
-    raise SuiteError(f"path: {path} holds no suite scenario ({SCENARIO_FILE} folders)")
-
-
-def read_info(folder: Path) -> dict:
-    """``scenario.json`` of a suite scenario, checked for the fields replay reads."""
-    f = folder / SCENARIO_FILE
-    try:
-        info = json.loads(f.read_text())
-    except (OSError, ValueError) as e:
-        raise SuiteError(f"{f}: not readable JSON ({e})") from None
-    if not isinstance(info, dict):
-        raise SuiteError(f"{f}: top level must be a mapping")
-    missing = [k for k in REQUIRED if k not in info]
-    if missing:
-        raise SuiteError(
-            f"{f}: field {missing[0]!r} is missing (written by an older marl-edit generate?)"
-        )
-    return info
 
 
 def _pool(env_config: dict, where: Path, cache: dict):
@@ -118,24 +71,18 @@ def replay_one(folder: Path, cfg: Config, planners: dict, pools: dict) -> dict:
     """Replay one suite scenario (module docstring); returns its row."""
     import torch
 
-    from marl_edit.edits.log import EditLog
     from marl_edit.edits.log import replay as replay_log
     from marl_edit.planners import load
-    from marl_edit.scenario import io as scenario_io
     from marl_edit.scenario.scenario import FIELDS
     from marl_edit.sim.rollout import rollout
     from marl_edit.sim.traffic import TrafficMode
 
-    info = read_info(folder)
-    final_file = folder / "final.scn.safetensors"
-    final = scenario_io.load(final_file, cfg.device)
+    scn = suite.read(folder)
+    info = scn.entry
+    final = scn.final(cfg.device)
     log_ok = None
     if cfg.check_log:
-        log_file = folder / "edit_log.json"
-        try:
-            log = EditLog.from_json(log_file.read_text())
-        except (OSError, ValueError) as e:
-            raise SuiteError(f"{log_file}: not a readable edit log ({e})") from None
+        log = scn.log()
         pool, env_cfg = _pool(info["env_config"], folder / SCENARIO_FILE, pools)
         base = pool.scenarios.index([int(info["base_index"])])
         if base.scenario_id and base.scenario_id[0] != info["base_id"]:
@@ -193,9 +140,9 @@ def run(cfg: Config) -> dict:
     checks.require_device(cfg.device)
     if not cfg.path.strip():
         raise ConfigError("path: give a suite scenario folder or a suite folder")
-    folders = scenario_folders(Path(cfg.path).expanduser())
+    folders = suite.folders(Path(cfg.path).expanduser())
     for f in folders:  # every file readable before any drive
-        read_info(f)
+        suite.read(f)
     t0 = time.perf_counter()
     planners: dict = {}
     if cfg.planner is not None:

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Mapping
+from pathlib import Path
 
 import torch
 from torch import nn
@@ -30,6 +31,10 @@ from torch import nn
 from marl_edit.config import ConfigError
 from marl_edit.config.fields import check_int
 from marl_edit.models.polylines import FEATURES, PolylineConfig, Polylines, scene_polylines
+
+SHIPPED_ENCODER = Path(__file__).resolve().parents[1] / "assets" / "vectornet_forecast.pt"
+"""The pretrained encoder the package ships (``marl-edit pretrain forecast --install`` writes it;
+the editor's ``policy.encoder_path: default`` and the IL planner start from it)."""
 
 
 @dataclasses.dataclass(frozen=True)

@@ -6,7 +6,7 @@
 """
 
 from marl_edit.planners.idm import IDMPlanner
-from marl_edit.planners.loader import SPEC_HELP, PlannerSpecError, load
+from marl_edit.planners.loader import SPEC_HELP, PlannerSpecError, load, resolve
 from marl_edit.planners.log_following import LogFollowingPlanner
 from marl_edit.planners.plugin import CheckedPlanner
 from marl_edit.sim.planner import ActionKind, Observation, Planner
@@ -21,4 +21,5 @@ __all__ = [
     "Planner",
     "PlannerSpecError",
     "load",
+    "resolve",
 ]

@@ -70,8 +70,6 @@ WEIGHTS_FORMAT = "marl_edit.planner_il"
 WEIGHTS_VERSION = 1
 SHIPPED_WEIGHTS = Path(__file__).resolve().parents[1] / "assets" / "planner_il.pt"
 """The weights the package ships (``marl-edit pretrain planner-il --install``)."""
-SHIPPED_ENCODER = Path(__file__).resolve().parents[1] / "assets" / "vectornet_forecast.pt"
-"""The pretrained encoder the training starts from."""
 MIN_SPEED = 1.0
 """Speed below which the slip is computed as if at this speed [m/s]."""
 _STATIC_KEYS = tuple(k for k in SCENE_KEYS if not k.startswith("agent_")) + (

@@ -162,3 +162,40 @@ def load(spec: str, device: str = "cpu") -> Planner:
         return CheckedPlanner(planner, spec)
     except InputError as e:
         raise PlannerSpecError(str(e)) from None
+
+
+def resolve(planner, device: str = "cpu") -> tuple[Planner, str]:
+    """(planner, spec) for a spec string (:func:`load`) or a planner object: one of the
+    package's planners as is, a :class:`CheckedPlanner` as is, any other object with
+    ``act(obs)`` wrapped in a :class:`CheckedPlanner` (its failures flagged per row, never
+    fatal). The spec of an object is ``module:Class`` of its class."""
+    if isinstance(planner, str):
+        spec = planner.strip()
+        return load(spec, device), spec
+    if isinstance(planner, CheckedPlanner):
+        return planner, planner.spec
+    cls = type(planner)
+    spec = f"{cls.__module__}:{cls.__qualname__}"
+    if cls.__module__.startswith("marl_edit.planners."):
+        return planner, spec
+    try:
+        return CheckedPlanner(planner, spec), spec
+    except InputError as e:
+        raise PlannerSpecError(str(e)) from None
+
+
+def check_planner(field: str, spec: str | None) -> None:
+    """A config's planner spec (``idm``, ``log``, ``module:Class``, ``file.py:Class``; see
+    :func:`load`) must give a planner: the loader builds one now, so an unknown name, a missing
+    file or class, or a class without ``act`` is a config error naming the field and spec
+    before any work starts. None passes (a job's "default planner")."""
+    from marl_edit.config import ConfigError
+
+    if spec is None:
+        return
+    if not isinstance(spec, str):
+        raise ConfigError(f"{field}: expected a planner spec string, got {spec!r}")
+    try:
+        load(spec)
+    except PlannerSpecError as e:  # its message names the spec: "planner 'x': ..."
+        raise ConfigError(str(e) if field == "planner" else f"{field}: {e}") from None

@@ -8,6 +8,7 @@ collisions, drivable area, a collided AV stops). No Python loop runs over scenar
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 
 import torch
 
@@ -107,31 +108,58 @@ def rollout(
 def _rollout(scenario, planner, horizon, traffic, reactive, config) -> Rollout:
     state = engine.reset(scenario, config, traffic=traffic, reactive=reactive, horizon=horizon)
     planner.reset(state.scenario, state.geometry)
-    ego, agents, valid = [state.agent_state[:, 0]], [state.agent_state], [state.agent_valid]
-    actions, collisions, offroads, off_maps = [], [], [], []
+    agents, valid, steps = [state.agent_state], [state.agent_valid], []
     for _ in range(state.horizon):
         state, info = engine.step(state, planner.act(engine.observe(state)))
-        ego.append(state.agent_state[:, 0])
         agents.append(state.agent_state)
         valid.append(state.agent_valid)
-        actions.append(info.action)
-        collisions.append(info.collision)
-        offroads.append(info.offroad)
-        off_maps.append(info.off_map)
-    contact, at_fault = engine.contacts(state)
+        steps.append(info)
+    return stack_rollout(
+        agents, valid, steps, state, invalid=planner_invalid(planner, state.first_collision)
+    )
+
+
+def stack_rollout(
+    agent_state: Sequence[torch.Tensor],
+    agent_valid: Sequence[torch.Tensor],
+    steps: Sequence[engine.StepInfo],
+    end: engine.SimState,
+    *,
+    rows: slice = slice(None),
+    contacts: tuple[torch.Tensor, torch.Tensor] | None = None,
+    invalid: torch.Tensor | None = None,
+) -> Rollout:
+    """The :class:`Rollout` of a drive from its per-step records (what :func:`rollout` returns,
+    for any drive that is stepped by hand).
+
+    ``agent_state`` / ``agent_valid``: the H + 1 states from the start, [B, N, 4] / [B, N] each;
+    ``steps``: the H :class:`~marl_edit.sim.engine.StepInfo` of its ``engine.step`` calls (H may
+    be 0: empty [B, 0, ...] step fields); ``end``: the engine state after the last step (first
+    collision, party hit). ``rows``: the batch rows to keep (e.g. ``slice(b, b + 1)``: one
+    drive of a batch); ``contacts``: ``engine.contacts(end)`` where already computed (full
+    batch); ``invalid``: the planner's failure flags of the kept rows (None: all False).
+    """
+    contact, at_fault = contacts if contacts is not None else engine.contacts(end)
+    states = torch.stack([s[rows] for s in agent_state], 2)
+    b = states.shape[0]
+
+    def seq(name: str, empty: torch.Tensor) -> torch.Tensor:
+        return torch.stack([getattr(i, name)[rows] for i in steps], 1) if steps else empty
+
+    flags = torch.zeros(b, 0, dtype=torch.bool)
     return Rollout(
-        ego=torch.stack(ego, 1),
-        ego_action=torch.stack(actions, 1),
-        agent_state=torch.stack(agents, 2),
-        agent_valid=torch.stack(valid, 2),
-        collision=torch.stack(collisions, 1),
-        offroad=torch.stack(offroads, 1),
-        off_map=torch.stack(off_maps, 1),
-        first_collision=state.first_collision,
-        collided_with=state.collided_with,
-        contact=contact,
-        at_fault=at_fault,
-        invalid=planner_invalid(planner, state.first_collision),
+        ego=states[:, 0],
+        ego_action=seq("action", torch.zeros(b, 0, 2)),
+        agent_state=states,
+        agent_valid=torch.stack([v[rows] for v in agent_valid], 2),
+        collision=seq("collision", flags),
+        offroad=seq("offroad", flags),
+        off_map=seq("off_map", flags),
+        first_collision=end.first_collision[rows],
+        collided_with=end.collided_with[rows],
+        contact=contact[rows],
+        at_fault=at_fault[rows],
+        invalid=invalid,
     )
 
 

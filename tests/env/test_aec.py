@@ -5,12 +5,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 from pettingzoo.test import api_test, seed_test
 
 from marl_edit.edits.action import NUM_PARAMS, from_dict
 from marl_edit.env import EditorCore, EditPlannerAEC, EnvConfig, PlannerPolicy, aec_env, load_pool
-from marl_edit.env.aec import EDITOR, PLANNER, DriveReward, drive_reward
+from marl_edit.env.aec import EDITOR, PLANNER
 from marl_edit.planners import IDMPlanner
 
 NGSIM_TRAIN = Path("/work/shared/data/commonroad-ngsim/train")
@@ -71,6 +70,7 @@ def test_spaces_are_the_same_objects_and_the_core_is_one_env_without_rollout(hig
         assert env.observation_space(agent) is env.observation_space(agent)
         assert env.action_space(agent) is env.action_space(agent)
     assert env.core.num_envs == 1 and not env.config.reward.use_collision
+    assert env.core.planner is None  # the drive is the env's own: no planner in the core
     assert env.user_config.reward.use_collision
     planner_box = env.action_space(PLANNER)
     assert planner_box.shape == (2,) and np.allclose(planner_box.high, [5.0, np.pi / 4])
@@ -141,18 +141,6 @@ def test_malformed_editor_action_is_a_rejected_edit_and_bad_planner_action_raise
         env.step(np.array([np.nan, 0.0]))
     env.step(np.array([100.0, -100.0]))  # clipped to the Box
     assert env.infos[PLANNER]["step"] == 1
-
-
-def test_drive_reward_is_highway_env_normalised_speed_reward_times_on_road():
-    cfg = DriveReward()
-    crashed = torch.tensor([False, True, False, False])
-    speed = torch.tensor([25.0, 25.0, 40.0, 25.0])
-    on_road = torch.tensor([True, True, True, False])
-    r, terms = drive_reward(crashed, speed, on_road, cfg)
-    # lmap(-1 * crashed + 0.4 * clip((v - 20) / 10, 0, 1), [-1, 0.4], [0, 1]) * on_road
-    expected = torch.tensor([(1 + 0.2) / 1.4, 0.2 / 1.4, 1.0, 0.0])
-    assert torch.allclose(r, expected)
-    assert torch.equal(terms["collision"], torch.tensor([0.0, -1.0, 0.0, 0.0]))
 
 
 def test_consecutive_episodes_reset_without_seed_continue_the_core_generator(highway_pool):

@@ -1,5 +1,6 @@
 """The batched editing core: determinism, rewards, episode ends, auto-reset, real-data pools."""
 
+import dataclasses
 from pathlib import Path
 
 import pytest
@@ -10,6 +11,7 @@ from marl_edit.edits.action import NUM_PARAMS, HybridAction, from_flat
 from marl_edit.edits.base import Op, Reason
 from marl_edit.edits.log import replay
 from marl_edit.env import EditorCore, EnvConfig, PoolKind, PoolSpec, RewardConfig, load_pool
+from marl_edit.errors import InputError
 from marl_edit.planners import IDMPlanner
 from marl_edit.risk import AnchorRisk
 from marl_edit.risk import reward as risk_reward
@@ -177,6 +179,24 @@ def test_auto_reset_replaces_only_finished_rows(pool):
     assert same_scenario(core.scenario.index([0, 2]), fresh)
     assert torch.equal(core.n_safe_base, pool.n_safe[core.base_index])
     assert [len(core.logs[b].records) for b in range(4)] == [0, 1, 0, 1]
+
+
+def test_a_core_that_never_drives_needs_no_planner(pool):
+    """Without use_collision (a view that drives the final scenes itself, as the AEC env), the
+    core is built without a planner and steps as one with a planner does; with it, the planner
+    is required."""
+    cfg = EnvConfig(pool="highway", pool_size=8, num_envs=4, seed=3, max_edits=2)
+    with pytest.raises(InputError, match="use_collision"):
+        EditorCore(cfg, pool=pool)
+    off = dataclasses.replace(cfg, reward=RewardConfig(use_collision=False))
+    bare, driven = EditorCore(off, pool=pool), EditorCore(off, IDMPlanner(), pool=pool)
+    assert bare.planner is None
+    g = torch.Generator().manual_seed(5)
+    for _ in range(4):
+        act = from_flat(random_flat(g, 4, 32), 32)
+        a, b = bare.step(act), driven.step(act)
+        assert torch.equal(a.reward, b.reward) and torch.equal(a.done, b.done)
+        assert a.final_rollout is None and b.final_rollout is None
 
 
 def test_scenarios_stay_valid_over_100_random_steps(pool):

@@ -20,7 +20,7 @@ from marl_edit.env import (
     ScenarioBuffer,
     load_pool,
 )
-from marl_edit.env.aec import MAX_ACCEL, MAX_STEER
+from marl_edit.env.drive import MAX_ACCEL, MAX_STEER
 from marl_edit.env.planner_vec_env import KINEMATICS_KEY, OBS_GROUPS, POLICY_GROUP
 from marl_edit.errors import InputError
 from marl_edit.planners import IDMPlanner

@@ -11,7 +11,8 @@ import pytest
 import torch
 
 from marl_edit.cli import main
-from marl_edit.jobs import cotrain, editor_weights
+from marl_edit.jobs import cotrain
+from marl_edit.models import editor_weights
 from marl_edit.planners import ppo
 from marl_edit.scenario import io as scenario_io
 
@@ -96,16 +97,21 @@ def test_bad_value_is_one_line_naming_the_field(tmp_path, capsys):
 
 
 def test_mixed_planner_env_concatenates_its_envs():
-    from marl_edit.jobs import pretrain_planner_ppo
+    from marl_edit.env.mixed import MixedPlannerEnv
+    from marl_edit.training.planner import highway_planner_env
 
-    cfg = pretrain_planner_ppo.Config(num_envs=2, pool_size=2, horizon=20)
-    a, b = (
-        pretrain_planner_ppo.build_env(cfg),
-        pretrain_planner_ppo.build_env(
-            pretrain_planner_ppo.Config(num_envs=3, pool_size=2, horizon=10, seed=1)
-        ),
-    )
-    env = cotrain.MixedPlannerEnv([a, b])
+    def planner_env(num_envs, horizon, seed):
+        return highway_planner_env(
+            ("highway-v0",),
+            pool_size=2,
+            pool_seed=100_000,
+            num_envs=num_envs,
+            horizon=horizon,
+            decision_period=10,
+            seed=seed,
+        )
+
+    env = MixedPlannerEnv([planner_env(2, 20, 0), planner_env(3, 10, 1)])
     assert env.num_envs == 5 and env.max_episode_length == 20
     obs = env.reset(seed=4)
     assert obs["policy"].shape[0] == 5

@@ -9,8 +9,10 @@ import torch
 from marl_edit.cli import main
 from marl_edit.edits.action import NUM_PARAMS
 from marl_edit.env import EditorVecEnv, EnvConfig, RewardConfig
-from marl_edit.jobs import editor_eval, editor_weights
+from marl_edit.evaluation.editors import editor_statistics
+from marl_edit.models import editor_weights
 from marl_edit.planners import IDMPlanner
+from marl_edit.search import editors
 
 SEEDS = (0, 1, 2)
 EPISODES = 64
@@ -33,13 +35,12 @@ def test_trained_editor_beats_random_on_the_risk_reward(tmp_path, capsys):
                 max_edits=3,
                 seed=100 + seed,  # evaluation episodes: other draws than training's
                 reward=RewardConfig(use_collision=False, use_plausibility=False),
+                keep_logs=True,
             )
             env = EditorVecEnv(cfg, IDMPlanner())
             actor, _ = editor_weights.load_actor(out / "editor.pt", env.get_observations())
-            a = editor_eval.evaluate(env, editor_eval.actor_editor(actor), EPISODES, 100 + seed)
-            r = editor_eval.evaluate(
-                env, editor_eval.random_editor(NUM_PARAMS), EPISODES, 100 + seed
-            )
+            a = editor_statistics(env, editors.actor_editor(actor), EPISODES, 100 + seed)
+            r = editor_statistics(env, editors.random_editor(NUM_PARAMS), EPISODES, 100 + seed)
             trained.append(a["mean_risk"])
             random.append(r["mean_risk"])
     finally:

@@ -9,7 +9,10 @@ import pytest
 
 from marl_edit.cli import main
 from marl_edit.config import ConfigError
+from marl_edit.evaluation import cells as eval_cells
+from marl_edit.evaluation import comparison, fingerprints, measure, tables
 from marl_edit.jobs import evaluate
+from marl_edit.report import eval as eval_report
 
 CI = str(Path(__file__).resolve().parents[2] / "configs" / "eval_ci.yaml")
 
@@ -41,7 +44,7 @@ def test_eval_ci_writes_every_file_and_every_cell_has_numbers(ci_run):
         assert c["l2_il"] is None or (isinstance(c["l2_il"], float) and c["l2_il"] >= 0), name
         assert all(isinstance(v, float) for v in c["jsd"].values()), name
         assert 1 <= c["rollouts"] <= limit, name  # measured, within the budget
-        if c["method"] in evaluate.EDITOR_METHODS:
+        if c["method"] in comparison.EDITOR_METHODS:
             assert c["rollouts"] == limit  # one episode per rollout, budget episodes per base
         assert len(c["budget_curve"]) == cfg.budget
         assert c["budget_curve"] == sorted(c["budget_curve"])  # found-so-far never drops
@@ -160,11 +163,11 @@ def test_a_cell_another_process_finished_meanwhile_is_read_not_rerun(ci_run, tmp
     (out / "cells").mkdir(parents=True)
     cfg = evaluate.Config(**{**_yaml(CI), "out": str(out)})
     key = ("highway", "idm", "random", 0)
-    ctx = evaluate._Context(cfg)
-    shared, deps = evaluate.fingerprints(ctx, [key])
-    name = evaluate.cell_name(*key)
+    ctx = comparison.Context(cfg)
+    shared, deps = fingerprints.fingerprints(ctx, [key])
+    name = eval_cells.cell_name(*key)
     shutil.copy(ci_run / "cells" / f"{name}.json", out / "cells" / f"{name}.json")
-    got = evaluate._run_cell(ctx, key, out, shared, deps[key])
+    got = eval_cells.run_cell(ctx, key, out, shared, deps[key])
     assert got == _cells(ci_run)[name]  # the other process's cell, wall_s and all
     assert not (out / "suites").exists()  # nothing was searched
 
@@ -261,17 +264,17 @@ def test_the_l2_counts_only_the_vehicles_a_method_changed():
     ]
     bases = Scenario.stack(rows)
     il = default().model
-    same = evaluate.edited_agents_l2(il, bases, bases)
+    same = measure.edited_agents_l2(il, bases, bases)
     assert torch.isnan(same).all()
     xy = bases.agent_xy.clone()
     xy[1, 1, 11:, 1] += 1.5
-    one = evaluate.edited_agents_l2(il, bases, bases.replace(agent_xy=xy))
+    one = measure.edited_agents_l2(il, bases, bases.replace(agent_xy=xy))
     assert torch.isnan(one[[0, 2]]).all() and torch.isfinite(one[1]) and one[1] > 0
     valid = bases.agent_valid.clone()
     valid[2, 1, 11:] = False  # a car that leaves: its validity changed, but it is gone after now
-    gone = evaluate.edited_agents_l2(il, bases, bases.replace(agent_valid=valid))
+    gone = measure.edited_agents_l2(il, bases, bases.replace(agent_valid=valid))
     assert torch.isnan(gone[2])  # no valid step in the horizon to measure
-    every = evaluate.edited_agents_l2(il, bases, bases, every_vehicle=True)
+    every = measure.edited_agents_l2(il, bases, bases, every_vehicle=True)
     assert torch.isfinite(every).all()
 
 
@@ -306,9 +309,9 @@ def test_a_stale_cell_is_rerun_not_reused(ci_run, tmp_path, monkeypatch):
 
     out = tmp_path / "stale"
     shutil.copytree(ci_run, out)
-    name = evaluate.cell_name("highway", "idm", "random", 0)
+    name = eval_cells.cell_name("highway", "idm", "random", 0)
     before = _cells(out)[name]
-    assert before["depends"]["source"] == evaluate.source_digest()
+    assert before["depends"]["source"] == fingerprints.source_digest()
     monkeypatch.setattr(evaluate, "source_digest", lambda: "another source")
     args = ["eval", "--config", CI, f"out={out}", "methods=[random]", "--json"]
     assert main(args) == 0
@@ -341,7 +344,7 @@ def test_a_changed_plugin_planner_file_reruns_only_its_cells(tmp_path):
     assert main([*args, f"planners=[idm, '{spec}']"]) == 0
     table = json.loads((out / "table.json").read_text())
     assert table["resumed_cells"] == 1 and table["stale_cells"] == []
-    plug_cell = evaluate.cell_name("highway", spec, "random", 0)
+    plug_cell = eval_cells.cell_name("highway", spec, "random", 0)
     first = _cells(out)[plug_cell]
     assert first["depends"]["planner"]["file"] is not None
     plug.write_text(plug.read_text() + "# retrained\n")
@@ -358,13 +361,13 @@ def test_the_paper_budget_gives_advsim_two_generations_and_the_table_says_so(ci_
     """At the paper's budget AdvSim's default population (8) bought one generation; the eval
     cuts it to 4 x 2. Each advsim cell records population and generations; table.md states
     them, and says so when a budget of 1 buys only one."""
-    from marl_edit.baselines import advsim
+    from marl_edit.search import advsim
 
     paper = _yaml(str(Path(CI).with_name("eval_paper.yaml")))
     default = advsim.AdvSimConfig().population
     assert advsim.split_budget(paper["budget"], default)[1] == 1  # before: one generation
     cfg = evaluate.Config(**{k: v for k, v in _yaml(CI).items() if k != "out"})
-    _, config = evaluate.baseline_config(
+    _, config = comparison.baseline_config(
         dataclasses.replace(cfg, budget=paper["budget"]), "highway", "idm", "advsim"
     )
     assert advsim.split_budget(paper["budget"], config.population) == (4, 2)
@@ -386,7 +389,7 @@ def test_the_rate_intervals_are_over_bases_not_bases_times_seeds(ci_run):
     of 1.5 of 2 bases (not of 3 of 4 finals); the average pools the bases of both blocks."""
     from marl_edit.metrics import wilson_interval
 
-    ref = _cells(ci_run)[evaluate.cell_name("highway", "idm", "random", 0)]
+    ref = _cells(ci_run)[eval_cells.cell_name("highway", "idm", "random", 0)]
 
     def cell(s, seed, flags):
         return {
@@ -416,7 +419,7 @@ def test_the_rate_intervals_are_over_bases_not_bases_times_seeds(ci_run):
         ("highway|idm", "merge|idm"),
         {"at_fault_rate": 0.0, "at_fault": 0, "valid": 2, "collision_rate": 0.0},
     )
-    t = evaluate.tables(cfg, cells, base)
+    t = tables.tables(cfg, cells, base)
     r = t["blocks"]["highway|idm"]["methods"]["random"]
     assert r["at_fault"]["pooled"] == 0.75 and (r["bases"], r["finals"]) == (2, 4)
     want = [round(x, 6) for x in wilson_interval(1.5, 2)]
@@ -425,7 +428,7 @@ def test_the_rate_intervals_are_over_bases_not_bases_times_seeds(ci_run):
     assert o["at_fault"] == 0.375 and o["bases"] == 4
     assert o["at_fault_ci"] == [round(x, 6) for x in wilson_interval(1.5, 4)]
     assert "over the bases" in t["intervals"]
-    md = evaluate.markdown(t, ("random",))
+    md = eval_report.markdown(t, ("random",))
     lo, hi = (x * 100 for x in want)
     assert (
         f"| random | 75.0 [{lo:.1f}, {hi:.1f}] |" in md and "Wilson interval over the bases" in md
@@ -437,10 +440,10 @@ def _agent_only_checkpoint(path: Path) -> Path:
     env config (the actor's meta head is masked by the env's operations; no training)."""
     import torch
 
-    from marl_edit.jobs import editor_weights
-    from marl_edit.jobs.generate import default_checkpoint
+    from marl_edit.models import editor_weights
+    from marl_edit.search.editors import SHIPPED_EDITOR
 
-    ck = editor_weights.load(default_checkpoint())
+    ck = editor_weights.load(SHIPPED_EDITOR)
     ck["env"]["edits"]["enabled"] = [0, 1, 2, 4]  # Perturb, AddAgent, Reconfigure, Terminate
     torch.save(ck, path)
     return path
@@ -462,7 +465,7 @@ def test_the_agent_only_rows_run_like_for_like(tmp_path, capsys):
         "--json",
     ]
     assert main(args) == 0  # without the checkpoint: random-agents in the editor's env
-    alone = _cells(out)[evaluate.cell_name("highway", "idm", "random-agents", 0)]
+    alone = _cells(out)[eval_cells.cell_name("highway", "idm", "random-agents", 0)]
     assert main([*args, f"agent_editor_checkpoint={ck}"]) == 0
     table = json.loads((out / "table.json").read_text())
     cells = {c["method"]: c for c in _cells(out).values()}
@@ -483,7 +486,7 @@ def test_the_agent_only_rows_run_like_for_like(tmp_path, capsys):
     assert "| editor-agents |" in md and "- editor-agents vs random-agents (agent edits only)" in md
     assert md.index("| editor-agents |") < md.index("| random-agents |")
     # an editor that places regions is not an agent-only editor: one error naming the field
-    from marl_edit.jobs.generate import default_checkpoint
+    from marl_edit.search.editors import SHIPPED_EDITOR
 
     capsys.readouterr()
     bad = [
@@ -491,7 +494,7 @@ def test_the_agent_only_rows_run_like_for_like(tmp_path, capsys):
         "--config",
         CI,
         f"out={tmp_path / 'bad'}",
-        f"agent_editor_checkpoint={default_checkpoint()}",
+        f"agent_editor_checkpoint={SHIPPED_EDITOR}",
     ]
     assert main(bad) == 2
     err = capsys.readouterr().err.strip().splitlines()
@@ -518,10 +521,10 @@ def test_measure_counts_the_failures_that_hit_a_region():
 
     import torch
 
-    from marl_edit.baselines.common import SearchResult, drive
     from marl_edit.env import EnvConfig, load_pool
     from marl_edit.planners import IDMPlanner
     from marl_edit.planners.imitation import default
+    from marl_edit.search.common import SearchResult, drive
 
     env = EnvConfig(pool="highway", pool_size=4, pool_seed=1000)
     pool = load_pool(env)
@@ -546,7 +549,7 @@ def test_measure_counts_the_failures_that_hit_a_region():
         objective=torch.zeros(4, dtype=torch.float64),
         best_so_far=torch.zeros(4, 1, dtype=torch.bool),
     )
-    c = evaluate.measure(bases, res, default().model)
+    c = measure.measure_cell(bases, res, default().model)
     assert c["infeasible"] == 0
     assert (c["at_fault_n"], c["collision_n"]) == (2, 3)
     assert c["at_fault_per_base"] == [1, 1, 0, 0] and c["collision_per_base"] == [1, 1, 1, 0]

@@ -11,7 +11,7 @@ import torch
 from marl_edit.cli import main
 from marl_edit.edits.log import EditLog, replay
 from marl_edit.env import EnvConfig, load_pool
-from marl_edit.jobs import editor_weights
+from marl_edit.models import editor_weights
 from marl_edit.record import read_recording
 from marl_edit.scenario import io as scenario_io
 from marl_edit.scenario.scenario import FIELDS

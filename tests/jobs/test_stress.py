@@ -19,13 +19,7 @@ PNG = b"\x89PNG\r\n\x1a\n"
 SPEEDING = f"{PLUGINS / 'speeding.py'}:Speeding"
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """Small runs on one CPU thread (the machine's other cores are busy)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")  # tests/jobs/conftest.py
 
 
 def stress(out, *extra):
@@ -318,7 +312,7 @@ def test_failure_breakdown_agrees_with_the_rows_and_the_suite(run_constant):
 
     from safetensors.torch import load_file
 
-    from marl_edit.jobs.stress import EDIT_OPS, HIT_KINDS
+    from marl_edit.evaluation.measure import EDIT_OPS, HIT_KINDS
 
     s = json.loads((run_constant / "report.json").read_text())
     rows, f = s["episode_rows"], s["failures"]
@@ -390,7 +384,7 @@ def test_hit_kinds_of_a_hand_edited_scene():
     car as logged (its padding aside) is not; a region added is an edited one."""
     from marl_edit.edits.base import Op
     from marl_edit.edits.log import EditLog, EditRecord
-    from marl_edit.jobs.stress import failure_breakdown, hit_object
+    from marl_edit.evaluation.measure import failure_breakdown, hit_object
     from marl_edit.sources.synthetic import AgentSpec, make_scenario
 
     cars = [AgentSpec(x=10.0 * i, y=4.0 * (i % 2), speed=20.0) for i in range(4)]

@@ -11,7 +11,6 @@ import json
 from pathlib import Path
 
 import pytest
-import torch
 
 from marl_edit.cli import main
 from marl_edit.config.loader import build
@@ -23,12 +22,7 @@ PLUGINS = Path(__file__).resolve().parents[1] / "planners" / "plugins"
 SPEEDING = f"{PLUGINS / 'speeding.py'}:Speeding"
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")  # tests/jobs/conftest.py
 
 
 def gate_violations(out: Path) -> tuple[int, int, list[str]]:

@@ -8,7 +8,8 @@ import torch
 
 from marl_edit.cli import JOBS, main
 from marl_edit.config import load_config
-from marl_edit.jobs import editor_weights, train
+from marl_edit.jobs import train
+from marl_edit.models import editor_weights
 
 CI = "configs/editor_ci.yaml"
 
@@ -114,9 +115,9 @@ def test_slim_copy_keeps_only_the_actor_and_still_drives_generate(tmp_path, caps
 
 
 def test_shipped_editor_loads_when_present(capsys):
-    from marl_edit.jobs.generate import default_checkpoint
+    from marl_edit.search.editors import SHIPPED_EDITOR
 
-    path = default_checkpoint()
+    path = SHIPPED_EDITOR
     assert path.is_file(), f"the package ships {path}"
     ck = editor_weights.load(path)
     assert path.stat().st_size < 5_000_000 and ck["planner"] == "idm"

@@ -5,8 +5,9 @@ import torch
 
 from marl_edit.planners import ActionKind, IDMPlanner
 from marl_edit.scenario import Scenario
+from marl_edit.sim import engine
 from marl_edit.sim.controllers import MetaAction
-from marl_edit.sim.rollout import rollout
+from marl_edit.sim.rollout import rollout, stack_rollout
 from marl_edit.sources.synthetic import AgentSpec, make_scenario, straight_road
 
 
@@ -156,3 +157,29 @@ def test_driving_past_an_open_map_end_is_off_the_map_not_off_road():
         back.replace(lane_open=torch.tensor([[[True, False]]])), ConstantPlanner((0.0, 0.0))
     )
     assert b.left_map.item() and not b.went_offroad.item()
+
+
+def test_a_drive_stepped_by_hand_stacks_into_the_rollout_of_its_rows():
+    """``stack_rollout`` of hand-stepped records: the whole batch is ``rollout``'s; ``rows``
+    keeps one row; no steps gives empty step fields."""
+    scs = [make_scenario([AgentSpec(0.0, 4.0, speed=v), AgentSpec(30.0, 4.0)]) for v in (10.0, 2.0)]
+    batch = Scenario.stack(scs)
+    planner = ConstantPlanner((0.0, 0.0))
+    ref = rollout(batch, planner, horizon=30)
+    state = engine.reset(batch, engine.SimConfig(), horizon=30)
+    planner.reset(state.scenario, state.geometry)
+    states, valid, steps = [state.agent_state], [state.agent_valid], []
+    for _ in range(30):
+        state, info = engine.step(state, planner.act(engine.observe(state)))
+        states.append(state.agent_state)
+        valid.append(state.agent_valid)
+        steps.append(info)
+    whole = stack_rollout(states, valid, steps, state)
+    one = stack_rollout(states, valid, steps, state, rows=slice(1, 2))
+    for name in ("ego", "ego_action", "agent_state", "collision", "first_collision", "at_fault"):
+        assert torch.equal(getattr(whole, name), getattr(ref, name)), name
+        assert torch.equal(getattr(one, name), getattr(ref, name)[1:2]), name
+    assert ref.collided.tolist() == [True, False]
+    empty = stack_rollout(states[:1], valid[:1], [], engine.reset(batch, engine.SimConfig()))
+    assert empty.ego.shape == (2, 1, 4) and empty.collision.shape == (2, 0)
+    assert empty.ego_action.shape == (2, 0, 2) and not empty.collided.any()

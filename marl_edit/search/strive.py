@@ -4,7 +4,7 @@ latent codes of a learned traffic model, through a differentiable proxy of the p
 an adversary collides with the AV while the scene stays plausible.
 
 Space. Per base row the ``k_adversaries`` vehicles nearest the AV at t_now
-(:func:`~marl_edit.baselines.common.nearest_vehicles`); each one's future (steps > t_now) is the
+(:func:`~marl_edit.search.common.nearest_vehicles`); each one's future (steps > t_now) is the
 shipped CVAE's decoding of a standard-normal latent eps_z [Z] (:mod:`marl_edit.edits.latent`:
 z = mu_p + sigma_p eps_z, decoder mean, eps_d = 0), its history kept. A candidate is eps
 [K, Z]; its scenario is always rebuilt from the base by K latent edits (never accumulated), so the
@@ -13,7 +13,7 @@ with float32 values of eps (the search rounds eps to float32 after every update)
 
 Planner proxy. STRIVE fits the ego's latent to the planner's output and holds it fixed while it
 optimises the others. Here round r drives the real planner once on the current candidate
-(:func:`~marl_edit.baselines.common.drive`, the rollout the budget counts). With ``proxy =
+(:func:`~marl_edit.search.common.drive`, the rollout the budget counts). With ``proxy =
 "drive"`` its AV trajectory p^AV_t (t = t_now + 1 .. t_now + n, with its yaws) is the proxy:
 the AV does not react within a round, only from one round to the next. With ``proxy = "il"``
 the AV inside the loss is driven by the imitation planner's model (:func:`il_av_poses`: it
@@ -57,7 +57,7 @@ Budget. Rounds = ``budget``; each round is exactly one rollout of each active ro
 round drives eps_0 ~ N(0, init_std^2 I) drawn from the seed, near the prior mean eps = 0). With
 ``stop_on_collision`` a row stops after its first at-fault collision. The final per row: its
 first at-fault collision, else the round with the smallest
-:func:`~marl_edit.baselines.common.closest_gap`; ``objective`` is that gap [m].
+:func:`~marl_edit.search.common.closest_gap`; ``objective`` is that gap [m].
 
 Faithful to the paper: optimisation of a learned generative model's latents by gradient descent,
 the adversarial / collision / off-road / prior terms, the planner held fixed as a non-reactive
@@ -94,14 +94,6 @@ from collections.abc import Sequence
 
 import torch
 
-from marl_edit.baselines.common import (
-    SearchResult,
-    best_so_far,
-    check_budget,
-    closest_gap,
-    drive,
-    nearest_vehicles,
-)
 from marl_edit.config import ConfigError
 from marl_edit.config.fields import check_int, check_number
 from marl_edit.edits import latent
@@ -117,6 +109,15 @@ from marl_edit.planners import imitation
 from marl_edit.planners.imitation import ILModel, logged_history, scene_obs
 from marl_edit.plausibility.cvae import CVAE
 from marl_edit.scenario import Scenario
+from marl_edit.search.common import (
+    SearchResult,
+    best_so_far,
+    check_budget,
+    closest_gap,
+    drive,
+    nearest_vehicles,
+    worst_of_budget,
+)
 from marl_edit.sim.planner import Planner
 from marl_edit.sim.rollout import Rollout
 from marl_edit.sim.traffic import TrafficMode
@@ -514,7 +515,7 @@ class StriveTrace:
     round)."""
 
     gap: torch.Tensor
-    """:func:`~marl_edit.baselines.common.closest_gap` of the round's drive (WORST_GAP if
+    """:func:`~marl_edit.search.common.closest_gap` of the round's drive (WORST_GAP if
     invalid) [m], float64."""
     adv_before: torch.Tensor
     """L_adv at the round's eps against its drive's proxy [m], float64."""
@@ -596,8 +597,10 @@ def search_with_trace(
         gap = torch.where(out.invalid | ~torch.isfinite(gap), torch.full_like(gap, WORST_GAP), gap)
         hits[rows, r], used[rows], trace.gap[rows, r] = hit, used[rows] + 1, gap
 
-        # The row's answer so far: its first at-fault hit, else its smallest gap.
-        better = ~best_hit[rows] & (hit | (gap < best_gap[rows]))
+        # The row's answer so far: its first at-fault hit, else its smallest gap (the rule
+        # of worst_of_budget, folded: the answer so far is try 0, this round try 1).
+        pair = torch.stack([best_hit[rows], hit], 1), torch.stack([best_gap[rows], gap], 1)
+        better = worst_of_budget(*pair) == 1
         upd = rows[better]
         best_eps[upd], best_acc[upd], best_reason[upd] = eps[upd], accepted[upd], reason[upd]
         best_gap[upd], best_hit[upd] = gap[better], hit[better]

@@ -9,8 +9,6 @@ import functools
 import pytest
 import torch
 
-from marl_edit.baselines import bo
-from marl_edit.baselines.common import drive, nearest_vehicles, perturb_agents
 from marl_edit.config import ConfigError
 from marl_edit.edits.apply import EditConfig
 from marl_edit.edits.base import Op
@@ -20,6 +18,8 @@ from marl_edit.errors import InputError
 from marl_edit.planners.idm import IDMPlanner
 from marl_edit.planners.plugin import CheckedPlanner
 from marl_edit.scenario.scenario import FIELDS
+from marl_edit.search import bo
+from marl_edit.search.common import drive, nearest_vehicles, perturb_agents
 from marl_edit.sim.planner import ActionKind
 from marl_edit.sim.traffic import TrafficMode
 

@@ -9,8 +9,6 @@ import math
 import pytest
 import torch
 
-from marl_edit.baselines import advsim as A
-from marl_edit.baselines import common as C
 from marl_edit.config import ConfigError
 from marl_edit.edits.log import replay
 from marl_edit.env.config import EnvConfig
@@ -18,6 +16,8 @@ from marl_edit.env.pool import load_pool
 from marl_edit.errors import InputError
 from marl_edit.planners import IDMPlanner
 from marl_edit.planners.plugin import CheckedPlanner
+from marl_edit.search import advsim as A
+from marl_edit.search import common as C
 from marl_edit.sim.traffic import TrafficMode
 from marl_edit.testing.planners import NaNPlanner
 

@@ -1,18 +1,18 @@
 """AdvSim (Wang et al., CVPR 2021): perturb nearby actors' trajectories through a kinematic
 bicycle and search the perturbation with a black-box optimiser against an adversarial cost.
 
-Method. The K actors nearest the AV at t_now (:func:`~marl_edit.baselines.common.nearest_vehicles`)
+Method. The K actors nearest the AV at t_now (:func:`~marl_edit.search.common.nearest_vehicles`)
 are each bent by the project's PerturbAgent (:mod:`marl_edit.edits.perturb`: acceleration and
 front-wheel angle offsets at 3 knots, integrated through the kinematic bicycle and clamped to the
 kinematic limits, so every candidate is physically plausible; an edit whose box leaves the road
 is rejected and its actor keeps its log). A candidate is the K x 6 parameters in [-1, 1]
-(D = 6 K); each costs one closed-loop planner rollout (:func:`~marl_edit.baselines.common.drive`).
+(D = 6 K); each costs one closed-loop planner rollout (:func:`~marl_edit.search.common.drive`).
 
 Cost of a candidate (lower = more adversarial; float64):
 
     cost = gap - w_collision hit + w_actor_collision n_actor + w_deviation dev + w_rejected n_rej
 
-- ``gap``: :func:`~marl_edit.baselines.common.closest_gap` of the drive between the AV and the
+- ``gap``: :func:`~marl_edit.search.common.closest_gap` of the drive between the AV and the
   perturbed actors [m] (AdvSim's closeness term; restricted to the actors the search moves, so
   it responds to every candidate even where an untouched car is the closest);
 - ``hit``: the AV had an at-fault collision (AdvSim's collision term, a bonus);
@@ -73,7 +73,14 @@ from collections.abc import Sequence
 
 import torch
 
-from marl_edit.baselines.common import (
+from marl_edit.config import ConfigError
+from marl_edit.config.fields import check_in_range, check_int, check_number
+from marl_edit.edits.apply import EditConfig
+from marl_edit.edits.log import EditLog
+from marl_edit.errors import InputError
+from marl_edit.geometry.lanes import LaneGeometry
+from marl_edit.scenario import Scenario
+from marl_edit.search.common import (
     PERTURB_PARAMS,
     SearchResult,
     best_so_far,
@@ -84,13 +91,6 @@ from marl_edit.baselines.common import (
     perturb_agents,
     perturb_edit_config,
 )
-from marl_edit.config import ConfigError
-from marl_edit.config.fields import check_in_range, check_int, check_number
-from marl_edit.edits.apply import EditConfig
-from marl_edit.edits.log import EditLog
-from marl_edit.errors import InputError
-from marl_edit.geometry.lanes import LaneGeometry
-from marl_edit.scenario import Scenario
 from marl_edit.sim.collision import overlap_with
 from marl_edit.sim.planner import Planner
 from marl_edit.sim.rollout import Rollout

@@ -24,7 +24,7 @@ checks as the editor's and replay from the log.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import torch
 
@@ -62,6 +62,28 @@ class SearchResult:
     best_so_far: torch.Tensor
     """[B, R] bool: an at-fault collision found within the first r + 1 rollouts (the budget
     curve); columns past a row's ``rollouts`` repeat its last value."""
+
+
+@dataclasses.dataclass(frozen=True)
+class SearchProblem:
+    """What every search method gets (the module docstring's contract)."""
+
+    bases: Scenario
+    """B base scenarios. Shape: [B, N, T, ...]."""
+    geometry: LaneGeometry | None
+    """Their lane segments (None: built from the scenarios by the edits)."""
+    planner: Planner
+    """The frozen planner under test."""
+    budget: int
+    """Planner rollouts per base scenario."""
+    seed: int
+    """Every random draw of the method."""
+    traffic: TrafficMode
+    """How the other agents drive in a rollout."""
+    edits: EditConfig | None = None
+    """The project EditConfig the method starts from (its logs replay with the method's own)."""
+    base_ids: Sequence[str] | None = None
+    """[B] the bases' names in the edit logs (None: the scenarios' ids, else row numbers)."""
 
 
 Search = Callable[..., SearchResult]
@@ -173,3 +195,33 @@ def perturb_agents(
 def best_so_far(hits: torch.Tensor) -> torch.Tensor:
     """[B, R] running OR of per-rollout at-fault hits [B, R] (bool)."""
     return hits.to(torch.long).cummax(dim=1).values.bool()
+
+
+def worst_of_budget(fault: torch.Tensor, gap: torch.Tensor) -> torch.Tensor:
+    """[B] long: per row, the try to keep of its R tries, the worst for the planner: the first
+    at-fault collision, else the smallest gap (the first of equal ones).
+
+    ``fault`` [B, R] bool: try r of row b had an at-fault collision; ``gap`` [B, R] float: its
+    :func:`closest_gap` [m]. An inf gap (no neighbour: no contact information) ranks after every
+    finite gap; a NaN gap (nothing measured) after inf, so it is never kept over a number, and
+    a row of NaN only keeps try 0::
+
+        pick_b = min {r : fault_br}                       if some try of row b is at fault
+               = min argmin_r gap_br, NaN above +inf      else
+    """
+    if fault.dtype != torch.bool or fault.dim() != 2 or fault.shape[1] < 1:
+        raise InputError(
+            f"worst_of_budget: fault must be [B, R >= 1] bool, got {tuple(fault.shape)} "
+            f"{fault.dtype}"
+        )
+    if gap.shape != fault.shape or not gap.is_floating_point():
+        raise InputError(
+            f"worst_of_budget: gap must be a float tensor shaped like fault "
+            f"{tuple(fault.shape)}, got {tuple(gap.shape)} {gap.dtype}"
+        )
+    first_fault = fault.to(torch.long).argmax(1)  # argmax gives the first of equal maxima
+    nan = gap.isnan()
+    key = torch.where(nan, torch.full_like(gap, float("inf")), gap)
+    least = (key == key.amin(1, keepdim=True)) & ~nan  # a NaN never ties a real inf
+    smallest = torch.where(least.any(1), least.to(torch.long).argmax(1), 0)
+    return torch.where(fault.any(1), first_fault, smallest)

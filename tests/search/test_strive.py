@@ -10,8 +10,6 @@ import json
 import pytest
 import torch
 
-from marl_edit.baselines import common as C
-from marl_edit.baselines import strive as S
 from marl_edit.config import ConfigError
 from marl_edit.edits import latent
 from marl_edit.edits.base import Reason
@@ -22,6 +20,8 @@ from marl_edit.env.pool import load_pool
 from marl_edit.errors import InputError
 from marl_edit.planners import IDMPlanner
 from marl_edit.planners.plugin import CheckedPlanner
+from marl_edit.search import common as C
+from marl_edit.search import strive as S
 from marl_edit.sim.traffic import TrafficMode
 from marl_edit.testing.planners import NaNPlanner
 

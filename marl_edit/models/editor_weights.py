@@ -25,7 +25,7 @@ from marl_edit.config import ConfigError, to_dict
 from marl_edit.config.fields import check_int
 from marl_edit.errors import MarlEditError
 from marl_edit.files import FileFormatError, atomic_torch_save, check_header, load_torch
-from marl_edit.models.vectornet import VectorNetConfig
+from marl_edit.models.vectornet import SHIPPED_ENCODER, VectorNetConfig
 
 FORMAT = "marl_edit.editor_checkpoint"
 VERSION = 1
@@ -65,8 +65,6 @@ class PolicyConfig:
         if self.encoder_path is None:
             return None
         if self.encoder_path == "default":
-            from marl_edit.jobs.pretrain_forecast import SHIPPED_ENCODER
-
             return SHIPPED_ENCODER
         return Path(self.encoder_path).expanduser()
 

@@ -60,7 +60,14 @@ from botorch.models import SingleTaskGP
 from botorch.models.transforms import Normalize, Standardize
 from gpytorch.mlls import ExactMarginalLogLikelihood
 
-from marl_edit.baselines.common import (
+from marl_edit.config import ConfigError
+from marl_edit.config.fields import check_in_range, check_int, check_number
+from marl_edit.edits.apply import EditConfig
+from marl_edit.edits.log import EditLog
+from marl_edit.errors import InputError
+from marl_edit.geometry.lanes import LaneGeometry
+from marl_edit.scenario import Scenario
+from marl_edit.search.common import (
     PERTURB_PARAMS,
     SearchResult,
     best_so_far,
@@ -71,13 +78,6 @@ from marl_edit.baselines.common import (
     perturb_agents,
     perturb_edit_config,
 )
-from marl_edit.config import ConfigError
-from marl_edit.config.fields import check_in_range, check_int, check_number
-from marl_edit.edits.apply import EditConfig
-from marl_edit.edits.log import EditLog
-from marl_edit.errors import InputError
-from marl_edit.geometry.lanes import LaneGeometry
-from marl_edit.scenario import Scenario
 from marl_edit.sim.planner import Planner
 from marl_edit.sim.rollout import Rollout
 from marl_edit.sim.traffic import TrafficMode

@@ -1,0 +1,257 @@
+"""Running an evaluation's cells: each cell (set, planner, method, seed) searched, measured and
+written atomically (``cells/<name>.json`` last, its suite folder first), resumed from the cells a
+folder holds, stale ones rerun, in this process or in ``jobs`` worker processes."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+from marl_edit.config import ConfigError, to_dict
+from marl_edit.evaluation.comparison import (
+    EDITOR_METHODS,
+    FORMAT,
+    VERSION,
+    ComparisonConfig,
+    Context,
+    base_rate,
+    op_names,
+    search_cell,
+)
+from marl_edit.evaluation.fingerprints import changed_dependencies, fingerprints, shared_digest
+from marl_edit.evaluation.measure import measure_cell
+from marl_edit.record.policy import sanitise
+
+
+def cell_name(set_spec: str, planner: str, method: str, seed: int) -> str:
+    return f"{sanitise(set_spec)}__{sanitise(planner)}__{sanitise(method)}__s{seed}"
+
+
+def _write_suite(folder: Path, res, edits, env_cfg, pool, planner: str, method: str) -> int:
+    """Each collision of the cell as a replayable suite scenario (:mod:`marl_edit.suite`);
+    returns how many."""
+    from marl_edit import suite
+
+    n = 0
+    env_config = to_dict(dataclasses.replace(env_cfg, edits=edits))
+    drive = res.drive
+    for b in range(res.final.batch_size):
+        if not bool(drive.collided[b]) or bool(drive.invalid[b]):
+            continue
+        log = res.logs[b]
+        info = {
+            "base_id": log.base_id,
+            "pool": str(pool.spec),
+            "base_index": b,
+            "planner": planner,
+            "method": method,
+            "collided": True,
+            "at_fault": bool(drive.at_fault[b]),
+            "first_collision": int(drive.first_collision[b]),
+            "collided_with": int(drive.collided_with[b]),
+            "invalid": False,
+            "env_config": env_config,
+            "traffic": env_cfg.traffic_mode.value,
+        }
+        suite.write(
+            folder, suite.folder_name(b, log.base_id), info, log.to_json(), res.final.index([b])
+        )
+        n += 1
+    return n
+
+
+@dataclasses.dataclass(frozen=True)
+class CellRun:
+    """An evaluation's cells (in ``todo`` order: set, planner, method, seed), its base rates
+    (``"set|planner"`` -> the planner's unedited drives), and how many were resumed / stale."""
+
+    cells: list[dict]
+    base: dict[str, dict]
+    resumed: int
+    stale: list[dict]
+    """Each stale cell rerun: its name and the dependencies that changed."""
+
+
+def check_folder(cfg: ComparisonConfig, out: Path) -> None:
+    """Refuse an ``out`` that holds eval outputs without their cells, or a cell of another
+    evaluation (n_bases, pool_seed or budget differ, or an older cell format): nothing of
+    another run is overwritten."""
+    shared = shared_digest(cfg)
+    cells_dir = out / "cells"
+    made = ("table.json", "table.md", "ablation.md", "bars.png", "budget.png", "histograms.png")
+    if not cells_dir.is_dir() and any((out / f).exists() for f in (*made, "suites")):
+        raise ConfigError(
+            f"out: {out} holds eval outputs without their cells/ (not this job's to overwrite); "
+            "give a new folder"
+        )
+    for f in sorted(cells_dir.glob("*.json")) if cells_dir.is_dir() else []:
+        if read_cell(f).get("shared") != shared:
+            raise ConfigError(
+                f"out: {f} holds a cell of another evaluation (n_bases, pool_seed or budget "
+                "differ, or an older cell format); give a new folder (nothing is overwritten)"
+            )
+
+
+def run_cells(cfg: ComparisonConfig, out: Path) -> CellRun:
+    """Run (or resume) every cell of ``cfg`` into ``out`` (:func:`check_folder` first), then the
+    base rates."""
+    from tqdm import tqdm
+
+    check_folder(cfg, out)
+    cells_dir = out / "cells"
+    set_threads(cfg)
+    ctx = Context(cfg)
+    todo = [
+        (s, p, m, seed)
+        for s in cfg.sets
+        for p in cfg.planners
+        for m in cfg.methods_on(s)
+        for seed in cfg.seeds
+    ]
+    shared, deps = fingerprints(ctx, todo)
+    done, resumed, stale = {}, 0, {}
+    cells_dir.mkdir(parents=True, exist_ok=True)
+    with tqdm(total=len(todo), desc="eval", unit="cell", file=sys.stderr, disable=cfg.quiet) as bar:
+        left = []
+        for key in todo:
+            s, p, m, seed = key
+            path = cells_dir / f"{cell_name(*key)}.json"
+            if not path.is_file():
+                left.append(key)
+                continue
+            got = read_cell(path)
+            if m == "strive" and got.get("proxy") != cfg.strive_proxy(s, p):
+                raise ConfigError(
+                    f"out: {path} was searched with STRIVE's {got.get('proxy')!r} proxy, this "
+                    f"config asks for {cfg.strive_proxy(s, p)!r} (strive_il_proxy_sets); give "
+                    "a new folder (nothing is overwritten)"
+                )
+            if got.get("fingerprint") != deps[key][0]:  # stale: rerun it, never reuse it
+                stale[key] = got
+                left.append(key)
+                continue
+            done[key] = got
+            resumed += 1
+            bar.update()
+        stale_report = [
+            {"cell": cell_name(*k), "changed": changed_dependencies(c.get("depends"), deps[k][1])}
+            for k, c in stale.items()
+        ]
+        replace = {k: c.get("fingerprint") for k, c in stale.items()}
+        if cfg.jobs == 1 or len(left) <= 1:
+            for key in left:
+                bar.set_postfix_str(cell_name(*key))
+                done[key] = run_cell(ctx, key, out, shared, deps[key], replace.get(key))
+                bar.update()
+        else:
+            _run_on_workers(cfg, left, out, shared, deps, replace, done, bar)
+    base = {f"{s}|{p}": base_rate(ctx, s, p) for s in cfg.sets for p in cfg.planners}
+    return CellRun([done[key] for key in todo], base, resumed, stale_report)
+
+
+def _run_on_workers(cfg, left, out, shared, deps, replace, done, bar) -> None:
+    """The cells ``left`` in ``cfg.jobs`` spawned processes, into ``done`` as they finish."""
+    import concurrent.futures as cf
+    import multiprocessing as mp
+
+    with cf.ProcessPoolExecutor(
+        max_workers=min(cfg.jobs, len(left)),
+        mp_context=mp.get_context("spawn"),
+        initializer=_worker_init,
+        initargs=(cfg,),
+    ) as pool:
+        futures = {
+            pool.submit(_worker_cell, key, str(out), shared, deps[key], replace.get(key)): key
+            for key in left
+        }
+        try:
+            for fut in cf.as_completed(futures):
+                key = futures[fut]
+                done[key] = fut.result()  # a worker's error is raised here
+                bar.set_postfix_str(cell_name(*key))
+                bar.update()
+        except BaseException:  # the finished cells stay; the queued ones are dropped
+            pool.shutdown(wait=True, cancel_futures=True)
+            raise
+
+
+def set_threads(cfg: ComparisonConfig, share: int = 1) -> None:
+    import os
+
+    import torch
+
+    n = cfg.threads or (max(1, (os.cpu_count() or 1) // share) if share > 1 else 0)
+    if n:
+        torch.set_num_threads(n)
+
+
+def run_cell(
+    ctx: Context, key: tuple, out: Path, shared: str, dep: tuple, replace: str | None = None
+) -> dict:
+    """Search, measure and write one cell (``cells/<name>.json`` last, atomically; its suite
+    folder emptied first). ``dep``: its (fingerprint, dependencies); ``replace``: the
+    fingerprint of the stale cell it replaces. A cell that another process into the same folder
+    finished meanwhile is read, not run again."""
+    import shutil
+
+    from marl_edit.files import atomic_text
+
+    s, p, m, seed = key
+    fp, deps = dep
+    name = cell_name(*key)
+    path = out / "cells" / f"{name}.json"
+    if path.is_file():
+        got = read_cell(path)
+        if got.get("shared") == shared and got.get("fingerprint") == fp:
+            if m != "strive" or got.get("proxy") == ctx.cfg.strive_proxy(s, p):
+                return got
+        if replace is None or got.get("fingerprint") != replace:
+            raise ConfigError(
+                f"out: {path} appeared meanwhile from another evaluation; give a new folder"
+            )
+    t = time.perf_counter()
+    res, edits, env_cfg, pool = search_cell(ctx, s, p, m, seed)
+    cell = measure_cell(pool.scenarios, res, ctx.il_model(), edits.undrivable)
+    cell.update(set=s, planner=p, method=m, seed=seed, wall_s=round(time.perf_counter() - t, 3))
+    if m == "strive":
+        cell["proxy"] = ctx.cfg.strive_proxy(s, p)
+    if m == "advsim":
+        from marl_edit.search.advsim import split_budget
+
+        P, G = split_budget(ctx.cfg.budget, deps["method"]["config"]["population"])
+        cell.update(population=P, generations=G)
+    if m in EDITOR_METHODS or m in ctx.editors:
+        cell["ops"] = op_names(env_cfg)
+    shutil.rmtree(out / "suites" / name, ignore_errors=True)  # a stale cell's old entries
+    cell["suite"] = _write_suite(out / "suites" / name, res, edits, env_cfg, pool, p, m)
+    cell.update(format=FORMAT, version=VERSION, shared=shared, fingerprint=fp, depends=deps)
+    atomic_text(path, json.dumps(cell, indent=1))  # done only now
+    return cell
+
+
+_WORKER: dict = {}
+
+
+def _worker_init(cfg: ComparisonConfig) -> None:
+    """A ``jobs`` worker: its own threads share of the cores and its own context."""
+    set_threads(cfg, share=cfg.jobs)
+    _WORKER["ctx"] = Context(cfg)
+
+
+def _worker_cell(key: tuple, out: str, shared: str, dep: tuple, replace: str | None) -> dict:
+    return run_cell(_WORKER["ctx"], key, Path(out), shared, dep, replace)
+
+
+def read_cell(path: Path) -> dict:
+    try:
+        d = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise ConfigError(
+            f"out: {path} is not a readable cell ({e}); remove it to rerun it"
+        ) from None
+    if not isinstance(d, dict) or d.get("format") != FORMAT:
+        raise ConfigError(f"out: {path} is not an eval cell (format {FORMAT!r} expected)")
+    return d
