@@ -24,9 +24,9 @@ import torch
 from marl_edit.edits.action import NUM_PARAMS
 from marl_edit.env import EnvConfig, PlannerPolicy, aec_env, load_pool
 from marl_edit.env.aec import PLANNER
-from marl_edit.jobs.play import RandomEditor, RandomEditorConfig
 from marl_edit.planners import IDMPlanner
 from marl_edit.record import RecordingPolicy, RecordMode
+from marl_edit.search.aec import RandomEditor, RandomEditorConfig
 
 
 def episode(env, editor, seed: int) -> float:

@@ -11,7 +11,7 @@ or a non-finite action) ends that episode as *invalid*: counted, never fatal. A 
 drives a failing step with a hard brake: its drive ends, and the episode is invalid too. Invalid
 episodes are left out of the means and rates.
 
-The random editor (:class:`RandomEditor`) draws from the action space with the env's action
+The random editor (:class:`~marl_edit.search.aec.RandomEditor`) draws from the action space with the env's action
 mask (``infos["editor"]["action_mask"]``): with probability ``p_invalid`` an unmasked draw
 (any meta-action, any slot: exercises the rejections), otherwise a valid meta-action (Terminate
 with probability ``p_terminate``, else uniform over the other valid ones) and a valid agent slot;
@@ -28,23 +28,28 @@ import sys
 from pathlib import Path
 
 from marl_edit.config import ConfigError
-from marl_edit.config.fields import check_in_range, check_int
+from marl_edit.config.fields import check_int
 from marl_edit.env.config import EnvConfig, PoolSpec
 from marl_edit.jobs import checks
 from marl_edit.jobs.choices import RecordConfig, check_planner
 from marl_edit.record.policy import RecordMode
+from marl_edit.search.aec import (
+    EDITOR_TERMS,
+    RandomEditor,
+    RandomEditorConfig,
+    TrainedEditor,
+    play_episode,
+)
 
 DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "play.yaml"
 """The YAML file ``marl-edit play`` reads when ``--config`` is not given (if it exists)."""
-EDITOR_TERMS = ("plausibility", "feasibility", "commonsense", "risk", "collision")
-"""The editor's reward terms (the AEC env's per-edit terms, then its final terms)."""
 
 
 class EditorKind(enum.Enum):
     """Built-in editors."""
 
     RANDOM = "random"
-    """Masked random actions (:class:`RandomEditor`)."""
+    """Masked random actions (:class:`~marl_edit.search.aec.RandomEditor`)."""
     DEFAULT = "default"
     """The shipped trained editor (``marl-edit train``, highway pool, IDM planner)."""
 
@@ -56,20 +61,6 @@ def editor_spec(text: str) -> str:
     if not Path(text).expanduser().is_file():
         raise ConfigError(f"editor: {text!r} is not random, default or an editor checkpoint file")
     return text
-
-
-@dataclasses.dataclass(frozen=True)
-class RandomEditorConfig:
-    """How the random editor draws its actions."""
-
-    p_terminate: float = 0.15
-    """Probability of Terminate when another valid meta-action exists."""
-    p_invalid: float = 0.1
-    """Probability of an unmasked draw (any meta-action and slot; usually rejected)."""
-
-    def __post_init__(self):
-        check_in_range("random.p_terminate", self.p_terminate, 0.0, 1.0)
-        check_in_range("random.p_invalid", self.p_invalid, 0.0, 1.0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -122,141 +113,6 @@ class Config:
             object.__setattr__(self, "recording", rec)
 
 
-class TrainedEditor:
-    """A trained editor (:mod:`marl_edit.models.editor_weights`) acting in the AEC env: its actor
-    reads the env core's observation (the EditorVecEnv view of it, B = 1) and samples (or, with
-    ``greedy``, takes the mode of) the hybrid action, seeded by ``seed``."""
-
-    def __init__(self, path, env, greedy: bool, seed: int):
-        import torch
-
-        from marl_edit.models import editor_weights
-        from marl_edit.search.editors import actor_editor
-
-        self.env, self.greedy = env, greedy
-        self.generator = torch.Generator().manual_seed(seed)
-        self.actor, self.checkpoint = editor_weights.load_actor(path, self._obs())
-        self._act = actor_editor(self.actor, greedy)
-
-    def _obs(self):
-        from tensordict import TensorDict
-
-        obs = self.env.core.observation()
-        out = {k: v.float() if v.is_floating_point() else v for k, v in obs.items()}
-        return TensorDict(out, batch_size=[1])
-
-    def __call__(self, mask: dict) -> dict:
-        import numpy as np
-
-        a = self._act(self._obs(), self.generator)[0]
-        params = a[2:].numpy().astype(np.float32)
-        return {"meta": int(a[0]), "agent": int(a[1]), "params": params}
-
-
-class RandomEditor:
-    """Masked random editor actions for the AEC env (module docstring)."""
-
-    def __init__(self, cfg: RandomEditorConfig, num_slots: int, num_params: int, seed: int):
-        import numpy as np
-
-        self.cfg = cfg
-        self.num_slots = num_slots
-        self.num_params = num_params
-        self.rng = np.random.default_rng([seed, 1])
-
-    def __call__(self, mask: dict) -> dict:
-        import numpy as np
-
-        from marl_edit.edits.base import Op
-
-        rng, cfg = self.rng, self.cfg
-        params = rng.uniform(-1.0, 1.0, self.num_params).astype(np.float32)
-        if rng.random() < cfg.p_invalid:
-            meta = int(rng.integers(len(Op)))
-            agent = int(rng.integers(self.num_slots))
-            return {"meta": meta, "agent": agent, "params": params}
-        metas = [int(m) for m in np.flatnonzero(mask["meta"]) if int(m) != int(Op.TERMINATE)]
-        if not metas or rng.random() < cfg.p_terminate:
-            meta = int(Op.TERMINATE)
-        else:
-            meta = metas[int(rng.integers(len(metas)))]
-        agents = np.flatnonzero(mask["agent"])
-        agent = int(agents[int(rng.integers(len(agents)))]) if len(agents) else 0
-        return {"meta": meta, "agent": agent, "params": params}
-
-
-def _episode(env, policy, editor, seed: int | None) -> dict:
-    """Play one episode; returns its record (edits, terms, n_safe, drive outcome)."""
-    import numpy as np
-
-    from marl_edit.edits.base import Op
-    from marl_edit.env.aec import EDIT_TERMS, EDITOR, FINAL_TERMS, PLANNER
-
-    env.reset(seed=seed)
-    terms = dict.fromkeys(EDITOR_TERMS, 0.0)
-    edits, final, error = [], {}, None
-    while env.agents:
-        agent = env.agent_selection
-        obs, _, term, trunc, info = env.last()
-        if term or trunc:
-            env.step(None)
-            continue
-        if agent == EDITOR:
-            action = editor(info["action_mask"])
-            env.step(action)
-            out = env.infos[EDITOR]
-            for k in EDIT_TERMS:
-                terms[k] += out["terms"][k]
-            op = Op(action["meta"]).name.lower()
-            edits.append(
-                {
-                    "op": op,
-                    "agent": action["agent"] if action["meta"] != int(Op.TERMINATE) else -1,
-                    "accepted": out["accepted"],
-                    "reason": out["reason"],
-                }
-            )
-            continue
-        try:  # anything raised by the planner, or a non-finite action, makes it invalid
-            action = policy(obs)
-            if not np.all(np.isfinite(np.asarray(action, dtype=np.float64))):
-                raise ValueError(f"non-finite planner action {action}")
-        except Exception as e:  # noqa: BLE001 - counted, reported, never fatal
-            error = f"{type(e).__name__}: {e}"
-            break
-        env.step(action)  # the env's own errors (e.g. a recording that cannot be written) stop
-        out = env.infos.get(EDITOR, {})
-        if out.get("final"):
-            final = out
-            for k in FINAL_TERMS:
-                terms[k] += out["terms"][k]
-    log = env.edit_log
-    if log is not None:  # the slot actually edited or filled (AddAgent picks its own)
-        for e, rec in zip(edits, log.records, strict=False):
-            e["agent"] = rec.slot
-    reason = None if error is None else f"the planner raised {error}"
-    flags = getattr(policy.planner, "invalid", None)
-    if error is None and flags is not None and bool(flags.any()):  # a CheckedPlanner's verdict
-        reasons = getattr(policy.planner, "reasons", {})
-        error = reason = reasons.get(0, "the planner failed")
-    rec = {
-        "base": log.base_id if log is not None else None,
-        "edits": edits,
-        "terms": {k: round(v, 6) for k, v in terms.items()},
-        "total": round(sum(terms.values()), 6),
-        "n_safe_before": final.get("n_safe_base"),
-        "n_safe_after": final.get("n_safe"),
-        "collided": final.get("collided"),
-        "at_fault": final.get("at_fault"),
-        "drive_steps": final.get("drive_steps", env.infos.get(PLANNER, {}).get("step")),
-        "invalid": error is not None,
-    }
-    if error is not None:
-        rec["error"] = error
-        rec["invalid_reason"] = reason
-    return rec
-
-
 def _mean(values) -> float | None:
     values = [float(v) for v in values if v is not None]
     return round(math.fsum(values) / len(values), 6) if values else None
@@ -292,7 +148,7 @@ def run(cfg: Config) -> dict:
         editor = TrainedEditor(checkpoint_path(cfg.editor), env, cfg.greedy, cfg.seed)
     records = []
     for i in tqdm(range(cfg.episodes), desc="play", unit="ep", file=sys.stderr, disable=cfg.quiet):
-        records.append(_episode(env, policy, editor, cfg.seed if i == 0 else None))
+        records.append(play_episode(env, policy, editor, cfg.seed if i == 0 else None))
         if env.recorder is not None and env.last_recording is not None:
             records[-1]["recording"] = str(env.last_recording)
             env.last_recording = None

@@ -36,16 +36,41 @@ def checkpoint_path(spec: str) -> Path:
     return SHIPPED_EDITOR if spec == DEFAULT else Path(spec).expanduser()
 
 
-def random_editor(num_params: int) -> Editor:
+def random_editor(
+    num_params: int, *, p_terminate: float | None = None, p_invalid: float = 0.0
+) -> Editor:
     """Uniform over the valid meta-actions and agent slots of each row's mask, parameters
-    uniform in [-1, 1]."""
+    uniform in [-1, 1] (the baseline at the same rollout budget).
+
+    ``p_terminate``: Terminate with this probability, else a valid meta-action other than
+    Terminate, uniformly (Terminate when there is none); None: Terminate is one of the valid
+    meta-actions, drawn like the others. ``p_invalid``: with this probability a row's meta-action
+    and slot are drawn without the masks (any operation, any slot: they exercise the edits'
+    refusals)."""
+    from marl_edit.edits.base import Op
 
     def act(obs, g: torch.Generator) -> torch.Tensor:
-        meta = torch.multinomial(obs["meta_mask"].float(), 1, generator=g)
+        metas = obs["meta_mask"].float()
+        B = metas.shape[0]
+        if p_terminate is None:
+            meta = torch.multinomial(metas, 1, generator=g)
+        else:
+            others = metas.clone()
+            others[:, int(Op.TERMINATE)] = 0.0
+            has = others.sum(-1, keepdim=True) > 0
+            pick = torch.multinomial(torch.where(has, others, 1.0), 1, generator=g)
+            stop = (torch.rand(B, 1, generator=g) < p_terminate) | ~has
+            meta = torch.where(stop, int(Op.TERMINATE), pick)
         agents = obs["agent_mask"].float()
         agents = torch.where(agents.sum(-1, keepdim=True) > 0, agents, 1.0)
         agent = torch.multinomial(agents, 1, generator=g)
-        params = torch.rand(meta.shape[0], num_params, generator=g) * 2 - 1
+        params = torch.rand(B, num_params, generator=g) * 2 - 1
+        if p_invalid > 0:
+            wild = torch.rand(B, 1, generator=g) < p_invalid
+            any_meta = torch.randint(0, metas.shape[1], (B, 1), generator=g)
+            any_agent = torch.randint(0, agents.shape[1], (B, 1), generator=g)
+            meta = torch.where(wild, any_meta, meta)
+            agent = torch.where(wild, any_agent, agent)
         return torch.cat([meta.float(), agent.float(), params], 1)
 
     return act

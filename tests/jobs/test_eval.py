@@ -312,7 +312,7 @@ def test_a_stale_cell_is_rerun_not_reused(ci_run, tmp_path, monkeypatch):
     name = eval_cells.cell_name("highway", "idm", "random", 0)
     before = _cells(out)[name]
     assert before["depends"]["source"] == fingerprints.source_digest()
-    monkeypatch.setattr(evaluate, "source_digest", lambda: "another source")
+    monkeypatch.setattr(fingerprints, "source_digest", lambda: "another source")
     args = ["eval", "--config", CI, f"out={out}", "methods=[random]", "--json"]
     assert main(args) == 0
     table = json.loads((out / "table.json").read_text())

@@ -10,6 +10,7 @@ from marl_edit.config import load_config
 from marl_edit.edits.base import Op
 from marl_edit.jobs import play
 from marl_edit.planners import loader
+from marl_edit.search.aec import EDITOR_TERMS, RandomEditor, RandomEditorConfig
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 KEYS = {
@@ -36,7 +37,7 @@ def test_play_json_has_the_summary_and_is_deterministic(tmp_path, capsys, monkey
     first = _play_json(capsys)
     assert KEYS <= first.keys()
     assert first["episodes"] == 2 and len(first["per_episode"]) == 2
-    assert set(first["mean_terms"]) == set(play.EDITOR_TERMS)
+    assert set(first["mean_terms"]) == set(EDITOR_TERMS)
     assert 0.0 <= first["collision_rate"] <= 1.0 and first["invalid_episodes"] == 0
     for ep in first["per_episode"]:
         assert ep["edits"] and ep["n_safe_before"] >= 0 and ep["collided"] in (True, False)
@@ -92,7 +93,7 @@ def test_play_is_registered():
 def test_random_editor_mostly_picks_valid_actions():
     import numpy as np
 
-    ed = play.RandomEditor(play.RandomEditorConfig(p_invalid=0.0), 6, 4, seed=0)
+    ed = RandomEditor(RandomEditorConfig(p_invalid=0.0), 6, 4, seed=0)
     mask = {"meta": np.array([1, 0, 0, 0, 1]), "agent": np.array([0, 0, 1, 0, 1, 0])}
     acts = [ed(mask) for _ in range(200)]
     assert all(a["meta"] in (0, 4) for a in acts) and all(a["agent"] in (2, 4) for a in acts)
