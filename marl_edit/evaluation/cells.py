@@ -245,7 +245,18 @@ def _worker_cell(key: tuple, out: str, shared: str, dep: tuple, replace: str | N
     return run_cell(_WORKER["ctx"], key, Path(out), shared, dep, replace)
 
 
+CELL_FIELDS = (
+    *("set", "planner", "method", "seed", "wall_s", "suite", "shared", "fingerprint", "depends"),
+    *("bases", "at_fault", "at_fault_n", "at_fault_region_n", "collision", "collision_n"),
+    *("collision_region_n", "region_finals", "region_finals_n", "infeasible", "l2_il"),
+    *("l2_il_rows", "jsd", "violations", "rollouts", "budget_curve", "histograms"),
+)
+"""What a cell file of this version holds and the tables read (:func:`read_cell` checks)."""
+
+
 def read_cell(path: Path) -> dict:
+    """A cell file: readable JSON of this format, every field of :data:`CELL_FIELDS` there
+    (else a ConfigError naming the file and field: the tables would fail deep inside)."""
     try:
         d = json.loads(path.read_text())
     except (OSError, ValueError) as e:
@@ -254,4 +265,11 @@ def read_cell(path: Path) -> dict:
         ) from None
     if not isinstance(d, dict) or d.get("format") != FORMAT:
         raise ConfigError(f"out: {path} is not an eval cell (format {FORMAT!r} expected)")
+    if d.get("version") == VERSION:  # an older version is another evaluation's: refused apart
+        missing = [k for k in CELL_FIELDS if k not in d]
+        if missing:
+            raise ConfigError(
+                f"out: {path}: field {missing[0]!r} is missing (a damaged cell); remove it to "
+                "rerun it"
+            )
     return d

@@ -556,3 +556,19 @@ def test_measure_counts_the_failures_that_hit_a_region():
     assert (c["region_finals_n"], c["region_finals"]) == (2, 0.5)
     assert (c["at_fault_region_n"], c["at_fault_region"]) == (1, 0.5)
     assert (c["collision_region_n"], c["collision_region"]) == (2, 2 / 3)
+
+
+def test_a_damaged_cell_is_refused_by_name(ci_run, tmp_path):
+    """A cell file missing a field the tables read is one line naming the file and the field
+    (not a KeyError from inside the tables); nothing is overwritten."""
+    import shutil
+
+    out = tmp_path / "damaged"
+    shutil.copytree(ci_run, out)
+    victim = sorted((out / "cells").glob("*.json"))[0]
+    cell = json.loads(victim.read_text())
+    del cell["at_fault_n"]
+    victim.write_text(json.dumps(cell))
+    with pytest.raises(ConfigError, match=rf"{victim.name}: field 'at_fault_n' is missing"):
+        evaluate.run(evaluate.Config(**{**_yaml(CI), "out": str(out)}))
+    assert json.loads(victim.read_text()) == cell  # left as it was
