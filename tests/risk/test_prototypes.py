@@ -11,7 +11,6 @@ from marl_edit.risk import (
     place_prototypes,
     save_prototypes,
 )
-from marl_edit.sources import dataset as D
 from marl_edit.sources.commonroad import default_data_dir
 from marl_edit.sources.synthetic import AgentSpec, make_scenario
 
@@ -27,7 +26,9 @@ def test_shipped_prototypes_load_and_are_ordered():
 @pytest.mark.data
 @pytest.mark.skipif(default_data_dir() is None, reason="NGSIM data not found; set MARL_EDIT_DATA")
 def test_shipped_prototypes_are_reproduced_from_train(tmp_path):
-    ds, _ = D.build([default_data_dir() / "train"], tmp_path / "train", split=D.Split.TRAIN)
+    from marl_edit.jobs.train_windows import ngsim_train
+
+    ds = ngsim_train()  # the cached build the other tests on train/ share (built once a run)
     save_prototypes(tmp_path / "p.pt", fit_prototypes(ds.windows, 9, seed=0), fitted_on="t", seed=0)
     assert torch.equal(
         load_prototypes(tmp_path / "p.pt"), load_prototypes(default_prototypes_path())
