@@ -58,6 +58,9 @@ from marl_edit.training.cotrain import (
 )
 from marl_edit.training.ppo import PPOConfig, rsl_rl_prints
 
+REPORT_FORMAT = "marl-edit cotrain report"
+REPORT_VERSION = 1
+"""Of ``report.json`` (its keys before the header are version 1's)."""
 NOT_FINGERPRINTED = ("rounds", "output", "progress", "device", "recording")
 """Config fields a resumed run may change."""
 TARGET_REDUCTION = 0.20
@@ -250,6 +253,8 @@ def _report(cfg: Config, result: CoTraining, out: Path) -> dict:
     }
     criteria["all"] = all(criteria.values())
     return {
+        "format": REPORT_FORMAT,
+        "version": REPORT_VERSION,
         "output": str(out),
         "rounds": cfg.rounds,
         "resumed_from_round": result.start or None,

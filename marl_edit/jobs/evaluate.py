@@ -104,6 +104,9 @@ from marl_edit.evaluation.comparison import ComparisonConfig as Config
 from marl_edit.jobs import checks
 
 __all__ = ["Config", "report", "run"]
+TABLE_FORMAT = "marl-edit eval table"
+TABLE_VERSION = 1
+"""Of ``table.json`` (its keys before the header are version 1's)."""
 
 
 # ----------------------------------------------------------------------------- the job
@@ -118,7 +121,8 @@ def run(cfg: Config) -> dict:
     out = checks.writable("out", cfg.out, folder=True)
     t0 = time.perf_counter()
     done = run_cells(cfg, out)
-    table = evaluation_table(cfg, done.cells, done.base)
+    table = {"format": TABLE_FORMAT, "version": TABLE_VERSION}
+    table.update(evaluation_table(cfg, done.cells, done.base))
     table.update(
         resumed_cells=done.resumed,
         stale_cells=done.stale,

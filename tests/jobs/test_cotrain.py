@@ -40,6 +40,7 @@ def runs(tmp_path_factory):
 def test_files_report_and_checkpoints(runs):
     out = runs[0]
     rep = json.loads((out / "report.json").read_text())
+    assert (rep["format"], rep["version"]) == (cotrain.REPORT_FORMAT, 1)
     assert rep["rounds"] == 2 and [h["round"] for h in rep["history"]] == [1, 2]
     for when in ("before", "after"):
         for part in ("heldout", "normal"):

@@ -50,6 +50,7 @@ def test_eval_ci_writes_every_file_and_every_cell_has_numbers(ci_run):
         assert c["budget_curve"] == sorted(c["budget_curve"])  # found-so-far never drops
         assert c["budget_curve"][-1] >= c["at_fault"] - 1e-9 or c["infeasible"] or c["invalid"]
     table = json.loads((ci_run / "table.json").read_text())
+    assert (table["format"], table["version"]) == (evaluate.TABLE_FORMAT, 1)
     md = (ci_run / "table.md").read_text()
     for m in cfg.methods:
         assert f"| {m} |" in md

@@ -49,6 +49,7 @@ def run_a(tmp_path_factory):
 def test_report_fields_ranges_and_files(run_a):
     s = json.loads((run_a / "report.json").read_text())
     assert s["episodes"] == s["episodes_requested"] == 6 and s["interrupted"] is False
+    assert (s["format"], s["version"]) == ("marl-edit stress report", 2)
     assert s["planner"] == SPEEDING and s["pool"] == "highway" and s["traffic"] == "replay"
     check_rates(s["stressed"], 6)
     check_rates(s["base"], s["pool_size"])
