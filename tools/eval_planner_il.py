@@ -1,7 +1,7 @@
 """Report of the ``il`` planner on NGSIM ``heldout/`` (evaluation only: nothing here fits or tunes).
 
 1. Open loop: ADE / FDE of the IL waypoints against the logged AV future (agent 0 of each
-   window) and of constant velocity on the same targets (``pretrain_planner_il.evaluate``).
+   window) and of constant velocity on the same targets (``training.imitation.evaluate``).
 2. Closed loop on the unedited windows: collision rate (all and AV at fault), off-road rate and
    the share that left the recorded map, for the IL planner next to the IDM planner (and the
    log-following sanity check), same windows, same simulator, per traffic mode; 95 % Wilson
@@ -22,12 +22,13 @@ from pathlib import Path
 import torch
 
 from marl_edit.jobs import pretrain_planner_il as J
-from marl_edit.jobs.pretrain_forecast import ngsim_heldout
 from marl_edit.metrics import wilson_interval
 from marl_edit.planners import IDMPlanner, LogFollowingPlanner, load
 from marl_edit.planners import imitation as IL
 from marl_edit.scenario import Scenario
 from marl_edit.sim import TrafficMode, rollout
+from marl_edit.training import imitation
+from marl_edit.training.windows import ngsim_heldout
 
 
 def closed_loop(sc: Scenario, make, traffic: TrafficMode, batch: int) -> dict:
@@ -75,7 +76,7 @@ def main() -> None:
     print(f"data: {desc}")
     cfg = J.Config(planner=model.cfg, eval_batch_size=args.batch)
     t1 = time.perf_counter()
-    m = J.evaluate(model, sc, cfg)
+    m = imitation.evaluate(model, sc, cfg)
     print(f"\nopen loop, AV future over {m['horizon_s']} s, {m['targets']} targets "
           f"({time.perf_counter() - t1:.1f} s):")  # fmt: skip
     print(f"  {'':<18} {'ADE [m]':>8} {'FDE [m]':>8}")

@@ -24,7 +24,6 @@ from __future__ import annotations
 import dataclasses
 import sys
 import time
-from collections.abc import Mapping
 from pathlib import Path
 
 import torch
@@ -35,23 +34,16 @@ from marl_edit.config.fields import check_device_name, check_int, check_number
 from marl_edit.errors import MarlEditError
 from marl_edit.jobs import checks
 from marl_edit.jobs.choices import DataSource
-from marl_edit.models.forecast import (
-    ForecastConfig,
-    Forecaster,
-    future_targets,
-    min_ade_fde,
-    save_encoder,
-)
-from marl_edit.models.polylines import SCENE_KEYS
+from marl_edit.jobs.train_windows import default_dataset_path, ngsim_train
+from marl_edit.models.forecast import ForecastConfig, save_encoder
 from marl_edit.models.vectornet import SHIPPED_ENCODER, VectorNetConfig
-from marl_edit.scenario import Scenario
-from marl_edit.training.epochs import fit_epochs
+from marl_edit.training import forecast
+from marl_edit.training.epochs import EpochRun
+from marl_edit.training.forecast import NAME
+from marl_edit.training.windows import WindowSets, highway_windows, ngsim_windows, subset
 
 DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "forecast.yaml"
 """The config file used when none is given (if present: a source checkout)."""
-NAME = "forecast"
-HIGHWAY_WORKERS_FROM = 16
-"""highway-env scenario counts from which the traffic is recorded in two processes."""
 NOT_FINGERPRINTED = (
     "epochs",
     "progress",
@@ -62,8 +54,6 @@ NOT_FINGERPRINTED = (
     "install",
 )
 """Config fields a resumed run may change."""
-OBS_KEYS = SCENE_KEYS
-"""The observation keys (``EditorCore.observation``) the encoder reads, besides ``t_now``."""
 
 
 class ForecastJobError(MarlEditError):
@@ -173,187 +163,19 @@ class Config(WindowData):
 
 
 # ----------------------------------------------------------------------------- data
-def observation(sc: Scenario) -> dict[str, torch.Tensor]:
-    """The encoder's inputs of a Scenario batch (the keys of ``EditorCore.observation``)."""
-    obs = {k: getattr(sc, k) for k in OBS_KEYS}
-    obs["t_now"] = torch.full((sc.batch_size,), int(sc.t_now), dtype=torch.long)
-    return obs
-
-
-def crop(obs: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-    """Drop the agent slots, lanes, lane points and regions empty in every row of the batch
-    (the encoder is padding-invariant, so this only saves time). Agent slot 0 is kept."""
-    out = dict(obs)
-    a = obs["agent_valid"].any(-1).any(0)
-    a[0] = True
-    for k in ("agent_xy", "agent_yaw", "agent_speed", "agent_valid", "agent_size", "agent_type"):
-        out[k] = out[k][:, a]
-    lv = obs["lane_valid"]
-    lanes = lv.any(-1).any(0)
-    pts = lv.any(1).any(0).nonzero()
-    p = int(pts.max()) + 1 if pts.numel() else 1
-    out["lane_xy"] = obs["lane_xy"][:, lanes, :p]
-    out["lane_valid"] = lv[:, lanes, :p]
-    out["lane_width"] = obs["lane_width"][:, lanes]
-    r = obs["region_valid"].any(0)
-    out["region_box"] = obs["region_box"][:, r]
-    out["region_valid"] = obs["region_valid"][:, r]
-    return out
-
-
-def encoder_view(obs: Mapping[str, torch.Tensor], cfg: Config) -> dict[str, torch.Tensor]:
-    """``obs`` without the agent steps the encoder ignores (:func:`~marl_edit.models.polylines.
-    history_view`): this only saves time. Targets come from ``obs``."""
-    from marl_edit.models.polylines import history_view
-
-    return history_view(obs, cfg.encoder.polylines)
-
-
-def to_device(obs: Mapping[str, torch.Tensor], device) -> dict[str, torch.Tensor]:
-    """Every tensor of ``obs`` on ``device``."""
-    return {k: v.to(device) for k, v in obs.items()}
-
-
-@dataclasses.dataclass(frozen=True)
-class Data:
-    train: Scenario
-    heldout: Scenario
-    description: str
-    heldout_description: str
-
-
-def load_data(cfg: WindowData, log=print) -> Data:
+def load_data(cfg: WindowData, log=print) -> WindowSets:
     """Training windows and held-out windows of the configured source (module docstring)."""
-    from marl_edit.jobs.train_windows import default_dataset_path, ngsim_train
-
-    source = cfg.data
-    if source is DataSource.COMMONROAD:
+    sets = None
+    if cfg.data is DataSource.COMMONROAD:
         path = Path(cfg.dataset).expanduser() if cfg.dataset else default_dataset_path()
-        ds = ngsim_train(path, log)
-        held = ngsim_heldout(log) if ds is not None else None
-        if ds is not None and held is not None:
-            train, desc = (
-                ds.windows,
-                f"NGSIM train dataset {path} ({ds.windows.batch_size} windows)",
-            )
-            heldout, hdesc = held
-        elif cfg.fallback_to_highway:
-            log("no NGSIM data (train and heldout) found; using highway-env traffic instead")
-            source = DataSource.HIGHWAY
-        else:
+        sets = ngsim_windows(ngsim_train(path, log), path, log)
+        if sets is None and not cfg.fallback_to_highway:
             raise ForecastJobError(f"{path}: no NGSIM train/heldout data")
-    if source is DataSource.HIGHWAY:
-        from marl_edit.sources.highway import default_cache_dir, generate
-
-        cache = default_cache_dir() / "scenarios"
-
-        def traffic(n: int, seed: int) -> Scenario:
-            # worker processes pay off only for many scenarios (same tensors either way)
-            workers = 2 if n >= HIGHWAY_WORKERS_FROM else 1
-            return generate("highway", n, seed, cache_dir=cache, workers=workers)
-
-        train = traffic(cfg.highway_n, cfg.highway_seed)
-        heldout = traffic(cfg.highway_eval_n, cfg.highway_eval_seed)
-        desc = f"highway-env highway traffic (n={cfg.highway_n}, seed={cfg.highway_seed})"
-        hdesc = (
-            f"highway-env highway traffic (n={cfg.highway_eval_n}, seed={cfg.highway_eval_seed})"
-        )
-    if cfg.max_windows and train.batch_size > cfg.max_windows:
-        gen = torch.Generator().manual_seed(cfg.seed)
-        keep = torch.randperm(train.batch_size, generator=gen)[: cfg.max_windows].sort().values
-        train = train.index(keep)
-        desc += f"; subset of {cfg.max_windows}"
-    if cfg.max_eval_windows and heldout.batch_size > cfg.max_eval_windows:
-        heldout = heldout.index(torch.arange(cfg.max_eval_windows))
-        hdesc += f"; first {cfg.max_eval_windows}"
-    return Data(train, heldout, desc, hdesc)
-
-
-def ngsim_heldout(log):
-    """(windows, description) of NGSIM heldout/, built (cached) if needed; None if absent."""
-    from marl_edit.sources import commonroad, dataset
-    from marl_edit.sources.highway import default_cache_dir
-
-    path = default_cache_dir() / "datasets" / "ngsim-heldout"
-    root = commonroad.default_data_dir()
-    if root is not None and (root / "heldout").is_dir():
-        ds, hit = dataset.build([root / "heldout"], path, split=dataset.Split.HELDOUT)
-    elif (path / "manifest.json").is_file():
-        ds = dataset.load(path, split=dataset.Split.HELDOUT)
-    else:
-        return None
-    return ds.windows, f"NGSIM heldout dataset {path} ({ds.windows.batch_size} windows)"
-
-
-# ----------------------------------------------------------------------------- training
-def build_model(cfg: Config) -> Forecaster:
-    """A fresh model; init draws use ``torch.manual_seed(seed)`` in a forked RNG."""
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(cfg.seed)
-        return Forecaster(cfg.encoder, cfg.forecast)
-
-
-@torch.no_grad()
-def evaluate(model: Forecaster, windows: Scenario, cfg: Config) -> dict:
-    """minADE_K / minFDE_K of the model and of constant velocity on every target of
-    ``windows`` (means over targets, metres)."""
-    device, batch_size = torch.device(cfg.device), cfg.eval_batch_size
-    model.eval()
-    sums = torch.zeros(4, dtype=torch.float64)
-    n = 0
-    for lo in range(0, windows.batch_size, batch_size):
-        part = windows.index(torch.arange(lo, min(lo + batch_size, windows.batch_size)))
-        obs = to_device(crop(observation(part)), device)
-        tg = future_targets(obs, model.cfg)
-        if not tg.target.any():
-            continue
-        modes, _ = model(encoder_view(obs, cfg), tg.cv)
-        sel = tg.target
-        ade, fde = min_ade_fde(modes[sel], tg.xy[sel], tg.valid[sel])
-        cade, cfde = min_ade_fde(tg.cv[sel][:, None], tg.xy[sel], tg.valid[sel])
-        sums += torch.stack([ade.sum(), fde.sum(), cade.sum(), cfde.sum()]).double().cpu()
-        n += int(sel.sum())
-    model.train()
-    m = (sums / max(n, 1)).tolist()
-    k = model.cfg.modes
-    return {
-        "targets": n,
-        f"minADE_{k}": round(m[0], 4),
-        f"minFDE_{k}": round(m[1], 4),
-        "cv_ADE": round(m[2], 4),
-        "cv_FDE": round(m[3], 4),
-    }
-
-
-def train(cfg: Config, data: Data, out: Path, log=print) -> tuple[Forecaster, list[dict], float]:
-    """Train (or resume) to ``cfg.epochs``; returns (model, history, seconds this run)."""
-    device = torch.device(cfg.device)
-    model = build_model(cfg).to(device)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
-    gen = torch.Generator().manual_seed(cfg.seed + 1)
-
-    def batch_loss(part):
-        obs = to_device(crop(observation(part)), device)
-        tg = future_targets(obs, cfg.forecast)
-        if not tg.target.any():
-            return None
-        loss, parts = model.loss(encoder_view(obs, cfg), tg)
-        return loss, {"reg": parts["reg"], "cls": parts["cls"]}
-
-    fp = checkpoint.fingerprint(cfg, exclude=NOT_FINGERPRINTED)
-    history, seconds = fit_epochs(
-        cfg,
-        name=NAME,
-        model=model,
-        opt=opt,
-        gen=gen,
-        windows=data.train,
-        batch_loss=batch_loss,
-        fingerprint=fp,
-        out=out,
-        log=log,
-    )
-    return model, history, seconds
+        if sets is None:
+            log("no NGSIM data (train and heldout) found; using highway-env traffic instead")
+    if sets is None:
+        sets = highway_windows(cfg)
+    return subset(sets, cfg)
 
 
 def run(cfg: Config) -> dict:
@@ -369,8 +191,9 @@ def run(cfg: Config) -> dict:
         out.mkdir(parents=True, exist_ok=True)
         data = load_data(cfg, log)
         log(f"{NAME}: train on {data.description}; evaluate on {data.heldout_description}")
-        model, history, train_s = train(cfg, data, out, log)
-        metrics = evaluate(model, data.heldout, cfg)
+        fp = checkpoint.fingerprint(cfg, exclude=NOT_FINGERPRINTED)
+        model, history, train_s = forecast.train(cfg, EpochRun(NAME, data.train, out, fp, log))
+        metrics = forecast.evaluate(model, data.heldout, cfg)
         enc_path = save_encoder(
             model.encoder,
             out / "vectornet_encoder.pt",

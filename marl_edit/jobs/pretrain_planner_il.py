@@ -47,25 +47,15 @@ import torch
 from marl_edit import checkpoint
 from marl_edit.config import ConfigError
 from marl_edit.config.fields import check_device_name, check_in_range, check_int, check_number
-from marl_edit.geometry import to_local
 from marl_edit.jobs import checks
-from marl_edit.jobs.pretrain_forecast import (
-    Data,
-    WindowData,
-    crop,
-    load_data,
-    to_device,
-)
-from marl_edit.metrics import ade, fde
-from marl_edit.models.forecast import constant_velocity, load_encoder
-from marl_edit.models.vectornet import SHIPPED_ENCODER
+from marl_edit.jobs.pretrain_forecast import WindowData, load_data
 from marl_edit.planners import imitation as IL
-from marl_edit.scenario import Scenario
-from marl_edit.training.epochs import fit_epochs
+from marl_edit.training import imitation
+from marl_edit.training.epochs import EpochRun
+from marl_edit.training.imitation import NAME
 
 DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "planner_il.yaml"
 """The config file used when none is given (if present: a source checkout)."""
-NAME = "planner-il"
 NOT_FINGERPRINTED = (
     "epochs",
     "progress",
@@ -164,173 +154,6 @@ class Config(WindowData):
         return Path(self.output).expanduser() if self.output else default_cache_dir() / NAME
 
 
-# ----------------------------------------------------------------------------- samples
-def smoothstep(u: torch.Tensor) -> torch.Tensor:
-    """s(u) = 3u^2 - 2u^3 on u clipped to [0, 1]: 0 -> 1 with zero slope at both ends."""
-    u = u.clamp(0.0, 1.0)
-    return u * u * (3.0 - 2.0 * u)
-
-
-def samples(
-    sc: Scenario,
-    cfg: Config,
-    gen: torch.Generator | None = None,
-) -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor]:
-    """(encoder input, target waypoints [B, H, 2] in the (perturbed) AV frame, valid [B, H]);
-    ``gen`` None = no augmentation (evaluation). Rows that are no sample have valid all False."""
-    pc = cfg.planner
-    H = pc.horizon
-    state, hvalid = IL.logged_history(sc, pc.history)  # [B, N, Th, 4], [B, N, Th]
-    B, _, Th, _ = state.shape
-    t_now = int(sc.t_now)
-    fut_local, fvalid, now_ok = IL.av_future(sc, H)
-    if gen is not None:
-        # draws in a fixed order and shape, independent of the data's values
-        u = torch.rand(B, 5, generator=gen, dtype=torch.float64).to(state.dtype)
-        drop = u[:, 0] < cfg.history_dropout
-        pert = (u[:, 1] < cfg.perturb_prob) & now_ok
-        d = torch.where(pert, (2 * u[:, 2] - 1) * cfg.max_lateral, 0.0)  # [B] [m]
-        dpsi = torch.where(pert, (2 * u[:, 3] - 1) * cfg.max_yaw, 0.0)  # [B] [rad]
-        o, psi = state[:, 0, -1, :2], state[:, 0, -1, 2]  # pose now
-        n = torch.stack([-torch.sin(psi), torch.cos(psi)], -1)  # unit normal (to the right)
-        o2, psi2 = o + d[:, None] * n, psi + dpsi
-        # the AV's past moves rigidly about its pose now: p' = o2 + R(dpsi) (p - o)
-        c, s = torch.cos(dpsi)[:, None], torch.sin(dpsi)[:, None]
-        rel = state[:, 0, :, :2] - o[:, None]
-        moved = torch.stack(
-            [c * rel[..., 0] - s * rel[..., 1], s * rel[..., 0] + c * rel[..., 1]], -1
-        )
-        av = torch.cat(
-            [
-                o2[:, None] + moved,
-                (state[:, 0, :, 2] + dpsi[:, None])[..., None],
-                state[:, 0, :, 3:],
-            ],
-            -1,
-        )
-        av = torch.where(hvalid[:, 0, :, None], av, 0.0)
-        state = torch.cat([av[:, None], state[:, 1:]], 1)
-        past = torch.arange(Th, device=state.device) < Th - 1
-        hvalid = hvalid.clone()
-        hvalid[:, 0] = hvalid[:, 0] & ~(drop[:, None] & past)
-        # target: the logged future with the offset fading out, in the perturbed frame
-        T = sc.agent_xy.shape[2]
-        idx = torch.arange(t_now + 1, t_now + 1 + H, device=state.device).clamp(max=T - 1)
-        fut = sc.agent_xy[:, 0, idx].to(state.dtype)
-        fade = 1.0 - smoothstep(torch.arange(1, H + 1, dtype=state.dtype) / cfg.recover_steps)
-        fut = fut + fade[None, :, None] * (d[:, None, None] * n[:, None])
-        target = to_local(fut, o2[:, None], psi2[:, None])
-        target = torch.where(fvalid[..., None], target, 0.0)
-    else:
-        target = fut_local
-    ok = now_ok & (fvalid.sum(-1) >= cfg.min_future)
-    obs = IL.scene_obs(sc, state[..., :2], state[..., 2], state[..., 3], hvalid)
-    return obs, target, fvalid & ok[:, None]
-
-
-def waypoint_loss(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor, delta: float):
-    """Masked Huber loss (module docstring), averaged over rows with a valid step."""
-    hub = torch.nn.functional.huber_loss(pred, target, reduction="none", delta=delta).sum(-1)
-    m = valid.to(hub.dtype)
-    rows = m.sum(-1) > 0
-    per = (hub * m).sum(-1) / m.sum(-1).clamp(min=1.0)
-    return per[rows].mean() if bool(rows.any()) else pred.sum() * 0.0
-
-
-def build_model(cfg: Config) -> IL.ILModel:
-    """A fresh model: the pretrained encoder, a head drawn under ``manual_seed(seed)``."""
-    if cfg.encoder_path == "none":
-        enc = None
-        from marl_edit.models.vectornet import VectorNetConfig
-
-        enc_cfg = VectorNetConfig()
-    else:
-        enc = load_encoder(Path(cfg.encoder_path) if cfg.encoder_path else SHIPPED_ENCODER)
-        enc_cfg = enc.cfg
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(cfg.seed)
-        model = IL.ILModel(enc_cfg, cfg.planner)
-    if enc is not None:
-        model.encoder.load_state_dict(enc.state_dict())
-    return model
-
-
-@torch.no_grad()
-def evaluate(model: IL.ILModel, windows: Scenario, cfg: Config) -> dict:
-    """ADE / FDE of the IL waypoints and of constant velocity vs the logged AV future (means
-    over samples, metres)."""
-    device = torch.device(cfg.device)
-    model.eval()
-    sums = torch.zeros(4, dtype=torch.float64)
-    n = 0
-    H = cfg.planner.horizon
-    for lo in range(0, windows.batch_size, cfg.eval_batch_size):
-        part = windows.index(torch.arange(lo, min(lo + cfg.eval_batch_size, windows.batch_size)))
-        obs, target, valid = samples(part, cfg)
-        sel = valid.any(-1)
-        if not bool(sel.any()):
-            continue
-        obs = to_device(crop(obs), device)
-        pred = model(obs).cpu().to(target.dtype)
-        cv = constant_velocity(IL.window_obs(part, max(cfg.planner.history, 2)), H, cfg.planner.dt)[
-            :, 0
-        ]
-        a, _ = ade(pred[sel], target[sel], valid[sel])
-        f, _ = fde(pred[sel], target[sel], valid[sel])
-        ca, _ = ade(cv[sel].to(target.dtype), target[sel], valid[sel])
-        cf, _ = fde(cv[sel].to(target.dtype), target[sel], valid[sel])
-        sums += torch.stack([a.sum(), f.sum(), ca.sum(), cf.sum()]).double()
-        n += int(sel.sum())
-    model.train()
-    m = (sums / max(n, 1)).tolist()
-    return {
-        "targets": n,
-        "ADE": round(m[0], 4),
-        "FDE": round(m[1], 4),
-        "cv_ADE": round(m[2], 4),
-        "cv_FDE": round(m[3], 4),
-        "horizon_s": round(H * cfg.planner.dt, 2),
-    }
-
-
-def train(cfg: Config, data: Data, out: Path, log=print):
-    """Train (or resume) to ``cfg.epochs``; returns (model, history, seconds this run)."""
-    device = torch.device(cfg.device)
-    model = build_model(cfg).to(device)
-    groups = [{"params": list(model.head.parameters()), "scale": 1.0}]
-    if cfg.encoder_lr_scale > 0:
-        groups.append({"params": list(model.encoder.parameters()), "scale": cfg.encoder_lr_scale})
-    else:
-        model.encoder.requires_grad_(False)
-    opt = torch.optim.Adam(groups, lr=cfg.lr)
-    gen = torch.Generator().manual_seed(cfg.seed + 1)
-
-    def batch_loss(part):
-        obs, target, valid = samples(part, cfg, gen)
-        if not bool(valid.any()):
-            return None
-        obs = to_device(crop(obs), device)
-        pred = model(obs)
-        return waypoint_loss(
-            pred, target.to(device, pred.dtype), valid.to(device), cfg.huber_delta
-        ), {}
-
-    fp = checkpoint.fingerprint(cfg, exclude=NOT_FINGERPRINTED)
-    history, seconds = fit_epochs(
-        cfg,
-        name=NAME,
-        model=model,
-        opt=opt,
-        gen=gen,
-        windows=data.train,
-        batch_loss=batch_loss,
-        fingerprint=fp,
-        out=out,
-        log=log,
-    )
-    return model, history, seconds
-
-
 def run(cfg: Config) -> dict:
     """Train, evaluate on held-out windows, write the weights; returns the summary."""
     log = (lambda s: print(s, file=sys.stderr)) if cfg.progress else (lambda s: None)
@@ -344,8 +167,9 @@ def run(cfg: Config) -> dict:
         out.mkdir(parents=True, exist_ok=True)
         data = load_data(cfg, log)
         log(f"{NAME}: train on {data.description}; evaluate on {data.heldout_description}")
-        model, history, train_s = train(cfg, data, out, log)
-        metrics = evaluate(model, data.heldout, cfg)
+        fp = checkpoint.fingerprint(cfg, exclude=NOT_FINGERPRINTED)
+        model, history, train_s = imitation.train(cfg, EpochRun(NAME, data.train, out, fp, log))
+        metrics = imitation.evaluate(model, data.heldout, cfg)
         path = IL.save_weights(
             model.cpu(),
             out / "planner_il.pt",

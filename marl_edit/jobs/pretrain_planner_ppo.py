@@ -41,18 +41,11 @@ from marl_edit.config import ConfigError
 from marl_edit.config.fields import check_int
 from marl_edit.files import atomic_text, atomic_with
 from marl_edit.jobs import checks
-from marl_edit.training.hooked_env import HookedVecEnv
-from marl_edit.training.planner import (
-    HIGHWAY_POOL_SEED,
-    DriveStats,
-    highway_planner_env,
-    planner_train_cfg,
-)
+from marl_edit.training.planner import HIGHWAY_POOL_SEED, NAME, PlannerTrainer
 from marl_edit.training.ppo import PPOConfig, rsl_rl_prints
 
 DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "planner_ppo.yaml"
 """The config file used when none is given (if present: a source checkout)."""
-NAME = "planner-ppo"
 ENV_IDS = ("highway-v0", "merge-v0")
 """highway-env envs whose reset states can make the training pool."""
 NOT_FINGERPRINTED = ("iterations", "output", "progress", "device", "install", "eval_episodes")
@@ -147,24 +140,9 @@ class Config:
         return default_cache_dir() / "train" / NAME
 
 
-def build_env(cfg: Config):
-    """The training :class:`PlannerVecEnv` over the pool of highway-env reset states."""
-    return highway_planner_env(
-        cfg.envs,
-        pool_size=cfg.pool_size,
-        pool_seed=cfg.pool_seed,
-        num_envs=cfg.num_envs,
-        horizon=cfg.horizon,
-        decision_period=cfg.decision_period,
-        seed=cfg.seed,
-        device=cfg.device,
-    )
-
-
 def run(cfg: Config) -> dict:
     """Train (or resume), write the actor and the summary; returns the summary."""
     import torch
-    from rsl_rl.runners import OnPolicyRunner
 
     from marl_edit.planners import ppo
 
@@ -172,75 +150,18 @@ def run(cfg: Config) -> dict:
     checks.require_device(cfg.device)
     out = checks.writable("output", cfg.output_dir(), folder=True)
     fp = checkpoint.fingerprint(cfg, exclude=NOT_FINGERPRINTED)
-    ck_path = out / f"checkpoint-{NAME}.pt"
-    ck = checkpoint.load(ck_path, name=NAME, fingerprint=fp) if ck_path.is_file() else None
     threads = torch.get_num_threads()
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     t0 = time.perf_counter()
     try:
         out.mkdir(parents=True, exist_ok=True)
-        torch.manual_seed(cfg.seed)
-        log(f"{NAME}: pool of {cfg.pool_size} reset states of {', '.join(cfg.envs)}")
-        env = build_env(cfg)
-        stats = DriveStats()
         with rsl_rl_prints(cfg.progress):
-            runner = OnPolicyRunner(
-                HookedVecEnv(env, stats.step),
-                planner_train_cfg(cfg.ppo, cfg.hidden_dims, cfg.activation),
-                log_dir=str(out / "tb"),
-                device=cfg.device,
-            )
-        alg = runner.alg
-        both = torch.nn.ModuleDict({"actor": alg.actor, "critic": alg.critic})
-        gens = {"torch": torch.default_generator, "env": env.generator}
-        start, history = 0, []
-        if ck is not None:
-            ck.restore(both, alg.optimizer, gens)
-            start, history = ck.epoch, list(ck.extra.get("history", []))
-            runner.current_learning_iteration = start - 1
-            env.reset()
-            log(f"{NAME}: resumed from {ck_path} at iteration {start}")
-        tl = time.perf_counter()
-
-        def save(done: int) -> None:
-            checkpoint.save(
-                ck_path,
-                name=NAME,
-                epoch=done,
-                fingerprint=fp,
-                model=both,
-                optimizer=alg.optimizer,
-                generators=gens,
-                extra={"history": history},
-            )
-
-        def on_iteration(r, it, loss, st) -> None:
-            row = {"iteration": it + 1, **stats.take()}
-            row.update({f"loss_{k}": round(float(v), 6) for k, v in loss.items()})
-            history.append(row)
-            st["Drive/collision"] = row["collision"] if row["collision"] is not None else 0.0
-            st["Drive/speed"] = row["speed"]
-            if (it + 1) % cfg.save_interval == 0 or it + 1 == cfg.iterations:
-                save(it + 1)
-            if cfg.progress:
-                c = "-" if row["collision"] is None else f"{row['collision']:.3f}"
-                rate = (it + 1 - start) * cfg.num_envs * cfg.ppo.num_steps_per_env
-                rate *= cfg.decision_period / max(time.perf_counter() - tl, 1e-9)
-                log(
-                    f"{NAME}: iteration {it + 1}/{cfg.iterations}, {row['episodes']} drives "
-                    f"ended, collision {c}, speed {row['speed']:.2f} m/s, {rate:.0f} sim steps/s"
-                )
-
-        runner.iteration_callbacks.append(on_iteration)
-        todo = cfg.iterations - start
-        if todo > 0:
-            with rsl_rl_prints(cfg.progress):
-                runner.learn(todo)
-        train_s = time.perf_counter() - tl
+            trainer = PlannerTrainer(cfg, out, fp, log=log)
+            result = trainer.train()
         weights = ppo.save_weights(
             out / "planner_ppo.pt",
-            alg.actor,
+            result.actor,
             hidden_dims=cfg.hidden_dims,
             activation=cfg.activation,
             decision_period=cfg.decision_period,
@@ -267,10 +188,11 @@ def run(cfg: Config) -> dict:
     installed = None
     if cfg.install:
         installed = str(atomic_with(ppo.SHIPPED, lambda tmp: shutil.copyfile(weights, tmp)))
+    start, history = result.start, result.history
     summary = {
         "weights": str(weights),
         "installed": installed,
-        "checkpoint": str(ck_path),
+        "checkpoint": str(trainer.ck_path),
         "envs": list(cfg.envs),
         "iterations": cfg.iterations,
         "resumed_from": start or None,
@@ -278,7 +200,7 @@ def run(cfg: Config) -> dict:
         "first": history[0] if history else {},
         "last": history[-1] if history else {},
         "eval_our_sim": evaluation,
-        "train_seconds": round(train_s, 1),
+        "train_seconds": round(result.seconds, 1),
         "seconds": round(time.perf_counter() - t0, 1),
         "history": history,
     }

@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import dataclasses
 import enum
-import math
 import sys
 import time
 from collections.abc import Callable
@@ -39,17 +38,26 @@ from marl_edit.config import ConfigError, load_config
 from marl_edit.config.fields import check_device_name, check_in_range, check_int
 from marl_edit.jobs import checks
 from marl_edit.jobs.choices import DataSource
-from marl_edit.plausibility.autoregressive import ARConfig, ARModel
-from marl_edit.plausibility.base import ModelKind, PlausibilityError, PlausibilityModel
-from marl_edit.plausibility.cvae import CVAE, CVAEConfig
-from marl_edit.plausibility.features import AgentFeatures, FeatureConfig, extract, mirror_y
-from marl_edit.plausibility.fit import FitConfig, fit, fit_normalizer
-from marl_edit.scenario import AgentType, Scenario
+from marl_edit.jobs.train_windows import default_dataset_path, ngsim_train
+from marl_edit.plausibility.autoregressive import ARConfig
+from marl_edit.plausibility.base import ModelKind, PlausibilityError
+from marl_edit.plausibility.cvae import CVAEConfig
+from marl_edit.plausibility.features import FeatureConfig
+from marl_edit.plausibility.fit import FitConfig
+from marl_edit.scenario import Scenario
+from marl_edit.training import plausibility as plausibility_training
+from marl_edit.training.plausibility import (
+    TrainingData,
+    file_samples,
+    highway_samples,
+    install,
+    ngsim_samples,
+    train_one,
+    training_data,
+)
 
 DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "plausibility.yaml"
 """The config file used when none is given (if present: a source checkout)."""
-EXTRACT_CHUNK = 512
-"""Samples per feature-extraction call (bounds memory)."""
 NOT_FINGERPRINTED = (
     "epochs",
     "progress",
@@ -169,128 +177,33 @@ def resolve_config(config_path: str | None = None, overrides: dict | None = None
 
 
 # ----------------------------------------------------------------------------- data
-@dataclasses.dataclass(frozen=True)
-class TrainingData:
-    """Extracted features of the training and validation samples."""
-
-    train: AgentFeatures
-    """Training samples, augmented (mirrored copies appended) if configured."""
-    train_plain: AgentFeatures
-    """Training samples without augmentation (for the normaliser)."""
-    val: AgentFeatures | None
-    description: str
-    val_groups: tuple[int, ...] = ()
-    """Source ids (dataset file index, or scenario row) held out for validation."""
-
-
-def _targets(sc: Scenario) -> tuple[torch.Tensor, torch.Tensor]:
-    """(scenario row, agent index) of every vehicle observed over the whole window."""
-    vehicle = AgentType.vehicle_mask(sc.agent_type)
-    full = sc.agent_valid.all(-1) & vehicle
-    rows, agents = full.nonzero(as_tuple=True)
-    return rows, agents
-
-
-def _extract_all(
-    sc: Scenario, rows: torch.Tensor, agents: torch.Tensor, fcfg: FeatureConfig, mirror: bool
-) -> AgentFeatures:
-    parts = []
-    for lo in range(0, rows.numel(), EXTRACT_CHUNK):
-        r, a = rows[lo : lo + EXTRACT_CHUNK], agents[lo : lo + EXTRACT_CHUNK]
-        chunk = sc.index(r)
-        if mirror:
-            chunk = mirror_y(chunk)
-        with torch.no_grad():
-            parts.append(extract(chunk, a, fcfg))
-    return AgentFeatures.cat(parts)
-
-
-def _split(cfg: Config, rows: torch.Tensor, agents: torch.Tensor, group: torch.Tensor):
-    """Subsample to ``max_samples`` and split by source group; the only draws are from a generator seeded with ``cfg.seed``. Returns (rows, agents, is_val, val_ids)."""
-    gen = torch.Generator().manual_seed(cfg.seed)
-    if cfg.max_samples and rows.numel() > cfg.max_samples:
-        keep = torch.randperm(rows.numel(), generator=gen)[: cfg.max_samples].sort().values
-        rows, agents, group = rows[keep], agents[keep], group[keep]
-    ids = torch.unique(group)
-    n_val = int(math.floor(cfg.val_fraction * ids.numel()))
-    val_ids = ids[torch.randperm(ids.numel(), generator=gen)[:n_val]]
-    return rows, agents, torch.isin(group, val_ids), val_ids
-
-
-def validation_windows(cfg: Config) -> Scenario:
-    """The NGSIM train/ windows of the validation source files :func:`load_training_data` holds out under ``cfg`` (for tuning on train/ only, e.g. the corruption AUCs)."""
-    from marl_edit.jobs.train_windows import default_dataset_path
-    from marl_edit.sources import dataset
-
-    path = Path(cfg.dataset).expanduser() if cfg.dataset else default_dataset_path()
-    if not (path / "manifest.json").is_file():
-        raise PlausibilityError(f"{path}: no NGSIM train dataset (run the pretraining first)")
-    ds = dataset.load(path, split=dataset.Split.TRAIN)
-    rows = torch.arange(ds.windows.batch_size)
-    rows, _, is_val, _ = _split(cfg, rows, torch.zeros_like(rows), ds.source.long())
-    if not is_val.any():
-        raise PlausibilityError(f"{path}: val_fraction = {cfg.val_fraction} keeps no file out")
-    return ds.windows.index(rows[is_val])
+def _dataset_path(cfg: Config) -> Path:
+    return Path(cfg.dataset).expanduser() if cfg.dataset else default_dataset_path()
 
 
 def load_training_data(cfg: Config, fcfg: FeatureConfig, log=print) -> TrainingData:
     """Scenarios + targets from the configured source, split by source, features extracted."""
-    from marl_edit.jobs.train_windows import default_dataset_path, ngsim_train
-
-    source = cfg.data
-    if source is DataSource.COMMONROAD:
-        path = Path(cfg.dataset).expanduser() if cfg.dataset else default_dataset_path()
+    if cfg.data is DataSource.COMMONROAD:
+        path = _dataset_path(cfg)
         ds = ngsim_train(path, log)
         if ds is not None:
-            sc = ds.windows
-            rows = torch.arange(sc.batch_size)
-            agents = torch.zeros_like(rows)
-            group = ds.source.long()
-            desc = f"NGSIM train dataset {path} ({sc.batch_size} windows)"
+            samples = ngsim_samples(ds, path)
         elif cfg.fallback_to_highway:
             log("no NGSIM data found; training on highway-env traffic instead")
-            source = DataSource.HIGHWAY
+            samples = highway_samples(cfg.highway_n, cfg.highway_seed)
         else:
             raise PlausibilityError(f"{path}: no NGSIM train dataset and no data to build it from")
-    if source is DataSource.HIGHWAY:
-        from marl_edit.sources.highway import default_cache_dir, generate
+    elif cfg.data is DataSource.HIGHWAY:
+        samples = highway_samples(cfg.highway_n, cfg.highway_seed)
+    else:
+        samples = file_samples(cfg.data_file)
+    return training_data(cfg, samples, fcfg)
 
-        sc = generate(
-            "highway",
-            cfg.highway_n,
-            cfg.highway_seed,
-            cache_dir=default_cache_dir() / "scenarios",
-            workers=2,
-        )
-        rows, agents = _targets(sc)
-        group = rows
-        desc = f"highway-env highway traffic (n={cfg.highway_n}, seed={cfg.highway_seed})"
-    elif source is DataSource.FILE:
-        from marl_edit.scenario import load
 
-        sc = load(cfg.data_file)
-        rows, agents = _targets(sc)
-        group = rows
-        desc = f"scenario file {cfg.data_file}"
-    rows, agents, is_val, val_ids = _split(cfg, rows, agents, group)
-    tr = ~is_val
-    plain = _extract_all(sc, rows[tr], agents[tr], fcfg, mirror=False)
-    train = plain
-    if cfg.mirror:
-        train = AgentFeatures.cat(
-            [plain, _extract_all(sc, rows[tr], agents[tr], fcfg, mirror=True)]
-        )
-    val = (
-        _extract_all(sc, rows[is_val], agents[is_val], fcfg, mirror=False) if is_val.any() else None
-    )
-    desc += f"; {int(tr.sum())} train / {int(is_val.sum())} val samples"
-    return TrainingData(
-        train=train,
-        train_plain=plain,
-        val=val,
-        description=desc,
-        val_groups=tuple(int(i) for i in val_ids.sort().values.tolist()),
-    )
+def validation_windows(cfg: Config) -> Scenario:
+    """The NGSIM train/ windows of the validation source files :func:`load_training_data`
+    holds out under ``cfg`` (for tuning on train/ only, e.g. the corruption AUCs)."""
+    return plausibility_training.validation_windows(cfg, _dataset_path(cfg))
 
 
 # ----------------------------------------------------------------------------- training
@@ -299,47 +212,6 @@ def fingerprint(cfg: Config, kind: ModelKind) -> dict:
     d = checkpoint.fingerprint(cfg, exclude=NOT_FINGERPRINTED)
     d["model"] = checkpoint.fingerprint(cfg.model_config(kind))
     return d
-
-
-def build_model(kind: ModelKind, cfg: Config) -> PlausibilityModel:
-    """A freshly initialised model; init draws use ``torch.manual_seed(seed)`` in a forked RNG."""
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(cfg.seed)
-        return CVAE(cfg.cvae) if kind is ModelKind.CVAE else ARModel(cfg.ar)
-
-
-def train_one(
-    kind: ModelKind, cfg: Config, data: TrainingData, out: Path, log: Callable[[str], None] = print
-) -> Path:
-    """Train (or resume) one model to ``cfg.epochs``; returns the final model file path."""
-    res = fit(
-        build_model(kind, cfg),
-        data.train,
-        data.val,
-        cfg.fit_config(),
-        checkpoint_path=out / f"checkpoint-{kind.value}.pt",
-        fingerprint=fingerprint(cfg, kind),
-        name=kind.value,
-        log=log,
-        progress=cfg.progress,
-    )
-    model = res.model
-    model.normalizer = fit_normalizer(
-        model, data.train_plain, cfg.normalizer_bins, fitted_on=data.description
-    )
-    final = out / f"plausibility_{kind.value}.pt"
-    model.save(
-        final,
-        meta={
-            "trained_on": data.description,
-            "epochs": cfg.epochs,
-            "seed": cfg.seed,
-            "train_seconds_this_run": res.seconds,
-            "history": res.history,
-        },
-    )
-    log(f"{kind.value}: wrote {final} ({final.stat().st_size / 1e6:.2f} MB)")
-    return final
 
 
 def pretrain(cfg: Config, progress: Callable[[str], None] | None = None) -> dict[ModelKind, Path]:
@@ -362,21 +234,11 @@ def pretrain(cfg: Config, progress: Callable[[str], None] | None = None) -> dict
         for k in kinds:
             data = data_by_fcfg[cfg.model_config(k).features]
             log(f"{k.value}: {data.description}")
-            result[k] = train_one(k, cfg, data, out, log)
+            fp = fingerprint(cfg, k)
+            result[k] = train_one(k, cfg, data, out, fingerprint=fp, log=log)
         return result
     finally:
         torch.set_num_threads(threads)
-
-
-def install(path: Path, kind: ModelKind) -> Path:
-    """Copy a trained model file over the package's shipped default (atomically)."""
-    from marl_edit.files import atomic_write
-    from marl_edit.plausibility import default_model_path
-
-    dest = default_model_path(kind)
-    with atomic_write(dest, "wb") as f:
-        f.write(Path(path).read_bytes())
-    return dest
 
 
 def run(cfg: Config) -> dict:

@@ -2,13 +2,13 @@
 ``pretrain planner-il``): a cosine learning rate, seeded batch order, Adam with gradient
 clipping, a resumable checkpoint after every epoch.
 
-    history, seconds = fit_epochs(cfg, name="forecast", model=model, opt=opt, gen=gen,
-                                  windows=train, batch_loss=loss_of, fingerprint=fp, out=out,
-                                  log=print)
+    run = EpochRun("forecast", windows=train, out=out, fingerprint=fp, log=print)
+    history, seconds = fit_epochs(cfg, run, model=model, opt=opt, gen=gen, batch_loss=loss_of)
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Callable
@@ -38,6 +38,22 @@ class EpochSchedule(Protocol):
     """Max gradient norm (0 = no clipping)."""
 
 
+@dataclasses.dataclass(frozen=True)
+class EpochRun:
+    """One resumable run of :func:`fit_epochs`: what it trains on, where its checkpoint is."""
+
+    name: str
+    """The checkpoint's name: ``out/checkpoint-<name>.pt``."""
+    windows: Scenario
+    """The training windows."""
+    out: Path
+    """The output folder."""
+    fingerprint: dict
+    """The config fields a checkpoint must share to be resumed (``checkpoint.fingerprint``)."""
+    log: Callable[[str], None] = print
+    """Gets a line per epoch (and one when resuming)."""
+
+
 def cosine_lr(cfg: EpochSchedule, epoch: int) -> float:
     """Cosine schedule: lr_min + (lr - lr_min) (1 + cos(pi min(e, E) / E)) / 2 at epoch e,
     E = ``lr_schedule_epochs`` (constant ``lr`` if E = 0)."""
@@ -49,25 +65,22 @@ def cosine_lr(cfg: EpochSchedule, epoch: int) -> float:
 
 def fit_epochs(
     cfg: EpochSchedule,
+    run: EpochRun,
     *,
-    name: str,
     model: torch.nn.Module,
     opt: torch.optim.Optimizer,
     gen: torch.Generator,
-    windows: Scenario,
     batch_loss: Callable[[Scenario], tuple[torch.Tensor, dict[str, float]] | None],
-    fingerprint: dict,
-    out: Path,
-    log: Callable[[str], None],
 ) -> tuple[list[dict], float]:
-    """Train ``model`` to ``cfg.epochs`` epochs over ``windows``, resuming from
-    ``out/checkpoint-<name>.pt`` when it is there; returns (history, seconds this run).
+    """Train ``model`` to ``cfg.epochs`` epochs over ``run.windows``, resuming from
+    ``run.out/checkpoint-<run.name>.pt`` when it is there; returns (history, seconds this run).
 
     Each epoch: every param group's lr = :func:`cosine_lr` x its ``"scale"`` (default 1); the
     windows in an order drawn from ``gen``, ``cfg.batch_size`` at a time;
     ``batch_loss(part) -> (loss, {part: float})`` or None to skip a batch without targets; Adam
     with ``cfg.grad_clip``; then a checkpoint (the model, the optimizer, ``gen``, the history)."""
-    ck_path = out / f"checkpoint-{name}.pt"
+    name, windows, fingerprint, log = run.name, run.windows, run.fingerprint, run.log
+    ck_path = run.out / f"checkpoint-{name}.pt"
     start, history = 0, []
     if ck_path.is_file():
         ck = checkpoint.load(ck_path, name=name, fingerprint=fingerprint)

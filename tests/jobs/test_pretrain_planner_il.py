@@ -14,6 +14,7 @@ from marl_edit.jobs import pretrain_planner_il as J
 from marl_edit.planners import imitation as IL
 from marl_edit.scenario import Scenario
 from marl_edit.sources.synthetic import AgentSpec, make_scenario
+from marl_edit.training import imitation
 
 ROOT = Path(__file__).resolve().parents[2]
 CI = ROOT / "configs" / "planner_il.ci.yaml"
@@ -93,7 +94,7 @@ def scene() -> Scenario:
 
 def test_no_augmentation_target_is_the_logged_future_in_the_av_frame():
     cfg = J.Config(planner=IL.ILConfig(horizon=20), min_future=5)
-    obs, target, valid = J.samples(scene(), cfg)
+    obs, target, valid = imitation.samples(scene(), cfg)
     assert valid.all() and obs["agent_xy"].shape[2] == cfg.planner.history
     expect = torch.arange(1, 21, dtype=target.dtype) * 1.0  # 10 m/s * 0.1 s
     assert torch.allclose(target[..., 0], expect.expand(4, 20), atol=1e-5)
@@ -111,7 +112,7 @@ def test_perturbation_offsets_fade_back_to_the_log():
         recover_steps=10,
     )
     gen = torch.Generator().manual_seed(0)
-    obs, target, valid = J.samples(scene(), cfg, gen)
+    obs, target, valid = imitation.samples(scene(), cfg, gen)
     gen = torch.Generator().manual_seed(0)
     d = (2 * torch.rand(4, 5, generator=gen, dtype=torch.float64)[:, 2] - 1).float()
     # the AV's pose now moved by d to the right (+y); the target starts near y = 0 in its frame
@@ -125,6 +126,6 @@ def test_history_dropout_hides_the_av_past_only():
     cfg = J.Config(
         planner=IL.ILConfig(horizon=20), min_future=5, history_dropout=1.0, perturb_prob=0.0
     )
-    obs, _, _ = J.samples(scene(), cfg, torch.Generator().manual_seed(0))
+    obs, _, _ = imitation.samples(scene(), cfg, torch.Generator().manual_seed(0))
     v = obs["agent_valid"]
     assert not v[:, 0, :-1].any() and v[:, 0, -1].all() and v[:, 1].all()
