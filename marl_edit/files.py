@@ -89,6 +89,30 @@ def atomic_with(path: str | os.PathLike, write: Callable[[str], None]) -> Path:
     return Path(path)
 
 
+def safetensors_bytes(tensors: dict, metadata: dict[str, str] | None = None) -> bytes:
+    """A safetensors file's bytes with its JSON header's keys sorted: safetensors' own writer
+    orders the metadata at random (a hash map), so identical tensors and metadata gave
+    different files run to run. The header is re-serialised with sorted keys and padded with
+    spaces to a multiple of 8 bytes, as the format asks; the data section is unchanged (its
+    offsets are relative to it), and any safetensors reader reads the result."""
+    import json
+
+    from safetensors.torch import save
+
+    raw = save(tensors, metadata=metadata)
+    n = int.from_bytes(raw[:8], "little")
+    header = json.loads(raw[8 : 8 + n])
+    text = json.dumps(header, sort_keys=True, separators=(",", ":")).encode()
+    text += b" " * (-len(text) % 8)
+    return len(text).to_bytes(8, "little") + text + raw[8 + n :]
+
+
+def atomic_safetensors(path: str | os.PathLike, tensors: dict, metadata=None) -> Path:
+    """:func:`safetensors_bytes` written atomically (temp file + rename) to ``path``."""
+    data = safetensors_bytes(tensors, metadata)
+    return atomic_with(path, lambda tmp: Path(tmp).write_bytes(data))
+
+
 def fresh_dir(dest: str | os.PathLike) -> Path:
     """A new, empty, uniquely named folder beside ``dest`` (same file system, so a later
     ``os.replace`` onto ``dest`` is atomic). Never a fixed sibling name."""

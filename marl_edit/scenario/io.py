@@ -25,9 +25,9 @@ from pathlib import Path
 
 import torch
 from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file
 
-from marl_edit.files import atomic_with, check_header
+from marl_edit.files import atomic_safetensors, check_header
 from marl_edit.scenario.scenario import FIELDS, Scenario, ScenarioError
 
 FORMAT = "marl-edit-scenario"
@@ -50,7 +50,7 @@ def save(scenario: Scenario, path: str | os.PathLike) -> Path:
         "t_now": str(int(scenario.t_now)),
         "scenario_id": json.dumps(list(scenario.scenario_id)),
     }
-    return atomic_with(path, lambda tmp: save_file(tensors, tmp, metadata=meta))
+    return atomic_safetensors(path, tensors, meta)  # sorted header: the same file every run
 
 
 def load(path: str | os.PathLike, device: torch.device | str = "cpu") -> Scenario:

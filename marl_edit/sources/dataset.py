@@ -57,7 +57,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file
 
 from marl_edit import files as project_files
 from marl_edit.config.fields import check_int, check_number
@@ -690,9 +690,10 @@ def _write(
         ) from None
     try:
         scenario_io.save(windows, tmp / "windows.scn.safetensors")
-        save_file(
-            {k: torch.cat(v).contiguous() for k, v in index.items()},
-            str(tmp / "index.safetensors"),
+        (tmp / "index.safetensors").write_bytes(
+            project_files.safetensors_bytes(
+                {k: torch.cat(v).contiguous() for k, v in index.items()}
+            )
         )
         if split is Split.TRAIN:
             from marl_edit.metrics.histogram import fit_motion_edges

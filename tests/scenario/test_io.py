@@ -272,3 +272,25 @@ def test_extent_round_trip_and_negative_refused(tmp_path):
     half[0, 0, 1, 0] = -0.1
     with pytest.raises(ScenarioError, match="lane_half_width' must be >= 0"):
         scene.replace(lane_half_width=half).validate()
+
+
+def test_the_same_scenario_gives_the_same_file_bytes_in_every_process(tmp_path):
+    """safetensors' writer orders the metadata at random; the saved files of one scenario are
+    byte-identical within a process and in another one, and still load."""
+    import subprocess
+    import sys
+
+    from marl_edit.sources.synthetic import AgentSpec, make_scenario
+
+    sc = make_scenario([AgentSpec(0.0, 0.0, speed=20.0), AgentSpec(30.0, 4.0)])
+    files = [save(sc, tmp_path / f"{i}.scn.safetensors") for i in range(4)]
+    code = (
+        "import sys; from marl_edit.scenario import io; "
+        "io.save(io.load(sys.argv[1]), sys.argv[2])"
+    )
+    other = tmp_path / "other.scn.safetensors"
+    subprocess.run([sys.executable, "-c", code, str(files[0]), str(other)], check=True)
+    data = {f.read_bytes() for f in [*files, other]}
+    assert len(data) == 1
+    back = load(other)
+    assert torch.equal(back.agent_xy, sc.agent_xy) and back.scenario_id == sc.scenario_id
