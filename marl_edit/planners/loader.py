@@ -28,7 +28,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from marl_edit.errors import InputError, MarlEditError
-from marl_edit.planners.plugin import CheckedPlanner
+from marl_edit.planners.plugin import PLUGIN_FAILURES, CheckedPlanner
 from marl_edit.sim.planner import Planner
 
 
@@ -89,7 +89,7 @@ def _import_file(spec: str, path_text: str):
     sys.modules[name] = module
     try:
         module_spec.loader.exec_module(module)
-    except Exception as e:
+    except PLUGIN_FAILURES as e:
         del sys.modules[name]
         raise PlannerSpecError(
             f"planner {spec!r}: importing {path} raised {type(e).__name__}: {e}"
@@ -104,7 +104,7 @@ def _import_module(spec: str, name: str):
         if e.name is not None and name.startswith(e.name):
             raise PlannerSpecError(f"planner {spec!r}: no module named {name!r}") from None
         raise PlannerSpecError(f"planner {spec!r}: importing {name} raised {e}") from e
-    except Exception as e:
+    except PLUGIN_FAILURES as e:
         raise PlannerSpecError(
             f"planner {spec!r}: importing {name} raised {type(e).__name__}: {e}"
         ) from e
@@ -153,7 +153,7 @@ def load(spec: str, device: str = "cpu") -> Planner:
     cls = plugin_class(spec)
     try:
         planner = cls()
-    except Exception as e:
+    except PLUGIN_FAILURES as e:
         raise PlannerSpecError(
             f"planner {spec!r}: {cls.__name__}() cannot be constructed without arguments "
             f"({type(e).__name__}: {e})"

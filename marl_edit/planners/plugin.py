@@ -66,6 +66,13 @@ def _takes_mask(reset) -> bool:
     return sum(p.kind in positional for p in params) >= 3
 
 
+PLUGIN_FAILURES = (Exception, SystemExit, GeneratorExit)
+"""What a plug-in may raise and is contained as its own failure: every exception, and
+``sys.exit()`` (``SystemExit``, which ``except Exception`` lets through: a plug-in calling it
+ended the whole job silently, with exit code 0). ``KeyboardInterrupt`` is not among them: it is
+the user's Ctrl-C, which the jobs answer with a partial report and exit code 130."""
+
+
 class CheckedPlanner:
     """A plug-in planner (module docstring) behind the planner protocol, its actions checked.
 
@@ -128,7 +135,7 @@ class CheckedPlanner:
                 self._reset(scenario, geometry, mask)
             else:
                 self._reset(scenario, geometry)
-        except Exception as e:  # noqa: BLE001 - a plug-in's failure is an invalid drive
+        except PLUGIN_FAILURES as e:  # a plug-in's failure (sys.exit too) is an invalid drive
             rows = torch.ones(B, dtype=torch.bool, device=device) if mask is None else m
             self._flag(rows, f"the planner's reset raised {type(e).__name__}: {e}")
 
@@ -146,7 +153,7 @@ class CheckedPlanner:
         safe = self._safe(B, device, dtype)
         try:
             raw = self.planner.act(obs)
-        except Exception as e:  # noqa: BLE001 - a plug-in's failure is an invalid drive
+        except PLUGIN_FAILURES as e:  # a plug-in's failure (sys.exit too) is an invalid drive
             self._flag(all_rows, f"the planner's act raised {type(e).__name__}: {e}")
             return safe
         meta = self.action_kind is ActionKind.META
@@ -156,7 +163,7 @@ class CheckedPlanner:
             else:
                 action = torch.as_tensor(np.asarray(raw, dtype=np.float64))
             action = action.to(device=device, dtype=torch.float64 if meta else dtype)
-        except Exception as e:  # noqa: BLE001
+        except PLUGIN_FAILURES as e:
             self._flag(
                 all_rows,
                 f"the planner's act returned a {type(raw).__name__}, not a tensor or array "

@@ -106,6 +106,7 @@ def test_nan_rows_are_invalid_and_braked_the_others_valid(scenarios):
     [
         ("wrong_shape.py:WrongShape", r"shape \(4, 3\), expected \(4, 2\)"),
         ("raises.py:Raises", "RuntimeError: boom"),
+        ("exits.py:ExitOnAct", "act raised SystemExit"),
     ],
 )
 def test_wrong_shape_or_raising_makes_every_row_invalid_without_an_exception(scenarios, name, why):
@@ -207,3 +208,36 @@ def test_play_with_a_bad_spec_is_one_line_and_exit_2(capsys):
     assert main(["play", "--planner", "no.such.module:X", "--episodes", "1", "--quiet"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "no.such.module:X" in err[0]
+
+
+def test_a_plugin_that_exits_in_reset_makes_its_rows_invalid(scenarios):
+    planner = load(spec("exits.py:ExitOnReset"))
+    out = rollout(scenarios, planner, 10)
+    assert out.invalid.all()
+    assert all("reset raised SystemExit: 3" in r for r in planner.reasons.values())
+
+
+@pytest.mark.parametrize(
+    "name, why",
+    [("exit_at_import.py:Never", "raised SystemExit: 5"), ("exits.py:ExitOnInit", "SystemExit")],
+)
+def test_a_plugin_that_exits_while_loading_is_one_line_and_exit_2(capsys, name, why):
+    """``sys.exit()`` at import or in ``__init__`` is the plug-in's failure: one line naming the
+    spec and exit code 2, not the plug-in's own exit code (and never 0)."""
+    with pytest.raises(PlannerSpecError, match=why):
+        load(spec(name))
+    assert main(["stress", "--planner", spec(name), "--episodes", "1", "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and name.split(":")[0] in err[0] and "SystemExit" in err[0]
+
+
+def test_a_plugin_that_exits_in_act_makes_every_stress_episode_invalid(tmp_path, capsys):
+    """``sys.exit(0)`` in ``act`` used to end ``marl-edit stress`` silently with exit code 0, no
+    report and an empty suite; now every drive is invalid and the report says so."""
+    out = tmp_path / "s"
+    args = ["stress", "--planner", spec("exits.py:ExitOnAct"), "--episodes", "4"]
+    args += ["--num-envs", "4", "--pool-size", "4", "--out", str(out), "--quiet", "--json"]
+    assert main(args) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s["invalid_episodes"] == 4 and s["base"]["invalid"] == 4
+    assert s["stressed"]["valid"] == 0 and (out / "report.json").is_file()
