@@ -285,8 +285,7 @@ def test_the_same_scenario_gives_the_same_file_bytes_in_every_process(tmp_path):
     sc = make_scenario([AgentSpec(0.0, 0.0, speed=20.0), AgentSpec(30.0, 4.0)])
     files = [save(sc, tmp_path / f"{i}.scn.safetensors") for i in range(4)]
     code = (
-        "import sys; from marl_edit.scenario import io; "
-        "io.save(io.load(sys.argv[1]), sys.argv[2])"
+        "import sys; from marl_edit.scenario import io; io.save(io.load(sys.argv[1]), sys.argv[2])"
     )
     other = tmp_path / "other.scn.safetensors"
     subprocess.run([sys.executable, "-c", code, str(files[0]), str(other)], check=True)
