@@ -63,6 +63,9 @@ class Job:
     """The module's ``report(summary) -> str``: the summary as text (printed without --json)."""
     default_config_name: str | None = None
     """The module's path of the YAML file used when ``--config`` is not given (if it exists)."""
+    exit_code_name: str | None = None
+    """The module's ``exit_code(summary) -> int`` where a job's outcome decides its exit code
+    (``replay``: 1 when a scenario does not reproduce); None: 0 after a run."""
 
     def _attr(self, name: str):
         return getattr(importlib.import_module(self.module), name)
@@ -78,6 +81,9 @@ class Job:
     @property
     def report(self) -> Callable[[dict], str]:
         return self._attr(self.report_name)
+
+    def exit_code(self, summary: dict) -> int:
+        return 0 if self.exit_code_name is None else int(self._attr(self.exit_code_name)(summary))
 
     @property
     def default_config(self) -> Path | None:
@@ -122,6 +128,7 @@ JOBS: dict[str, Job] = {
     "replay": Job(
         "marl_edit.jobs.replay",
         "Re-drive suite scenarios and check that the recorded outcomes reproduce.",
+        exit_code_name="exit_code",
     ),
     "stress": Job(
         "marl_edit.jobs.stress",
@@ -353,7 +360,7 @@ def cmd_job(name: str, argv: Sequence[str]) -> int:
     cfg = parse_flags(name, job.config, cfg, args.flags)
     summary = job.run(cfg)
     print(json.dumps(summary) if args.json else job.report(summary))
-    return 0
+    return job.exit_code(summary)
 
 
 def cmd_check_config(argv: Sequence[str]) -> int:

@@ -125,11 +125,11 @@ def replay_one(folder: Path, cfg: Config, planners: dict, pools: dict) -> dict:
         "log_replays": log_ok,
         "compared": same_planner,
     }
-    row["reproduced"] = (
-        (all(got[k] == info[k] for k in OUTCOME) and invalid == bool(info["invalid"]))
-        if same_planner
-        else None
-    )
+    differs = [f"{k}: {info[k]!r} -> {got[k]!r}" for k in OUTCOME if got[k] != info[k]]
+    if invalid != bool(info["invalid"]):
+        differs.append(f"invalid: {info['invalid']!r} -> {invalid!r}")
+    row["differs"] = differs if same_planner else []
+    row["reproduced"] = not differs if same_planner else None
     return row
 
 
@@ -168,6 +168,30 @@ def run(cfg: Config) -> dict:
     }
 
 
+def exit_code(s: dict) -> int:
+    """1 when a scenario replayed with its recorded planner differs from its recording or its
+    edit log does not replay (the CLI exits with it: a check that fails is not a success; each
+    one's line goes to stderr), else 0."""
+    import sys
+
+    bad = mismatches(s)
+    for line in bad:
+        print(f"marl-edit replay: DIFFERS {line}", file=sys.stderr)
+    return 1 if bad else 0
+
+
+def mismatches(s: dict) -> list[str]:
+    """One line per scenario that differs: its name and the fields (recorded -> replayed)."""
+    out = []
+    for r in s["rows"]:
+        what = list(r.get("differs") or [])
+        if r["log_replays"] is False:
+            what.append("edit_log: does not replay to final.scn.safetensors")
+        if what:
+            out.append(f"{r['scenario']}: {'; '.join(what)}")
+    return out
+
+
 def report(s: dict) -> str:
     """The summary as text: one line per scenario, then the totals."""
     lines = []
@@ -182,6 +206,8 @@ def report(s: dict) -> str:
         if r["invalid"]:
             what = "INVALID drive (the planner failed)"
         check = {True: "reproduced", False: "DIFFERS from the recording", None: "not compared"}
+        if r.get("differs"):
+            check[False] += f" ({', '.join(r['differs'])})"
         log = {True: "; edit log replays", False: "; edit log DIFFERS", None: ""}[r["log_replays"]]
         lines.append(f"{r['scenario']}: {r['planner']}: {what}; {check[r['reproduced']]}{log}")
     lines.append(

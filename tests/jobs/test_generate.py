@@ -125,9 +125,14 @@ def test_replay_catches_a_changed_outcome_or_scenario(crash_suite, tmp_path, cap
     final = scenario_io.load(bad / "final.scn.safetensors")
     moved = final.replace(agent_xy=final.agent_xy + 0.5)
     scenario_io.save(moved, bad / "final.scn.safetensors")
-    assert main(["replay", str(bad), "--json"]) == 0
-    r = json.loads(capsys.readouterr().out)["rows"][0]
+    assert main(["replay", str(bad), "--json"]) == 1  # a check that fails is not a success
+    got = capsys.readouterr()
+    r = json.loads(got.out)["rows"][0]
     assert r["reproduced"] is False and r["log_replays"] is False
+    assert any(d.startswith("first_collision: 999 -> ") for d in r["differs"])
+    err = got.err.strip().splitlines()  # one line naming the scenario and what differs
+    assert len(err) == 1 and bad.name in err[0] and "first_collision: 999 -> " in err[0]
+    assert "edit_log: does not replay" in err[0]
     del info["traffic"]
     (bad / "scenario.json").write_text(json.dumps(info))
     assert main(["replay", str(bad)]) == 2
