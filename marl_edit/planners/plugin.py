@@ -23,6 +23,7 @@ meta-action SLOWER for META planners). Invalid drives are counted apart from col
 
 from __future__ import annotations
 
+import dataclasses
 import inspect
 
 import numpy as np
@@ -73,6 +74,18 @@ ended the whole job silently, with exit code 0). ``KeyboardInterrupt`` is not am
 the user's Ctrl-C, which the jobs answer with a partial report and exit code 130."""
 
 
+def _copied(x):
+    """A dataclass of tensors (a Scenario, a LaneGeometry) with every tensor field copied."""
+    return dataclasses.replace(
+        x,
+        **{
+            f.name: getattr(x, f.name).clone()
+            for f in dataclasses.fields(x)
+            if f.init and isinstance(getattr(x, f.name), torch.Tensor)
+        },
+    )
+
+
 class CheckedPlanner:
     """A plug-in planner (module docstring) behind the planner protocol, its actions checked.
 
@@ -96,6 +109,8 @@ class CheckedPlanner:
         """Rows that failed since the last reset. Shape: [B] (bool)."""
         self.reasons: dict[int, str] = {}
         """Row -> why it is invalid (its first failure)."""
+        self._scene: tuple | None = None
+        """(the simulator's scenario and geometry, the plug-in's copies of them)."""
 
     def __repr__(self) -> str:
         return f"CheckedPlanner({self.spec!r})"
@@ -114,6 +129,29 @@ class CheckedPlanner:
         elif self.invalid.device != device:
             self.invalid = self.invalid.to(device)
 
+    # ------------------------------------------------------------------------------ its view
+    def _copies(self, scenario: Scenario, geometry: LaneGeometry) -> tuple:
+        """The plug-in's own copies of the scene being driven, made once per scene: what it
+        writes into them never reaches the simulator, which judges the drive on its own."""
+        if self._scene is None or self._scene[0] is not scenario or self._scene[1] is not geometry:
+            self._scene = (scenario, geometry, _copied(scenario), _copied(geometry))
+        return self._scene[2], self._scene[3]
+
+    def _view(self, obs: Observation) -> Observation:
+        """``obs`` with every tensor the plug-in gets its own copy (the per-step state cloned,
+        the scene copied once per scene)."""
+        scenario, geometry = self._copies(obs.scenario, obs.geometry)
+        return dataclasses.replace(
+            obs,
+            ego=obs.ego.clone(),
+            agent_state=obs.agent_state.clone(),
+            agent_valid=obs.agent_valid.clone(),
+            ego_lane=obs.ego_lane.clone(),
+            step=obs.step.clone(),
+            scenario=scenario,
+            geometry=geometry,
+        )
+
     # ------------------------------------------------------------------------------ protocol
     def reset(
         self, scenario: Scenario, geometry: LaneGeometry, mask: torch.Tensor | None = None
@@ -131,10 +169,11 @@ class CheckedPlanner:
         if self._reset is None:
             return
         try:
+            view = self._copies(scenario, geometry)
             if self._reset_takes_mask:
-                self._reset(scenario, geometry, mask)
+                self._reset(*view, None if mask is None else mask.clone())
             else:
-                self._reset(scenario, geometry)
+                self._reset(*view)
         except PLUGIN_FAILURES as e:  # a plug-in's failure (sys.exit too) is an invalid drive
             rows = torch.ones(B, dtype=torch.bool, device=device) if mask is None else m
             self._flag(rows, f"the planner's reset raised {type(e).__name__}: {e}")
@@ -152,7 +191,7 @@ class CheckedPlanner:
         all_rows = torch.ones(B, dtype=torch.bool, device=device)
         safe = self._safe(B, device, dtype)
         try:
-            raw = self.planner.act(obs)
+            raw = self.planner.act(self._view(obs))
         except PLUGIN_FAILURES as e:  # a plug-in's failure (sys.exit too) is an invalid drive
             self._flag(all_rows, f"the planner's act raised {type(e).__name__}: {e}")
             return safe

@@ -241,3 +241,21 @@ def test_a_plugin_that_exits_in_act_makes_every_stress_episode_invalid(tmp_path,
     s = json.loads(capsys.readouterr().out)
     assert s["invalid_episodes"] == 4 and s["base"]["invalid"] == 4
     assert s["stressed"]["valid"] == 0 and (out / "report.json").is_file()
+
+
+def test_a_plugin_writing_into_its_observation_is_judged_on_the_real_scene():
+    """A plug-in gets its own copies of the scene and the step's state: one that blanks every
+    agent in them and moves the AV's history drives to the same outcome as the same driving
+    without the writes (a front collision with the stopped car ahead at step 12)."""
+    from marl_edit.sources.synthetic import AgentSpec, make_scenario
+
+    scene = make_scenario([AgentSpec(0.0, 0.0, speed=20.0), AgentSpec(30.0, 0.0)], steps=31)
+    before = scene.agent_valid.clone(), scene.agent_xy.clone()
+    honest = rollout(scene, load(spec("constant.py:ConstantSpeed")), 20)
+    planner = load(spec("mutates.py:MutatesScene"))
+    writes = rollout(scene, planner, 20)
+    assert bool(honest.collided[0]) and int(honest.first_collision[0]) == 12
+    for f in ("collided", "collided_at_fault", "first_collision", "collided_with", "contact"):
+        assert torch.equal(getattr(writes, f), getattr(honest, f)), f
+    assert torch.equal(writes.agent_state, honest.agent_state) and not writes.invalid.any()
+    assert torch.equal(scene.agent_valid, before[0]) and torch.equal(scene.agent_xy, before[1])
