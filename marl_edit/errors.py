@@ -15,3 +15,17 @@ class MarlEditError(ValueError):
 
 class InputError(MarlEditError):
     """A tensor or argument handed to a function is out of its domain (NaN, empty, out of range)."""
+
+
+def short_repr(v, limit: int = 200) -> str:
+    """``repr(v)`` cut to ``limit`` characters (an error line never carries a huge value);
+    containers are abbreviated while the text is made (``reprlib``), so a huge value costs
+    little."""
+    import reprlib
+
+    r = reprlib.Repr()
+    r.maxstring = r.maxother = r.maxlong = limit
+    r.maxlist = r.maxtuple = r.maxdict = r.maxset = 12
+    r.maxlevel = 4
+    text = r.repr(v)
+    return text if len(text) <= limit else f"{text[:limit]}..."

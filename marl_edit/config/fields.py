@@ -11,17 +11,34 @@ import math
 import re
 
 from marl_edit.config.loader import ConfigError
+from marl_edit.errors import short_repr
 
 DEVICE_NAME = re.compile(r"cpu|cuda|cuda:\d+|mps")
 """torch device names a config accepts."""
 
 
-def check_int(where: str, v, low: int, error: type[Exception] = ConfigError) -> None:
-    """``v`` is an int (not a bool) and ``v >= low``; else raises ``error``."""
+INT64_MAX = 2**63 - 1
+"""The largest int a config holds: seeds and sizes become 64-bit tensors and numpy draws."""
+MAX_EPISODES = 10_000_000
+"""Upper bound of an episode / scenario / drive count (a run of a week on a GPU is far below)."""
+MAX_POOL = 1_000_000
+"""Upper bound of a pool's or a set's base scenarios (each is padded tensors in memory)."""
+MAX_BATCH = 65_536
+"""Upper bound of the envs (rows) run at once."""
+
+
+def check_int(
+    where: str, v, low: int, error: type[Exception] = ConfigError, high: int = INT64_MAX
+) -> None:
+    """``v`` is an int (not a bool) and ``low <= v <= high`` (``high``: by default the 64-bit
+    limit, as every config int ends up in a 64-bit tensor or numpy draw); else raises
+    ``error``."""
     if isinstance(v, bool) or not isinstance(v, int):
-        raise error(f"{where} must be an int, got {v!r}")
+        raise error(f"{where} must be an int, got {short_repr(v)}")
     if v < low:
-        raise error(f"{where} must be >= {low}, got {v!r}")
+        raise error(f"{where} must be >= {low}, got {short_repr(v)}")
+    if v > high:
+        raise error(f"{where} must be <= {high}, got {short_repr(v)}")
 
 
 def check_number(

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import yaml
 
-from marl_edit.errors import MarlEditError
+from marl_edit.errors import MarlEditError, short_repr
 
 MERGE_TAG = "tag:yaml.org,2002:merge"
 
@@ -35,6 +35,12 @@ class ConfigError(MarlEditError):
 
 
 # ----------------------------------------------------------------------------- YAML
+MAX_EXPANDED_NODES = 100_000
+"""Nodes a config's YAML may expand to, aliases (``*name``) counted each time they are used: a
+few hundred bytes of nested aliases expand to gigabytes (the "billion laughs"); every config
+here has a few hundred."""
+
+
 class UniqueKeyLoader(yaml.SafeLoader):
     """``yaml.SafeLoader`` that refuses a key repeated in one mapping.
 
@@ -84,9 +90,46 @@ class UniqueKeyLoader(yaml.SafeLoader):
         return super().construct_mapping(node, deep=deep)
 
 
+def expanded_size(node, limit: int = MAX_EXPANDED_NODES) -> int:
+    """Nodes of a composed YAML document with every alias expanded where it is used (a node
+    reached twice counts twice), computed once per distinct node; stops past ``limit``."""
+    sizes: dict[int, int] = {}
+
+    def size(n) -> int:
+        if id(n) in sizes:
+            return sizes[id(n)]
+        total = 1
+        if isinstance(n, yaml.SequenceNode):
+            kids = n.value
+        elif isinstance(n, yaml.MappingNode):
+            kids = [x for pair in n.value for x in pair]
+        else:
+            kids = []
+        for k in kids:
+            total += size(k)
+            if total > limit:
+                break
+        sizes[id(n)] = total
+        return total
+
+    return 0 if node is None else size(node)
+
+
 def parse_yaml(text: str):
-    """``yaml.safe_load`` with duplicate keys refused (:class:`ConfigError` naming the line)."""
-    return yaml.load(text, Loader=UniqueKeyLoader)  # noqa: S506 - a SafeLoader subclass
+    """``yaml.safe_load`` with duplicate keys refused (:class:`ConfigError` naming the line) and
+    the document's expanded size bounded (:data:`MAX_EXPANDED_NODES`)."""
+    loader = UniqueKeyLoader(text)
+    try:
+        node = loader.get_single_node()
+        n = expanded_size(node)
+        if n > MAX_EXPANDED_NODES:
+            raise ConfigError(
+                f"the YAML expands to more than {MAX_EXPANDED_NODES} nodes (aliases counted where "
+                "they are used); a config needs a few hundred"
+            )
+        return None if node is None else loader.construct_document(node)
+    finally:
+        loader.dispose()
 
 
 def load_yaml(path: str | os.PathLike) -> dict:
@@ -128,12 +171,14 @@ def _convert(value, tp, where: str):
                 return _convert(value, a, where)
             except ConfigError as e:
                 errors.append(str(e))
-        raise ConfigError(errors[0] if errors else f"{where}: bad value {value!r}")
+        raise ConfigError(errors[0] if errors else f"{where}: bad value {short_repr(value)}")
     if dataclasses.is_dataclass(tp):
         if isinstance(value, tp):
             return value
         if not isinstance(value, dict):
-            raise ConfigError(f"{where}: expected a mapping for {tp.__name__}, got {value!r}")
+            raise ConfigError(
+                f"{where}: expected a mapping for {tp.__name__}, got {short_repr(value)}"
+            )
         return build(tp, value, where)
     if isinstance(tp, type) and issubclass(tp, enum.Enum):
         if isinstance(value, tp):
@@ -146,34 +191,36 @@ def _convert(value, tp, where: str):
         except ValueError:
             known = ", ".join(repr(m.value) for m in tp)
             raise ConfigError(
-                f"{where}: unknown value {value!r}; expected one of {known}"
+                f"{where}: unknown value {short_repr(value)}; expected one of {known}"
             ) from None
     if origin is tuple:
         if not isinstance(value, list | tuple):
-            raise ConfigError(f"{where}: expected a list, got {value!r}")
+            raise ConfigError(f"{where}: expected a list, got {short_repr(value)}")
         if len(args) == 2 and args[1] is Ellipsis:
             return tuple(_convert(v, args[0], f"{where}[{i}]") for i, v in enumerate(value))
         if len(args) != len(value):
-            raise ConfigError(f"{where}: expected {len(args)} items, got {len(value)}: {value!r}")
+            raise ConfigError(
+                f"{where}: expected {len(args)} items, got {len(value)}: {short_repr(value)}"
+            )
         return tuple(
             _convert(v, a, f"{where}[{i}]")
             for i, (v, a) in enumerate(zip(value, args, strict=True))
         )
     if tp is bool:
         if not isinstance(value, bool):
-            raise ConfigError(f"{where}: expected true/false, got {value!r}")
+            raise ConfigError(f"{where}: expected true/false, got {short_repr(value)}")
         return value
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{where}: expected an integer, got {value!r}")
+            raise ConfigError(f"{where}: expected an integer, got {short_repr(value)}")
         return value
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
-            raise ConfigError(f"{where}: expected a number, got {value!r}")
+            raise ConfigError(f"{where}: expected a number, got {short_repr(value)}")
         return float(value)
     if tp is str:
         if not isinstance(value, str):
-            raise ConfigError(f"{where}: expected a string, got {value!r}")
+            raise ConfigError(f"{where}: expected a string, got {short_repr(value)}")
         return value
     return value
 
@@ -202,12 +249,12 @@ def parse_override(token: str) -> tuple[str, object]:
     key = key.strip()
     if not sep or not key or any(not part.isidentifier() for part in key.split(".")):
         raise ConfigError(
-            f"override {token!r} is not key=value (e.g. seed=3 or traffic.n_agents=8)"
+            f"override {short_repr(token)} is not key=value (e.g. seed=3 or traffic.n_agents=8)"
         )
     try:
         return key, parse_yaml(text)
     except (ConfigError, yaml.YAMLError) as e:
-        raise ConfigError(f"override {token!r}: value is not valid YAML ({e})") from None
+        raise ConfigError(f"override {short_repr(token)}: value is not valid YAML ({e})") from None
 
 
 def _dataclass_of(tp):

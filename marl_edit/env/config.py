@@ -13,7 +13,7 @@ import dataclasses
 import enum
 
 from marl_edit.config import ConfigError
-from marl_edit.config.fields import check_device_name, check_int, check_number
+from marl_edit.config.fields import MAX_BATCH, MAX_POOL, check_device_name, check_int, check_number
 from marl_edit.edits.apply import EditConfig
 from marl_edit.plausibility import ModelKind
 from marl_edit.sim.traffic import TrafficMode
@@ -158,10 +158,10 @@ class EnvConfig:
 
     def __post_init__(self):
         PoolSpec.parse(self.pool)
-        check_int("EnvConfig.pool_size", self.pool_size, 1)
+        check_int("EnvConfig.pool_size", self.pool_size, 1, high=MAX_POOL)
         check_int("EnvConfig.pool_seed", self.pool_seed, 0)
         check_int("EnvConfig.seed", self.seed, 0)
-        check_int("EnvConfig.num_envs", self.num_envs, 1)
+        check_int("EnvConfig.num_envs", self.num_envs, 1, high=MAX_BATCH)
         check_int("EnvConfig.max_agents", self.max_agents, 2)
         check_int("EnvConfig.max_regions", self.max_regions, 1)
         check_int("EnvConfig.max_edits", self.max_edits, 1)

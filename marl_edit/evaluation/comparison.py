@@ -12,7 +12,7 @@ import dataclasses
 from pathlib import Path
 
 from marl_edit.config import ConfigError
-from marl_edit.config.fields import check_int
+from marl_edit.config.fields import MAX_EPISODES, MAX_POOL, check_int
 from marl_edit.search.registry import METHODS as BASELINES
 
 METRICS_VERSION = 3
@@ -140,9 +140,9 @@ class ComparisonConfig:
                 )
         if self.ablation_sets is not None and not self.ablation_sets:
             raise ConfigError("ablation_sets: give at least one set (or null: every set)")
-        check_int("n_bases", self.n_bases, 1)
+        check_int("n_bases", self.n_bases, 1, high=MAX_POOL)
         check_int("pool_seed", self.pool_seed, 0)
-        check_int("budget", self.budget, 1)
+        check_int("budget", self.budget, 1, high=MAX_EPISODES)
         if not self.seeds:
             raise ConfigError("seeds: give at least one seed")
         for s in self.seeds:

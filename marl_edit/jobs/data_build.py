@@ -16,7 +16,7 @@ from typing import Annotated
 import tyro
 
 from marl_edit.config import ConfigError
-from marl_edit.config.fields import check_int
+from marl_edit.config.fields import MAX_POOL, check_int
 from marl_edit.jobs import checks
 from marl_edit.jobs.choices import DataSource, World
 from marl_edit.sources.dataset import Split, WindowConfig
@@ -54,7 +54,7 @@ class Config:
             raise ConfigError(
                 "source: 'file' is for pretraining; use commonroad, argoverse2 or highway"
             )
-        check_int("n", self.n, 1)
+        check_int("n", self.n, 1, high=MAX_POOL)
         check_int("seed", self.seed, 0)
         check_int("workers", self.workers, 1)
 

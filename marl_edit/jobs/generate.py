@@ -33,7 +33,7 @@ import time
 from pathlib import Path
 
 from marl_edit.config import ConfigError, to_dict
-from marl_edit.config.fields import check_int
+from marl_edit.config.fields import MAX_BATCH, MAX_EPISODES, check_int
 from marl_edit.jobs import checks
 from marl_edit.jobs.choices import RecordConfig, check_planner
 from marl_edit.record.policy import RecordMode
@@ -66,9 +66,9 @@ class Config:
     """Which episodes are recorded; dir None = ``out/recordings``."""
 
     def __post_init__(self):
-        check_int("n", self.n, 1)
+        check_int("n", self.n, 1, high=MAX_EPISODES)
         check_planner("planner", self.planner)
-        check_int("num_envs", self.num_envs, 1)
+        check_int("num_envs", self.num_envs, 1, high=MAX_BATCH)
         check_int("seed", self.seed, 0)
         if not str(self.out).strip():
             raise ConfigError("out: give a folder")

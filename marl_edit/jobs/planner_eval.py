@@ -16,7 +16,7 @@ import dataclasses
 import enum
 
 from marl_edit.config import ConfigError
-from marl_edit.config.fields import check_int
+from marl_edit.config.fields import MAX_EPISODES, check_int
 
 
 class SimChoice(enum.Enum):
@@ -48,7 +48,7 @@ class Config:
     """Seed of episode 0."""
 
     def __post_init__(self):
-        check_int("episodes", self.episodes, 1)
+        check_int("episodes", self.episodes, 1, high=MAX_EPISODES)
         check_int("seed", self.seed, 0)
         if not isinstance(self.env, str) or not self.env.strip():
             raise ConfigError(f"env must be a highway-env id such as highway-v0, got {self.env!r}")

@@ -28,7 +28,7 @@ import sys
 from pathlib import Path
 
 from marl_edit.config import ConfigError
-from marl_edit.config.fields import check_int
+from marl_edit.config.fields import MAX_EPISODES, check_int
 from marl_edit.env.config import EnvConfig, PoolSpec
 from marl_edit.jobs import checks
 from marl_edit.jobs.choices import RecordConfig, check_planner
@@ -95,7 +95,7 @@ class Config:
     def __post_init__(self):
         editor_spec(self.editor)
         check_planner("planner", self.planner)
-        check_int("episodes", self.episodes, 1)
+        check_int("episodes", self.episodes, 1, high=MAX_EPISODES)
         check_int("seed", self.seed, 0)
         if self.scenarios is not None:
             try:

@@ -12,7 +12,7 @@ import sys
 import time
 
 from marl_edit.config import ConfigError
-from marl_edit.config.fields import check_device_name, check_int
+from marl_edit.config.fields import MAX_POOL, check_device_name, check_int
 from marl_edit.jobs import checks
 from marl_edit.jobs.choices import World, check_planner
 from marl_edit.sim.traffic import TrafficMode
@@ -58,7 +58,7 @@ class Config:
                     f"{self.traffic_mode.value}"
                 )
             object.__setattr__(self, "traffic_mode", TrafficMode.IDM)
-        check_int("n", self.n, 1)
+        check_int("n", self.n, 1, high=MAX_POOL)
         check_planner("planner", self.planner)
         check_int("seed", self.seed, 0)
         check_int("workers", self.workers, 1)

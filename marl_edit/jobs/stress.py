@@ -53,7 +53,7 @@ import time
 from pathlib import Path
 
 from marl_edit.config import ConfigError, to_dict
-from marl_edit.config.fields import check_int
+from marl_edit.config.fields import MAX_BATCH, MAX_EPISODES, MAX_POOL, check_int
 from marl_edit.jobs import checks
 from marl_edit.jobs.choices import RecordConfig, check_planner
 from marl_edit.record.policy import RecordMode
@@ -114,21 +114,21 @@ class Config:
     """Which episodes are recorded; dir None = ``out/recordings``."""
 
     def __post_init__(self):
-        check_int("episodes", self.episodes, 1)
+        check_int("episodes", self.episodes, 1, high=MAX_EPISODES)
         check_planner("planner", self.planner)
-        check_int("num_envs", self.num_envs, 1)
+        check_int("num_envs", self.num_envs, 1, high=MAX_BATCH)
         check_int("seed", self.seed, 0)
         check_int("worst", self.worst, 0)
         if self.pool_size is not None:
-            check_int("pool_size", self.pool_size, 1)
+            check_int("pool_size", self.pool_size, 1, high=MAX_POOL)
         if self.pool_seed is not None:
             check_int("pool_seed", self.pool_seed, 0)
         check_int("finetune", self.finetune, 0)
-        check_int("finetune_envs", self.finetune_envs, 1)
-        check_int("workers", self.workers, 1)
+        check_int("finetune_envs", self.finetune_envs, 1, high=MAX_BATCH)
+        check_int("workers", self.workers, 1, high=1024)
         check_int("threads", self.threads, 0)
         if self.budget is not None:
-            check_int("budget", self.budget, 1)
+            check_int("budget", self.budget, 1, high=10 * MAX_EPISODES)
         if self.ray is not None and not str(self.ray).strip():
             raise ConfigError("ray: give 'local' or a cluster address")
         if self.checkpoint == RANDOM and self.finetune:

@@ -167,3 +167,43 @@ def test_yaml_booleans_name_off_on_enum_members():
     assert build(C, {"mode": parse_override("mode=off")[1]}).mode is RecordMode.OFF
     with pytest.raises(ConfigError, match="unknown value True"):
         build(C, {"mode": True})  # no "on" member: still an error naming the value
+
+
+def test_a_yaml_alias_bomb_is_refused_in_milliseconds(tmp_path):
+    """Nine levels of nine aliases (344 bytes) expand to 387 million strings: refused, by the
+    expanded size, before anything is built (it took gigabytes and a 72 MB error line)."""
+    import time
+
+    from marl_edit.cli import main
+
+    levels = ['a0: &a0 ["lol", "lol", "lol", "lol", "lol", "lol", "lol", "lol", "lol"]']
+    for i in range(1, 9):
+        levels.append(f"a{i}: &a{i} [" + ", ".join([f"*a{i - 1}"] * 9) + "]")
+    f = tmp_path / "bomb.yaml"
+    f.write_text("\n".join(levels) + "\n")
+    t = time.perf_counter()
+    with pytest.raises(ConfigError, match="expands to more than 100000 nodes"):
+        parse_yaml(f.read_text())
+    assert time.perf_counter() - t < 5.0
+    assert main(["check-config", "stress", str(f)]) == 2
+
+
+def test_sizes_and_seeds_have_upper_bounds_named_in_one_line(capsys):
+    from marl_edit.cli import main
+
+    for flag, value, bound in [
+        ("--seed", "99999999999999999999999", "9223372036854775807"),
+        ("--episodes", "100000000000000000000", "10000000"),
+        ("--pool-size", "1000000000000", "1000000"),
+    ]:
+        assert main(["stress", flag, value, "--out", "/nonexistent/never"]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and f"must be <= {bound}, got {value}" in err[0], err
+
+
+def test_an_error_quotes_at_most_a_few_hundred_characters_of_a_value(tmp_path):
+    f = tmp_path / "long.yaml"
+    f.write_text("n: [" + ", ".join(["1"] * 50_000) + "]\n")
+    with pytest.raises(ConfigError) as e:
+        load_config(f, Outer)
+    assert len(str(e.value)) < 400 and "n" in str(e.value)
