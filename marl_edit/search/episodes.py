@@ -84,17 +84,19 @@ def run_chunk(
     keep = n if keep is None else keep
     obs = env.get_observations()
     done = torch.zeros(n, dtype=torch.bool)
-    returns = torch.zeros(n, dtype=torch.float64)
-    terms = {t: torch.zeros(n, dtype=torch.float64) for t in TERMS}
+    returns = terms = None  # on the env's device: no host copy per step
     got = 0
     while not done.all():
         act = editor(obs, generator).clone()  # a normal tensor (an actor answers in inference mode)
         act[done.to(act.device), 0] = -1.0
         obs, reward, _, _ = env.step(act)
         res = env.last_result
-        returns += reward.double().cpu()
+        if returns is None:
+            returns = torch.zeros(n, dtype=torch.float64, device=reward.device)
+            terms = {t: torch.zeros_like(returns) for t in TERMS}
+        returns += reward.double()
         for t in TERMS:
-            terms[t] += res.terms[t].double().cpu()
+            terms[t] += res.terms[t].double()
         if on_step is not None:
             on_step(res)
         rows = res.finished.tolist()
