@@ -44,7 +44,7 @@ from marl_edit.config import ConfigError
 from marl_edit.config.fields import check_in_range, check_int
 from marl_edit.env.config import EnvConfig
 from marl_edit.files import atomic_text
-from marl_edit.jobs import checks
+from marl_edit.jobs import checks, outputs
 from marl_edit.jobs.choices import RecordConfig
 from marl_edit.models.editor_weights import PolicyConfig
 from marl_edit.record.policy import RecordMode
@@ -199,11 +199,36 @@ def _log(cfg: Config, text: str) -> None:
 
 
 def run(cfg: Config) -> dict:
-    """Co-train (or resume); returns the report."""
+    """Co-train (or resume); returns the report. ``output`` must be new, empty or a folder of
+    this job (:mod:`marl_edit.jobs.outputs`)."""
+    checks.require_device(cfg.device)
+    rec_dir = cfg.recording.dir
+    with outputs.claimed_with(
+        "output", cfg.output_dir(), NAME, record_dir=rec_dir, legacy=LEGACY
+    ) as claim:
+        return _cotrain(cfg, claim.path)
+
+
+LEGACY = outputs.legacy_holding(
+    f"checkpoint-{NAME}.pt",
+    (
+        f"checkpoint-{NAME}.pt",
+        "editor.pt",
+        "planner_*",
+        "*.scn.safetensors",
+        "tb",
+        "recordings",
+        "report.json",
+        "report.md",
+    ),
+)
+"""An ``output`` of this job from before output manifests (:mod:`marl_edit.jobs.outputs`)."""
+
+
+def _cotrain(cfg: Config, out: Path) -> dict:
+    """:func:`run` in its claimed folder ``out``."""
     import torch
 
-    checks.require_device(cfg.device)
-    out = checks.writable("output", cfg.output_dir(), folder=True)
     fp = checkpoint.fingerprint(cfg, exclude=NOT_FINGERPRINTED)
     ck_path = out / f"checkpoint-{NAME}.pt"
     ck = checkpoint.load(ck_path, name=NAME, fingerprint=fp) if ck_path.is_file() else None

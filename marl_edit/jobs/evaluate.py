@@ -101,7 +101,7 @@ import json
 import time
 
 from marl_edit.evaluation.comparison import ComparisonConfig as Config
-from marl_edit.jobs import checks
+from marl_edit.jobs import checks, outputs
 
 __all__ = ["Config", "report", "run"]
 TABLE_FORMAT = "marl-edit eval table"
@@ -111,14 +111,26 @@ TABLE_VERSION = 1
 
 # ----------------------------------------------------------------------------- the job
 def run(cfg: Config) -> dict:
-    """Run (or resume) every cell, then write the tables and plots; returns the table."""
+    """Run (or resume) every cell, then write the tables and plots; returns the table. ``out``
+    must be new, empty or a folder of this job (:mod:`marl_edit.jobs.outputs`)."""
+    checks.require_device(cfg.device)
+    with outputs.claimed("out", cfg.out, "eval", legacy=LEGACY) as claim:
+        return _evaluate(cfg, claim.path)
+
+
+LEGACY = outputs.legacy_holding(
+    "cells", ("cells", "suites", "table.json", "table.md", "ablation.md", "*.png")
+)
+"""An ``out`` of this job from before output manifests (:mod:`marl_edit.jobs.outputs`)."""
+
+
+def _evaluate(cfg: Config, out) -> dict:
+    """:func:`run` in its claimed folder ``out``."""
     from marl_edit.evaluation.cells import run_cells
     from marl_edit.evaluation.tables import evaluation_table
     from marl_edit.files import atomic_text
     from marl_edit.report.eval import markdown, plots
 
-    checks.require_device(cfg.device)
-    out = checks.writable("out", cfg.out, folder=True)
     t0 = time.perf_counter()
     done = run_cells(cfg, out)
     table = {"format": TABLE_FORMAT, "version": TABLE_VERSION}

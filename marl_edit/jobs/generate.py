@@ -21,7 +21,8 @@ seeded by (seed, j); each is written (:mod:`marl_edit.suite`) to ``DIR/suite/<NN
 
 Recordings (``DIR/recordings``) follow ``recording`` (default: the episodes with a collision).
 ``--greedy`` takes the policy's mode (argmax meta-action and pointer, the Gaussian mean), else
-it samples (seeded by ``seed``). ``DIR/suite`` must not exist yet: nothing is overwritten.
+it samples (seeded by ``seed``). ``DIR`` must be new, empty or a folder of this job
+(:mod:`marl_edit.jobs.outputs`), and ``DIR/suite`` must not exist yet: nothing is overwritten.
 """
 
 from __future__ import annotations
@@ -34,7 +35,7 @@ from pathlib import Path
 
 from marl_edit.config import ConfigError, to_dict
 from marl_edit.config.fields import MAX_BATCH, MAX_EPISODES, check_int
-from marl_edit.jobs import checks
+from marl_edit.jobs import checks, outputs
 from marl_edit.jobs.choices import RecordConfig, check_planner
 from marl_edit.record.policy import RecordMode
 
@@ -76,6 +77,19 @@ class Config:
 
 def run(cfg: Config) -> dict:
     """Generate ``cfg.n`` episodes; returns the summary."""
+    checks.require_device(cfg.device)
+    # a failed run leaves no half-made folder behind
+    with outputs.claimed_with("out", cfg.out, "generate", record_dir=cfg.recording.dir) as claim:
+        out = claim.path
+        if (out / "suite").exists():
+            raise ConfigError(
+                f"out: {out / 'suite'} exists already; give a new folder (nothing is overwritten)"
+            )
+        return _generate(cfg, out)
+
+
+def _generate(cfg: Config, out: Path) -> dict:
+    """:func:`run` in its claimed folder ``out``."""
     import torch
     from tqdm import tqdm
 
@@ -85,14 +99,7 @@ def run(cfg: Config) -> dict:
     from marl_edit.search.editors import actor_editor, checkpoint_path, editor_env
     from marl_edit.search.episodes import chunk_seed, edit_ops, plan_chunks, run_chunk
 
-    checks.require_device(cfg.device)
-    out = Path(cfg.out).expanduser()
     suite = out / "suite"
-    if suite.exists():
-        raise ConfigError(
-            f"out: {suite} exists already; give a new folder (nothing is overwritten)"
-        )
-    checks.writable("out", out, folder=True)
     rec = cfg.recording
     record_dir = rec.dir if rec.dir is not None else out / "recordings"
     chunks = plan_chunks(cfg.n, cfg.num_envs)

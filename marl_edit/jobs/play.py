@@ -30,7 +30,7 @@ from pathlib import Path
 from marl_edit.config import ConfigError
 from marl_edit.config.fields import MAX_EPISODES, check_int
 from marl_edit.env.config import EnvConfig, PoolSpec
-from marl_edit.jobs import checks
+from marl_edit.jobs import checks, outputs
 from marl_edit.jobs.choices import RecordConfig, check_planner
 from marl_edit.record.policy import RecordMode
 from marl_edit.search.aec import (
@@ -119,7 +119,23 @@ def _mean(values) -> float | None:
 
 
 def run(cfg: Config) -> dict:
-    """Play ``cfg.episodes`` episodes; returns the summary (per-episode records and means)."""
+    """Play ``cfg.episodes`` episodes; returns the summary (per-episode records and means).
+    ``record`` must be new, empty or a folder of this job (:mod:`marl_edit.jobs.outputs`)."""
+    checks.require_device(cfg.env.device)
+    rec = cfg.recording
+    if rec.dir is None:
+        return _play(cfg)
+    with outputs.claimed("record", rec.dir, "play") as folder:  # nothing left if it fails
+        if any(folder.path.glob("*.rrd")):
+            raise ConfigError(
+                f"record: {folder.path} holds recordings already; give a new folder (nothing is "
+                "overwritten)"
+            )
+        return _play(cfg)
+
+
+def _play(cfg: Config) -> dict:
+    """:func:`run` with its recording folder (if any) claimed."""
     import torch
     from tqdm import tqdm
 
@@ -127,16 +143,8 @@ def run(cfg: Config) -> dict:
     from marl_edit.env import EditPlannerAEC, PlannerPolicy
     from marl_edit.planners import load
 
-    checks.require_device(cfg.env.device)
     torch.manual_seed(cfg.seed)
     rec = cfg.recording
-    if rec.dir is not None:
-        folder = checks.writable("record", Path(rec.dir), folder=True)
-        if folder.is_dir() and any(folder.glob("*.rrd")):
-            raise ConfigError(
-                f"record: {folder} holds recordings already; give a new folder (nothing is "
-                "overwritten)"
-            )
     planner = load(cfg.planner, cfg.env.device)
     env = EditPlannerAEC(cfg.env, planner, record=rec.policy, record_dir=rec.dir)
     policy = PlannerPolicy(env.planner, env)

@@ -15,7 +15,8 @@ from pathlib import Path
 
 from marl_edit.config import ConfigError
 from marl_edit.config.fields import check_int, check_number
-from marl_edit.jobs import checks
+from marl_edit.errors import MarlEditError
+from marl_edit.jobs import checks, outputs
 
 HIGHWAY_FALLBACK = {"n": 64, "seed": 0, "workers": 2}
 """The highway-env dataset fitted on when no NGSIM data exists (``build_highway`` arguments)."""
@@ -77,12 +78,23 @@ def train_dataset(cfg: Config):
     return dataset.build_highway(out, n=h["n"], seed=h["seed"], workers=h["workers"])[0]
 
 
+def _prototypes(path: Path) -> bool:
+    """Whether ``path`` is a prototypes file (this job's output: it may be refitted)."""
+    from marl_edit.risk import load_prototypes
+
+    try:
+        load_prototypes(path)
+    except MarlEditError:
+        return False
+    return True
+
+
 def run(cfg: Config) -> dict:
     """Fit and write the prototypes (and install them if asked); returns the summary."""
     from marl_edit.files import atomic_write
     from marl_edit.risk import default_prototypes_path, fit_prototypes, save_prototypes
 
-    out = checks.writable("out", cfg.out) if cfg.out else default_out(cfg)
+    out = outputs.output_file("out", cfg.out if cfg.out else default_out(cfg), ours=_prototypes)
     installed = default_prototypes_path() if cfg.install else None
     if installed is not None:
         checks.writable("install", installed)

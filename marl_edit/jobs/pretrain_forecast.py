@@ -32,7 +32,7 @@ from marl_edit import checkpoint
 from marl_edit.config import ConfigError
 from marl_edit.config.fields import check_device_name, check_int, check_number
 from marl_edit.errors import MarlEditError
-from marl_edit.jobs import checks
+from marl_edit.jobs import checks, outputs
 from marl_edit.jobs.choices import DataSource
 from marl_edit.jobs.train_windows import default_dataset_path, ngsim_train
 from marl_edit.models.forecast import ForecastConfig, save_encoder
@@ -178,17 +178,23 @@ def load_data(cfg: WindowData, log=print) -> WindowSets:
     return subset(sets, cfg)
 
 
+LEGACY = outputs.legacy_holding(
+    f"checkpoint-{NAME}.pt", ("checkpoint-*.pt", "*.pt", "tb", "summary.json")
+)
+"""An ``output`` of this job from before output manifests (:mod:`marl_edit.jobs.outputs`)."""
+
+
 def run(cfg: Config) -> dict:
     """Train, evaluate on held-out windows, write the encoder; returns the summary."""
     log = (lambda s: print(s, file=sys.stderr)) if cfg.progress else (lambda s: None)
     checks.require_device(cfg.device)
-    out = checks.writable("output", cfg.output_dir(), folder=True)
+    claim = outputs.claim("output", cfg.output_dir(), "pretrain forecast", legacy=LEGACY)
+    out = claim.path
     threads = torch.get_num_threads()
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     t0 = time.perf_counter()
     try:
-        out.mkdir(parents=True, exist_ok=True)
         data = load_data(cfg, log)
         log(f"{NAME}: train on {data.description}; evaluate on {data.heldout_description}")
         fp = checkpoint.fingerprint(cfg, exclude=NOT_FINGERPRINTED)
@@ -204,6 +210,9 @@ def run(cfg: Config) -> dict:
                 "heldout": {"data": data.heldout_description, **metrics},
             },
         )
+    except BaseException:  # a failed run leaves no half-made folder behind
+        outputs.release(claim)
+        raise
     finally:
         torch.set_num_threads(threads)
     installed = None

@@ -40,7 +40,7 @@ from marl_edit import checkpoint
 from marl_edit.config import ConfigError
 from marl_edit.config.fields import check_int
 from marl_edit.files import atomic_text, atomic_with
-from marl_edit.jobs import checks
+from marl_edit.jobs import checks, outputs
 from marl_edit.training.planner import HIGHWAY_POOL_SEED, NAME, PlannerTrainer
 from marl_edit.training.ppo import PPOConfig, rsl_rl_prints
 
@@ -140,6 +140,12 @@ class Config:
         return default_cache_dir() / "train" / NAME
 
 
+LEGACY = outputs.legacy_holding(
+    f"checkpoint-{NAME}.pt", ("checkpoint-*.pt", "*.pt", "tb", "summary.json")
+)
+"""An ``output`` of this job from before output manifests (:mod:`marl_edit.jobs.outputs`)."""
+
+
 def run(cfg: Config) -> dict:
     """Train (or resume), write the actor and the summary; returns the summary."""
     import torch
@@ -148,14 +154,14 @@ def run(cfg: Config) -> dict:
 
     log = (lambda s: print(s, file=sys.stderr)) if cfg.progress else (lambda s: None)
     checks.require_device(cfg.device)
-    out = checks.writable("output", cfg.output_dir(), folder=True)
+    claim = outputs.claim("output", cfg.output_dir(), "pretrain planner-ppo", legacy=LEGACY)
+    out = claim.path
     fp = checkpoint.fingerprint(cfg, exclude=NOT_FINGERPRINTED)
     threads = torch.get_num_threads()
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     t0 = time.perf_counter()
     try:
-        out.mkdir(parents=True, exist_ok=True)
         with rsl_rl_prints(cfg.progress):
             trainer = PlannerTrainer(cfg, out, fp, log=log)
             result = trainer.train()
@@ -183,6 +189,9 @@ def run(cfg: Config) -> dict:
             evaluation = {
                 k: e[k] for k in ("env_id", "episodes", "seed", "collision_rate", "mean_speed")
             }
+    except BaseException:  # a failed run leaves no half-made folder behind
+        outputs.release(claim)
+        raise
     finally:
         torch.set_num_threads(threads)
     installed = None

@@ -36,7 +36,7 @@ import torch
 from marl_edit import checkpoint
 from marl_edit.config import ConfigError, load_config
 from marl_edit.config.fields import check_device_name, check_in_range, check_int
-from marl_edit.jobs import checks
+from marl_edit.jobs import checks, outputs
 from marl_edit.jobs.choices import DataSource
 from marl_edit.jobs.train_windows import default_dataset_path, ngsim_train
 from marl_edit.plausibility.autoregressive import ARConfig
@@ -214,6 +214,10 @@ def fingerprint(cfg: Config, kind: ModelKind) -> dict:
     return d
 
 
+LEGACY = outputs.legacy_holding("checkpoint-*.pt", ("plausibility_*.pt", "tb", "*.json"))
+"""An ``output`` of this job from before output manifests (:mod:`marl_edit.jobs.outputs`)."""
+
+
 def pretrain(cfg: Config, progress: Callable[[str], None] | None = None) -> dict[ModelKind, Path]:
     """Train the configured model(s); returns kind -> final model file.
 
@@ -221,12 +225,12 @@ def pretrain(cfg: Config, progress: Callable[[str], None] | None = None) -> dict
     """
     log = progress or ((lambda s: print(s, file=sys.stderr)) if cfg.progress else (lambda s: None))
     checks.require_device(cfg.device)
-    out = checks.writable("output", cfg.output_dir(), folder=True)
+    claim = outputs.claim("output", cfg.output_dir(), "pretrain plausibility", legacy=LEGACY)
+    out = claim.path
     threads = torch.get_num_threads()
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     try:
-        out.mkdir(parents=True, exist_ok=True)
         kinds = cfg.kind.kinds
         fcfgs = {cfg.model_config(k).features for k in kinds}
         data_by_fcfg = {f: load_training_data(cfg, f, log) for f in fcfgs}
@@ -237,6 +241,9 @@ def pretrain(cfg: Config, progress: Callable[[str], None] | None = None) -> dict
             fp = fingerprint(cfg, k)
             result[k] = train_one(k, cfg, data, out, fingerprint=fp, log=log)
         return result
+    except BaseException:  # a failed run leaves no half-made folder behind
+        outputs.release(claim)
+        raise
     finally:
         torch.set_num_threads(threads)
 

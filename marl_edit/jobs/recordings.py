@@ -18,7 +18,8 @@ from typing import Annotated
 import tyro
 
 from marl_edit.errors import InputError
-from marl_edit.record.png import render_png
+from marl_edit.jobs import outputs
+from marl_edit.record.png import drawn_here, render_png
 from marl_edit.record.reader import read_recording
 
 SUFFIX = ".rrd"
@@ -167,8 +168,9 @@ def run_png(cfg: PngConfig) -> dict:
     path = _path(cfg.path, "recordings png")
     if not path.is_file():
         raise InputError(f"{path}: no such file")
+    out = Path(cfg.out).expanduser() if cfg.out else path.with_suffix(".png")
+    outputs.output_file("out", out, [path], ours=drawn_here)  # before any work
     rec = read_recording(path)
-    out = Path(cfg.out) if cfg.out else path.with_suffix(".png")
     render_png(rec, out)
     return {"file": str(path), "png": str(out), "bytes": out.stat().st_size}
 

@@ -41,8 +41,10 @@ Every draw is seeded by ``seed`` (the env's base draws and edit seeds, the polic
 the same command gives the same report except the wall times (``seconds``). Ctrl-C writes the
 report of the episodes done so far (``"interrupted": true``) and exits with code 130; the suite
 holds only complete scenario folders (a chunk's files are written by this process only, as its
-episodes arrive). An ``--out`` that holds a ``report.json``, a ``suite/`` or a ``finetune/`` is
-refused: nothing is overwritten.
+episodes arrive). ``--out`` (and ``recording.dir`` outside it) must be new, empty or a folder of
+this job (:mod:`marl_edit.jobs.outputs`); one that holds a ``report.json``, a ``suite/`` or a
+``finetune/`` is refused: nothing is overwritten. A run that fails before writing anything leaves
+no folder behind.
 """
 
 from __future__ import annotations
@@ -54,7 +56,7 @@ from pathlib import Path
 
 from marl_edit.config import ConfigError, to_dict
 from marl_edit.config.fields import MAX_BATCH, MAX_EPISODES, MAX_POOL, check_int
-from marl_edit.jobs import checks
+from marl_edit.jobs import checks, outputs
 from marl_edit.jobs.choices import RecordConfig, check_planner
 from marl_edit.record.policy import RecordMode
 
@@ -143,19 +145,27 @@ def run(cfg: Config) -> dict:
     returns the report. A KeyboardInterrupt writes the partial report, then propagates (the CLI
     exits 130)."""
     from marl_edit.env.recording import timestamp
-    from marl_edit.evaluation.stress import StressRun
     from marl_edit.record.policy import default_folder
 
     checks.require_device(cfg.device)
     where = (
         Path(cfg.out).expanduser() if cfg.out is not None else default_folder("stress", timestamp())
     )
-    out = checks.writable("out", where, folder=True)
-    for name in ("report.json", "suite", "finetune"):
-        if (out / name).exists():
-            raise ConfigError(
-                f"out: {out / name} exists already; give a new folder (nothing is overwritten)"
-            )
+    # a failed run leaves no half-made folder behind
+    with outputs.claimed_with("out", where, "stress", record_dir=cfg.recording.dir) as claim:
+        out = claim.path
+        for name in ("report.json", "suite", "finetune"):
+            if (out / name).exists():
+                raise ConfigError(
+                    f"out: {out / name} exists already; give a new folder (nothing is overwritten)"
+                )
+        return _run(cfg, out)
+
+
+def _run(cfg: Config, out: Path) -> dict:
+    """:func:`run` in its claimed folder ``out``."""
+    from marl_edit.evaluation.stress import StressRun
+
     stress = StressRun(
         cfg.planner,
         cfg.scenarios,

@@ -8,7 +8,8 @@ closed-loop rollout inside the env (the collision term). The loop is
 :class:`marl_edit.training.editor.EditorTrainer`; this job checks the config, builds the env
 and writes the summary.
 
-Outputs in ``output`` (default ``$MARL_EDIT_CACHE/train/<pool>``):
+Outputs in ``output`` (default ``$MARL_EDIT_CACHE/train/<pool>``; new, empty or a folder of this
+job, :mod:`marl_edit.jobs.outputs`):
 
 - ``tb/``: TensorBoard (rsl-rl's writer): every reward term (``reward/<term>``), the episode
   collision rate, at-fault rate, n_safe and solvable share (``episode/...``), the acceptance
@@ -37,7 +38,7 @@ from marl_edit.config import ConfigError, to_dict
 from marl_edit.config.fields import check_int
 from marl_edit.env.config import EnvConfig, PoolSpec
 from marl_edit.files import atomic_text
-from marl_edit.jobs import checks
+from marl_edit.jobs import checks, outputs
 from marl_edit.jobs.choices import RecordConfig, check_planner
 from marl_edit.models.editor_weights import PolicyConfig
 from marl_edit.training.editor import (
@@ -119,22 +120,38 @@ class Config:
 
 def run(cfg: Config) -> dict:
     """Train; returns the summary (iterations, the last iteration's episode statistics, files)."""
-    import torch
-
-    from marl_edit.env import EditorVecEnv
-    from marl_edit.models import editor_weights
     from marl_edit.planners import load
 
     checks.require_device(cfg.device)
     planner = load(cfg.planner, cfg.device)  # a bad spec fails before any folder is made
-    out = cfg.output_dir()
-    checks.writable("output", out, folder=True)
+    rec_dir = cfg.recording.dir
+    with outputs.claimed_with(
+        "output", cfg.output_dir(), "train", record_dir=rec_dir, legacy=LEGACY
+    ) as claim:
+        return _train(cfg, planner, claim.path)
+
+
+LEGACY = outputs.legacy_holding(
+    "checkpoints", ("checkpoints", "editor.pt", "tb", "summary.json", "recordings")
+)
+"""An ``output`` of this job from before output manifests (:mod:`marl_edit.jobs.outputs`)."""
+
+
+def _train(cfg: Config, planner, out: Path) -> dict:
+    """:func:`run` in its claimed folder ``out``."""
+    import torch
+
+    from marl_edit.env import EditorVecEnv
+    from marl_edit.models import editor_weights
+
     if cfg.resume is None and (out / "editor.pt").exists():
         raise ConfigError(
             f"output: {out} holds a trained editor already (editor.pt); give --resume "
             f"{out / 'editor.pt'} to continue it, or another output folder (nothing is overwritten)"
         )
-    resume = editor_weights.load(cfg.resume) if cfg.resume is not None else None
+    resume = None
+    if cfg.resume is not None:  # "path": the file named where its weights do not fit
+        resume = {**editor_weights.load(cfg.resume), "path": cfg.resume}
     init = init_checkpoint(cfg.init, cfg.policy)
     if resume is not None and resume["env"] != to_dict(cfg.env):
         from marl_edit.checkpoint import first_difference

@@ -10,11 +10,25 @@ from pathlib import Path
 import numpy as np
 
 from marl_edit.errors import InputError
+from marl_edit.files import atomic_with
 from marl_edit.record import palette as C
 from marl_edit.record.reader import Recording
 
 AROUND = 25.0
 """Metres drawn around the AV, its anchors and its driven path [m]."""
+SOFTWARE = "marl-edit recordings png"
+"""The PNG's ``Software`` text: marks a picture this module drew (:func:`drawn_here`)."""
+
+
+def drawn_here(path: str | os.PathLike) -> bool:
+    """Whether ``path`` is a PNG that :func:`render_png` wrote (its ``Software`` text)."""
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(path) as im:
+            return im.format == "PNG" and im.info.get("Software") == SOFTWARE
+    except (OSError, UnidentifiedImageError, ValueError):
+        return False
 
 
 def _rgb(c: tuple[int, int, int, int]) -> tuple[float, float, float, float]:
@@ -22,7 +36,8 @@ def _rgb(c: tuple[int, int, int, int]) -> tuple[float, float, float, float]:
 
 
 def render_png(rec: Recording, out: str | os.PathLike, *, dpi: int = 120) -> Path:
-    """Write the bird's-eye view of ``rec`` to ``out`` (folder created); returns the path.
+    """Write the bird's-eye view of ``rec`` to ``out`` (folder created; atomically, marked as
+    drawn here: :func:`drawn_here`); returns the path.
 
     The y axis points down (the project's y-right frame drawn as on a screen)."""
     import matplotlib
@@ -77,7 +92,12 @@ def render_png(rec: Recording, out: str | os.PathLike, *, dpi: int = 120) -> Pat
         ax.set_xlabel("x [m]")
         ax.set_ylabel("y [m]")
         try:
-            fig.savefig(out, format="png", bbox_inches="tight")
+            atomic_with(
+                out,
+                lambda tmp: fig.savefig(
+                    tmp, format="png", bbox_inches="tight", metadata={"Software": SOFTWARE}
+                ),
+            )
         except OSError as e:
             raise InputError(f"png {out}: cannot write ({e.strerror or e})") from None
     finally:

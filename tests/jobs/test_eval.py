@@ -242,8 +242,9 @@ def test_a_folder_with_a_table_but_no_cells_is_left_alone(tmp_path, capsys):
     out.mkdir()
     (out / "table.md").write_text("my own notes\n")
     assert main(["eval", "--config", CI, f"out={out}"]) == 2
-    assert "without their cells" in capsys.readouterr().err
+    assert "marl-edit did not make there (table.md)" in capsys.readouterr().err
     assert (out / "table.md").read_text() == "my own notes\n" and not (out / "cells").exists()
+    assert sorted(p.name for p in out.iterdir()) == ["table.md"]  # no manifest either
 
 
 def test_the_l2_counts_only_the_vehicles_a_method_changed():

@@ -52,6 +52,26 @@ def test_png_is_a_real_image(folder, tmp_path, capsys):
     assert str(out) in capsys.readouterr().out
 
 
+def test_png_never_over_its_input_nor_a_picture_it_did_not_draw(folder, tmp_path, capsys):
+    (rrd, *_) = sorted(folder.glob("*.rrd"))
+    given = tmp_path / "good.rrd"
+    given.write_bytes(rrd.read_bytes())
+    before = given.read_bytes()
+    assert main(["recordings", "png", str(given), "--out", str(given)]) == 2
+    assert "is the input" in _err_line(capsys) and given.read_bytes() == before
+    mine = tmp_path / "mine.png"
+    mine.write_bytes(b"\x89PNG\r\n\x1a\nmy own picture")
+    assert main(["recordings", "png", str(given), "--out", str(mine)]) == 2
+    assert "did not make" in _err_line(capsys)
+    assert mine.read_bytes() == b"\x89PNG\r\n\x1a\nmy own picture"
+    drawn = tmp_path / "drawn.png"
+    assert main(["recordings", "png", str(given), "--out", str(drawn)]) == 0
+    assert main(["recordings", "png", str(given), "--out", str(drawn)]) == 0  # its own: redrawn
+    assert main(["recordings", "png", str(given)]) == 0  # good.png beside the input
+    assert (tmp_path / "good.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert given.read_bytes() == before
+
+
 def test_view_dry_run_names_the_newest_file(folder, capsys):
     files = sorted(folder.glob("*.rrd"))
     for i, f in enumerate(files):  # make the first one the newest
