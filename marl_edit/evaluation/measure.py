@@ -180,7 +180,8 @@ def failure_breakdown(rows: list[dict]) -> dict:
 
 
 def drive_row(out, k: int, dt: float) -> dict:
-    """Outcome of row ``k`` of a :class:`~marl_edit.sim.rollout.Rollout`."""
+    """Outcome of row ``k`` of a :class:`~marl_edit.sim.rollout.Rollout` (``clipped_actions``:
+    the steps whose continuous action was clipped to the vehicle bounds)."""
     from marl_edit.sim.contact import Contact
 
     invalid = bool(out.invalid[k])
@@ -194,6 +195,7 @@ def drive_row(out, k: int, dt: float) -> dict:
         "collided_with": int(out.collided_with[k]),
         "contact": Contact(int(out.contact[k])).name.lower(),
         "time_to_collision_s": round((first + 1) * dt, 6) if first >= 0 else None,
+        "clipped_actions": int(out.clipped_actions[k]),
     }
 
 

@@ -83,20 +83,31 @@ def median(xs: list[float]) -> float:
 @dataclasses.dataclass(frozen=True)
 class DriveRates:
     """The collision and at-fault rates of closed-loop drives, invalid drives (a plug-in
-    planner failed) counted apart and left out of both."""
+    planner failed) counted apart and left out of both; and how often the planner's actions
+    were clipped (over every drive)."""
 
     drives: int
     collision: Rate
     at_fault: Rate
+    clipped_actions: int = 0
+    """Steps whose continuous action was outside the vehicle bounds (accel +-6 m/s^2, steer
+    +-pi/3 rad) and was clipped (:func:`marl_edit.sim.bicycle.clip_action`), summed over the
+    drives."""
+    clipped_drives: int = 0
+    """Drives with at least one clipped step."""
 
     @classmethod
     def of(cls, rows: list[dict]) -> DriveRates:
-        """The rates of drive rows (dicts with ``collided``, ``at_fault``, ``invalid``)."""
+        """The rates of drive rows (dicts with ``collided``, ``at_fault``, ``invalid`` and
+        ``clipped_actions``, as :func:`~marl_edit.evaluation.measure.drive_row` makes them)."""
         valid = [r for r in rows if not r["invalid"]]
         n = len(valid)
         col = sum(bool(r["collided"]) for r in valid)
         fault = sum(bool(r["at_fault"]) for r in valid)
-        return cls(len(rows), Rate(col, n), Rate(fault, n))
+        clipped = [int(r["clipped_actions"]) for r in rows]
+        return cls(
+            len(rows), Rate(col, n), Rate(fault, n), sum(clipped), sum(c > 0 for c in clipped)
+        )
 
     @property
     def valid(self) -> int:
@@ -107,8 +118,9 @@ class DriveRates:
         return self.drives - self.valid
 
     def to_json(self) -> dict:
-        """The report's shape: drives, valid, invalid, and per rate its count, value and
-        interval (``collisions``, ``collision_rate``, ``collision_ci95``, ``at_fault``, ...)."""
+        """The report's shape: drives, valid, invalid, per rate its count, value and interval
+        (``collisions``, ``collision_rate``, ``collision_ci95``, ``at_fault``, ...), and the
+        clipped actions: their total, the drives with any, the mean per drive."""
         c, f = self.collision, self.at_fault
         return {
             "drives": self.drives,
@@ -120,4 +132,7 @@ class DriveRates:
             "at_fault": f.k,
             "at_fault_rate": f.rounded(),
             "at_fault_ci95": f.ci95_rounded(),
+            "clipped_actions": self.clipped_actions,
+            "clipped_drives": self.clipped_drives,
+            "clipped_actions_mean": share(self.clipped_actions, self.drives),
         }

@@ -18,9 +18,11 @@ Python, without files.
 3. **Result** (:class:`StressResult`): stressed and base rates with 95 % Wilson intervals,
    contact types, the failures' breakdown (:func:`~marl_edit.evaluation.measure.failure_breakdown`),
    the solvable share, time to collision, realism, edits chosen / accepted per operation,
-   invalid episodes, planner rollouts, the worst scenarios, and every episode's row and final
-   scenario. ``on_episode`` sees each episode as it arrives (the ``marl-edit stress`` job
-   writes the failing ones into a suite there).
+   invalid episodes, clipped actions (``DriveRates``: the steps whose continuous action was
+   clipped to the vehicle bounds, :func:`marl_edit.sim.bicycle.clip_action`), planner
+   rollouts, the worst scenarios, and every episode's row and final scenario. ``on_episode``
+   sees each episode as it arrives (the ``marl-edit stress`` job writes the failing ones into
+   a suite there).
 
 ``planner``: a spec string (``idm``, ``ppo``, ``module:Class``, ``file.py:Class``) or a planner
 object (:func:`marl_edit.planners.resolve`: a plug-in object's failures are flagged per drive,
@@ -535,7 +537,7 @@ def _episode(task: dict, env, ep, spec: str) -> StressEpisode:
         row.update(drive_row(drive, k, final.dt))
     else:  # use_collision off: no drive
         row.update(collided=False, at_fault=False, invalid=False, first_collision=-1)
-        row.update(collided_with=0, contact="none", time_to_collision_s=None)
+        row.update(collided_with=0, contact="none", time_to_collision_s=None, clipped_actions=0)
     rec_file = env.last_recordings.get(b)
     row.update(
         n_safe_before=int(res.n_safe_base[b]),

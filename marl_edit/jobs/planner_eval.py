@@ -93,8 +93,12 @@ def run(cfg: Config) -> dict:
 
 
 def report(s: dict) -> str:
-    """A small table: one row per simulator."""
-    head = f"{'sim':<12} {'collision rate':>14} {'95% CI':>15} {'mean speed':>11} {'episodes':>9} {'steps':>7} {'wall s':>8}"
+    """A small table: one row per simulator (``clipped``: the steps whose continuous action was
+    clipped, to ``ContinuousAction``'s ranges in highway-env, to the vehicle bounds in ours)."""
+    head = (
+        f"{'sim':<12} {'collision rate':>14} {'95% CI':>15} {'mean speed':>11} {'episodes':>9} "
+        f"{'steps':>7} {'clipped':>8} {'wall s':>8}"
+    )
     lines = [
         f"planner {s['planner']} on {s['env']}, seeds {s['seed']}..{s['seed'] + s['episodes'] - 1}",
         head,
@@ -103,7 +107,8 @@ def report(s: dict) -> str:
         lo, hi = m["collision_ci95"]
         lines.append(
             f"{name:<12} {m['collision_rate']:>14.3f} {f'[{lo:.3f}, {hi:.3f}]':>15} "
-            f"{m['mean_speed']:>9.2f} m/s {m['episodes']:>7} {m['steps']:>7} {m['wall_s']:>8.1f}"
+            f"{m['mean_speed']:>9.2f} m/s {m['episodes']:>7} {m['steps']:>7} "
+            f"{m['clipped_actions']:>8} {m['wall_s']:>8.1f}"
         )
     if "crash_agreement" in s:
         lines.append(f"same crash outcome on {s['crash_agreement']:.0%} of the seeds")

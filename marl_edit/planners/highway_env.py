@@ -44,11 +44,15 @@ What differs in :func:`evaluate_marl_edit` (and whether it matters):
   to our trajectory (:data:`END_X`);
 - collisions: exact SAT boxes in both (highway-env's ``_is_colliding`` is also SAT after a
   circle pre-check), checked after every 0.1 s step in both;
-- the AV: highway-env's ``Vehicle`` is the same bicycle (parity-tested in ``tests/sim``), but
-  ``ContinuousAction`` limits the planner to accel +-5 m/s^2 and steer +-pi/4 rad, where ours
-  applies its accel (IDM: +-6 m/s^2) and steer up to ``sim.bicycle.MAX_STEER`` = pi/3 as given.
-  The IDM planner exceeds them mostly at a standstill (full lock in front of merge-v0's ramp
-  end), where it changes nothing; ``clipped_fraction`` says how often.
+- the AV: highway-env's ``Vehicle`` is the same bicycle (parity-tested in ``tests/sim``), with
+  the same speed limits (``Vehicle.clip_actions``), but ``ContinuousAction`` limits the planner
+  to accel +-5 m/s^2 and steer +-pi/4 rad, where ours holds it to the bounds highway-env puts on
+  the vehicles it drives itself, ``IDMVehicle.ACC_MAX`` = 6 m/s^2 and
+  ``ControlledVehicle.MAX_STEERING_ANGLE`` = pi/3 (:func:`marl_edit.sim.bicycle.clip_action`).
+  The IDM planner (accel to +-6 m/s^2, steer to pi/3) exceeds highway-env's ranges when it brakes
+  hardest and at a standstill (full lock in front of merge-v0's ramp end), ours never;
+  ``clipped_actions`` (per episode: ``episode_clipped_actions``) counts each side's clipped
+  steps.
 """
 
 from __future__ import annotations
@@ -272,9 +276,12 @@ def to_env_action(env, action_kind: ActionKind, action: torch.Tensor) -> tuple[A
 
 
 # ------------------------------------------------------------------------------------ runs
-def _summary(name, env_id, seed, crashed, steps, speeds, t0, **extra) -> dict:
+def _summary(name, env_id, seed, crashed, steps, speeds, t0, kind, clipped) -> dict:
     n = len(crashed)
     all_speeds = np.concatenate(speeds) if speeds else np.zeros(0)
+    extra = {}
+    if kind is ActionKind.CONTINUOUS:
+        extra["clipped_fraction"] = sum(clipped) / max(1, sum(steps))
     return {
         "sim": name,
         "env_id": env_id,
@@ -286,6 +293,8 @@ def _summary(name, env_id, seed, crashed, steps, speeds, t0, **extra) -> dict:
         "steps": int(sum(steps)),
         "episode_crashed": [bool(c) for c in crashed],
         "episode_steps": [int(s) for s in steps],
+        "clipped_actions": int(sum(clipped)),
+        "episode_clipped_actions": [int(c) for c in clipped],
         **extra,
         "wall_s": round(time.perf_counter() - t0, 3),
     }
@@ -313,15 +322,16 @@ def evaluate(
     truncates, at most :func:`episode_steps` steps. ``config`` overrides highway-env options.
 
     Returns ``collision_rate`` (crashed episodes / episodes), ``mean_speed`` (ego speed after
-    every step of every episode [m/s]), ``clipped_fraction`` (steps whose continuous action
-    left highway-env's action range), per-episode ``episode_crashed`` / ``episode_steps``,
-    ``episodes``, ``steps``, ``seed``, ``env_id``, ``wall_s``. Seeded: all but ``wall_s`` are
-    the same for the same arguments.
+    every step of every episode [m/s]), ``clipped_actions`` (steps whose continuous action
+    left highway-env's action range; 0 for meta-actions) and, for a continuous planner,
+    ``clipped_fraction`` (of the steps), per-episode ``episode_crashed`` / ``episode_steps`` /
+    ``episode_clipped_actions``, ``episodes``, ``steps``, ``seed``, ``env_id``, ``wall_s``.
+    Seeded: all but ``wall_s`` are the same for the same arguments.
     """
     _check_args(episodes, seed)
     t0 = time.perf_counter()
     kind = ActionKind(planner.action_kind)
-    crashed, steps, speeds, clipped = [], [], [], 0
+    crashed, steps, speeds, clipped = [], [], [], []
     for i in range(episodes):
         with preserve_idm_class_params():
             env = make_env(env_id, kind, config)
@@ -330,10 +340,10 @@ def evaluate(
             limit = episode_steps(env)
             state = view.sim_state()
             planner.reset(state.scenario, state.geometry)
-            ego_speed, crash, k = [], False, 0
+            ego_speed, crash, k, n_clipped = [], False, 0, 0
             while k < limit:
                 action, was_clipped = to_env_action(env, kind, planner.act(view.observe(k)))
-                clipped += was_clipped
+                n_clipped += was_clipped
                 _, _, terminated, truncated, _ = env.step(action)
                 k += 1
                 ego_speed.append(float(env.unwrapped.vehicle.speed))
@@ -344,9 +354,8 @@ def evaluate(
         crashed.append(crash)
         steps.append(k)
         speeds.append(np.asarray(ego_speed))
-    total = max(1, sum(steps))
-    extra = {"clipped_fraction": clipped / total} if kind is ActionKind.CONTINUOUS else {}
-    return _summary("highway-env", env_id, seed, crashed, steps, speeds, t0, **extra)
+        clipped.append(n_clipped)
+    return _summary("highway-env", env_id, seed, crashed, steps, speeds, t0, kind, clipped)
 
 
 def initial_scenarios(
@@ -379,7 +388,9 @@ def evaluate_marl_edit(
     Each episode starts from highway-env's reset state of ``seed + i`` (:func:`initial_scenarios`)
     and is rolled out (all episodes as one batch) for :func:`episode_steps` steps with IDM/MOBIL
     traffic; an episode ends at its first collision or, where highway-env ends it there, once the
-    AV passes :data:`END_X`. Differences in set-up: the module docstring.
+    AV passes :data:`END_X`. ``clipped_actions``: the steps of the episodes whose continuous
+    action our engine clipped to the vehicle bounds (:func:`marl_edit.sim.bicycle.clip_action`).
+    Differences in set-up: the module docstring.
     """
     from marl_edit.sim.rollout import rollout
 
@@ -399,4 +410,6 @@ def evaluate_marl_edit(
     crashed = out.collision.gather(1, last[:, None])[:, 0]
     steps = (last + 1).tolist()
     speeds = [ego[b, : steps[b], 3].double().numpy() for b in range(episodes)]
-    return _summary("marl-edit", env_id, seed, crashed.tolist(), steps, speeds, t0)
+    upto = torch.arange(horizon)[None, :] <= last[:, None]
+    clipped = (out.action_clipped & upto).sum(-1).tolist()  # the episode's steps only
+    return _summary("marl-edit", env_id, seed, crashed.tolist(), steps, speeds, t0, kind, clipped)

@@ -18,6 +18,15 @@ def _fmt_rate(r: dict, key: str) -> str:
     return f"{rate:.3f} ({ci[0]:.3f}-{ci[1]:.3f})"
 
 
+def _clipped(r: dict) -> str:
+    """The clipped actions of a :class:`~marl_edit.evaluation.stats.DriveRates` JSON."""
+    mean = r["clipped_actions_mean"]
+    return (
+        f"{r['clipped_actions']} steps in {r['clipped_drives']} of {r['drives']} drives (mean "
+        f"{'n/a' if mean is None else f'{mean:.3f}'} per drive)"
+    )
+
+
 def _editor_line(s: dict) -> str:
     if s["editor"] == RANDOM:
         return "Editor: uniform-random edits (the baseline)"
@@ -122,6 +131,9 @@ def markdown(s: dict) -> str:
         f"- n_safe {s['mean_n_safe_before']} -> {s['mean_n_safe_after']}; "
         f"{s['mean_edits']} edits per episode",
         f"- invalid episodes (the planner failed; not in the rates): {s['invalid_episodes']}",
+        f"- clipped actions (steps whose continuous action was outside highway-env's vehicle "
+        f"bounds, accel +-6 m/s^2 and steer +-pi/3 rad, and was clipped): stressed "
+        f"{_clipped(s['stressed'])}; base {_clipped(s['base'])}",
         "",
         "## Contact types (collisions of valid drives)",
         "",
@@ -291,6 +303,7 @@ def report(s: dict) -> str:
             f"{_fmt_rate(st, 'at_fault')}; {s['invalid_episodes']} invalid episodes left out",
             f"  base ({b['drives']} scenarios): collision {_fmt_rate(b, 'collision')}, at fault "
             f"{_fmt_rate(b, 'at_fault')}; {b['invalid']} invalid",
+            f"  clipped actions: stressed {_clipped(st)}; base {_clipped(b)}",
             f"  suite: {s['suite_scenarios']} failing scenarios in {s['out']}/suite; report "
             f"{s['out']}/report.md",
         ]

@@ -2,8 +2,10 @@
 batched :class:`SimState`.
 
 From ``t_now`` on, the AV (agent 0) is driven by the planner's actions through the kinematic
-bicycle; the other agents replay their logged trajectories, or, where ``reactive`` is set, are
-driven by batched IDM/MOBIL from their state at ``t_now``. Each step checks the AV against every
+bicycle (a continuous action held to highway-env's vehicle bounds, accel +-6 m/s^2 and steer
++-pi/3 rad, the steps that needed it flagged: :func:`marl_edit.sim.bicycle.clip_action`); the
+other agents replay their logged trajectories, or, where ``reactive`` is set, are driven by
+batched IDM/MOBIL from their state at ``t_now``. Each step checks the AV against every
 agent and undrivable region (exact SAT) and the drivable area. A scenario's AV stops moving after
 its first collision; the other scenarios go on. Every scenario keeps its own step counter, so a
 masked reset (:func:`reset_where`) restarts some scenarios while the others carry on. No Python
@@ -28,7 +30,7 @@ from marl_edit.scenario import AgentType, Scenario
 from marl_edit.scenario.checks import check_scenario
 from marl_edit.sim import controllers as C
 from marl_edit.sim import idm
-from marl_edit.sim.bicycle import bicycle_step
+from marl_edit.sim.bicycle import bicycle_step, clip_action
 from marl_edit.sim.collision import overlap_with
 from marl_edit.sim.contact import classify
 from marl_edit.sim.observation import KinematicsConfig, kinematics_observation
@@ -150,7 +152,7 @@ class StepInfo:
     """What happened in one :func:`step`. Shapes [B, ...]."""
 
     action: torch.Tensor
-    """Applied (accel, steer) of the AV. Shape: [B, 2]."""
+    """Applied (accel, steer) of the AV (a continuous action after clipping). Shape: [B, 2]."""
     collision: torch.Tensor
     """The AV overlaps an agent or region after the step (also after it has stopped). [B]."""
     new_collision: torch.Tensor
@@ -160,6 +162,10 @@ class StepInfo:
     off_map: torch.Tensor
     """The AV is outside the drivable area beyond an open end of the map after the step (the
     map stops there, the road does not): not counted as off road. [B]."""
+    clipped: torch.Tensor
+    """The AV's continuous action was outside the vehicle bounds (accel +-6 m/s^2, steer +-pi/3
+    rad) and was clipped (:func:`~marl_edit.sim.bicycle.clip_action`); never for meta-actions,
+    nor once the AV has collided (its action is no longer applied). [B]."""
 
 
 def _time_major(sc: Scenario) -> tuple[torch.Tensor, torch.Tensor]:
@@ -457,8 +463,10 @@ def _off_log(state: SimState) -> torch.Tensor:
 def step(state: SimState, action: torch.Tensor) -> tuple[SimState, StepInfo]:
     """Advance every scenario by one ``dt``: the AV by ``action``, the others by replay or IDM.
 
-    ``action``: [B, 2] (accel [m/s^2], steer [rad]) for ``ActionKind.CONTINUOUS``, or [B] meta
-    action indices for ``ActionKind.META``. A collided AV stays where it is.
+    ``action``: [B, 2] (accel [m/s^2], steer [rad]) for ``ActionKind.CONTINUOUS``, clipped to
+    +-``MAX_ACCEL`` and +-``MAX_STEER`` (:mod:`marl_edit.sim.bicycle`; the rows
+    that needed it: ``StepInfo.clipped``), or [B] meta action indices for ``ActionKind.META``.
+    A collided AV stays where it is.
     """
     sc, geom = state.scenario, state.geometry
     B, N = state.agent_valid.shape
@@ -477,8 +485,12 @@ def step(state: SimState, action: torch.Tensor) -> tuple[SimState, StepInfo]:
             ts,
         )
         applied = torch.stack([acc[:, 0], steer[:, 0]], -1)
+        clipped = torch.zeros_like(state.collided)
     else:
-        applied = action.to(sc.dtype).view(B, 2)
+        raw = action.to(sc.dtype).view(B, 2)
+        acc, steer, clipped = clip_action(raw[:, 0], raw[:, 1])
+        applied = torch.stack([acc, steer], -1)
+        clipped = clipped & ~state.collided
     ego_next = bicycle_step(agents[:, 0], applied[:, 0], applied[:, 1], sc.dt)
     ego_next = torch.where(state.collided[:, None], agents[:, 0], ego_next)
 
@@ -556,7 +568,7 @@ def step(state: SimState, action: torch.Tensor) -> tuple[SimState, StepInfo]:
         ),
         hit_lane=torch.where(new, ego_lane, state.hit_lane),
     )
-    return nxt, StepInfo(applied, collision, new, off, off_map)
+    return nxt, StepInfo(applied, collision, new, off, off_map, clipped)
 
 
 def contacts(state: SimState) -> tuple[torch.Tensor, torch.Tensor]:

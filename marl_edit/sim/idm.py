@@ -15,10 +15,12 @@ import dataclasses
 import torch
 
 from marl_edit.geometry import lanes as L
+from marl_edit.sim.bicycle import MAX_ACCEL
 from marl_edit.sim.controllers import VEHICLE_LENGTH
 
-ACC_MAX = 6.0
-"""Acceleration bound [m/s^2]."""
+ACC_MAX = MAX_ACCEL
+"""Acceleration bound, highway-env ``IDMVehicle.ACC_MAX`` (:data:`marl_edit.sim.bicycle.MAX_ACCEL`,
+the AV's bound too) [m/s^2]."""
 ON_LANE_MARGIN = 1.0
 """Lateral margin of ``on_lane`` when searching neighbours [m]."""
 LANE_CHANGE_MAX_BRAKING_IMPOSED = 2.0

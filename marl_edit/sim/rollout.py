@@ -52,16 +52,29 @@ class Rollout:
     non-finite action: :class:`~marl_edit.planners.plugin.CheckedPlanner`, which drove on with
     a hard brake). Counted apart from collisions. Always False for a planner without such flags
     (the built-in ones). None at construction = all False. Shape: [B] (bool)."""
+    action_clipped: torch.Tensor | None = None
+    """The AV's continuous action at step k was outside the vehicle bounds (accel +-6 m/s^2,
+    steer +-pi/3 rad) and was clipped (``engine.StepInfo.clipped``; never after its first
+    collision).
+    None at construction = all False. Shape: [B, H] (bool)."""
 
     def __post_init__(self):
         if self.invalid is None:
             invalid = torch.zeros_like(self.first_collision, dtype=torch.bool)
             object.__setattr__(self, "invalid", invalid)
+        if self.action_clipped is None:
+            clipped = torch.zeros_like(self.collision, dtype=torch.bool)
+            object.__setattr__(self, "action_clipped", clipped)
 
     @property
     def collided(self) -> torch.Tensor:
         """Shape: [B]."""
         return self.first_collision >= 0
+
+    @property
+    def clipped_actions(self) -> torch.Tensor:
+        """Steps of each drive whose action was clipped. Shape: [B] (long)."""
+        return self.action_clipped.sum(-1)
 
     @property
     def collided_at_fault(self) -> torch.Tensor:
@@ -155,6 +168,7 @@ def stack_rollout(
         collision=seq("collision", flags),
         offroad=seq("offroad", flags),
         off_map=seq("off_map", flags),
+        action_clipped=seq("clipped", flags),
         first_collision=end.first_collision[rows],
         collided_with=end.collided_with[rows],
         contact=contact[rows],

@@ -20,3 +20,22 @@ class NaNPlanner:
 
     def act(self, obs):
         return self.idm.act(obs) * math.nan
+
+
+class ConstantActionPlanner:
+    """The same continuous action at every step: ``action`` (accel [m/s^2], steer [rad]) for
+    every row, or one pair per row ([B, 2]); finite however large (``1e30``: the engine must
+    clip it to highway-env's ranges and count it)."""
+
+    def __init__(self, action):
+        import torch
+
+        self.action = torch.as_tensor(action, dtype=torch.float64)
+        self.action_kind = IDMPlanner.action_kind
+
+    def reset(self, *args, **kw):
+        pass
+
+    def act(self, obs):
+        B = obs.ego.shape[0]
+        return self.action.to(obs.ego.dtype).expand(B, 2).clone()
