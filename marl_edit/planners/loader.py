@@ -13,9 +13,12 @@ Specs:
 
 A class named by module or file is a plug-in (:mod:`marl_edit.planners.plugin`): constructed
 without arguments and wrapped in a :class:`~marl_edit.planners.plugin.CheckedPlanner`, so its
-failures make invalid drives instead of errors. A spec that cannot give a planner (an unknown
-name, a missing file, module or class, a class that needs arguments or has no callable ``act``)
-raises :class:`PlannerSpecError` naming the spec, before any simulation starts.
+failures make invalid drives instead of errors, and a call of it past its time limit stops the
+job. A spec that cannot give a planner (an unknown name, a missing file, module or class, a
+class that needs arguments or has no callable ``act``, an import or ``__init__`` that raises
+anything: an exception, ``sys.exit()``, a ``KeyboardInterrupt`` of its own) raises
+:class:`PlannerSpecError` naming the spec, before any simulation starts; the user's Ctrl-C
+while it loads propagates (:func:`~marl_edit.planners.containment.contain`).
 """
 
 from __future__ import annotations
@@ -28,7 +31,8 @@ from collections.abc import Callable
 from pathlib import Path
 
 from marl_edit.errors import InputError, MarlEditError
-from marl_edit.planners.plugin import PLUGIN_FAILURES, CheckedPlanner
+from marl_edit.planners.containment import contain
+from marl_edit.planners.plugin import CheckedPlanner
 from marl_edit.sim.planner import Planner
 
 
@@ -88,9 +92,12 @@ def _import_file(spec: str, path_text: str):
     module = importlib.util.module_from_spec(module_spec)
     sys.modules[name] = module
     try:
-        module_spec.loader.exec_module(module)
-    except PLUGIN_FAILURES as e:
-        del sys.modules[name]
+        e = contain(module_spec.loader.exec_module, module).error
+    except BaseException:  # the user's Ctrl-C
+        sys.modules.pop(name, None)
+        raise
+    if e is not None:
+        sys.modules.pop(name, None)
         raise PlannerSpecError(
             f"planner {spec!r}: importing {path} raised {type(e).__name__}: {e}"
         ) from e
@@ -98,16 +105,17 @@ def _import_file(spec: str, path_text: str):
 
 
 def _import_module(spec: str, name: str):
-    try:
-        return importlib.import_module(name)
-    except ModuleNotFoundError as e:
+    call = contain(importlib.import_module, name)
+    e = call.error
+    if e is None:
+        return call.value
+    if isinstance(e, ModuleNotFoundError):
         if e.name is not None and name.startswith(e.name):
             raise PlannerSpecError(f"planner {spec!r}: no module named {name!r}") from None
         raise PlannerSpecError(f"planner {spec!r}: importing {name} raised {e}") from e
-    except PLUGIN_FAILURES as e:
-        raise PlannerSpecError(
-            f"planner {spec!r}: importing {name} raised {type(e).__name__}: {e}"
-        ) from e
+    raise PlannerSpecError(
+        f"planner {spec!r}: importing {name} raised {type(e).__name__}: {e}"
+    ) from e
 
 
 def plugin_class(spec: str) -> type:
@@ -127,12 +135,15 @@ def plugin_class(spec: str) -> type:
     return cls
 
 
-def load(spec: str, device: str = "cpu") -> Planner:
+def load(spec: str, device: str = "cpu", time_limit_s: float | None = None) -> Planner:
     """A fresh planner for ``spec`` (module docstring): a built-in one as is, a plug-in class
     constructed without arguments and wrapped in a :class:`CheckedPlanner`.
 
     ``device``: where a learned planner puts its weights (built-ins and plug-ins act on the
-    device of the observation they get). Raises :class:`PlannerSpecError` naming the spec.
+    device of the observation they get). ``time_limit_s``: a plug-in's limit per ``act`` /
+    ``reset`` call [s] (None: its class's ``time_limit_s``, else
+    :data:`~marl_edit.planners.containment.DEFAULT_TIME_LIMIT_S`; built-ins are not timed).
+    Raises :class:`PlannerSpecError` naming the spec.
     """
     if not isinstance(spec, str) or not spec.strip():
         raise PlannerSpecError(f"planner: expected {SPEC_HELP}, got {spec!r}")
@@ -151,15 +162,15 @@ def load(spec: str, device: str = "cpu") -> Planner:
             "module:Class or file.py:Class"
         )
     cls = plugin_class(spec)
-    try:
-        planner = cls()
-    except PLUGIN_FAILURES as e:
+    built = contain(cls)
+    if built.error is not None:
+        e = built.error
         raise PlannerSpecError(
             f"planner {spec!r}: {cls.__name__}() cannot be constructed without arguments "
             f"({type(e).__name__}: {e})"
         ) from e
-    try:  # an unknown action_kind fails here, not mid-drive
-        return CheckedPlanner(planner, spec)
+    try:  # an unknown action_kind or time limit fails here, not mid-drive
+        return CheckedPlanner(built.value, spec, time_limit_s)
     except InputError as e:
         raise PlannerSpecError(str(e)) from None
 
@@ -168,7 +179,8 @@ def resolve(planner, device: str = "cpu") -> tuple[Planner, str]:
     """(planner, spec) for a spec string (:func:`load`) or a planner object: one of the
     package's planners as is, a :class:`CheckedPlanner` as is, any other object with
     ``act(obs)`` wrapped in a :class:`CheckedPlanner` (its failures flagged per row, never
-    fatal). The spec of an object is ``module:Class`` of its class."""
+    fatal; a call past its ``time_limit_s`` stops the job). The spec of an object is
+    ``module:Class`` of its class."""
     if isinstance(planner, str):
         spec = planner.strip()
         return load(spec, device), spec

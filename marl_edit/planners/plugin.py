@@ -12,25 +12,49 @@ arguments that has
   when scenarios start. A two-argument reset is called for the whole batch even when only the
   rows of ``mask`` restarted (it cannot tell them apart);
 - ``action_kind`` (optional): an :class:`~marl_edit.sim.planner.ActionKind` or its value,
-  default ``ActionKind.CONTINUOUS``.
+  default ``ActionKind.CONTINUOUS``;
+- ``time_limit_s`` (optional): the longest one ``act`` or ``reset`` call may take [s], default
+  :data:`~marl_edit.planners.containment.DEFAULT_TIME_LIMIT_S` (60 s); ``math.inf``: no limit.
+  The environment variable ``MARL_EDIT_PLANNER_TIME_LIMIT`` (seconds) overrides it for every
+  job, and ``load(spec, time_limit_s=...)`` and ``CheckedPlanner(..., time_limit_s=...)`` override
+  both.
 
-:class:`CheckedPlanner` wraps a plug-in so that its failures never stop a simulation: an
-exception inside ``act`` (or ``reset``), an action of the wrong shape, or a non-finite value
-marks the rows concerned *invalid* (``invalid`` [B], with a reason per row in ``reasons``) and
-drives them with a safe action instead (a hard brake, :data:`SAFE_ACCEL` and zero steering; the
-meta-action SLOWER for META planners). Invalid drives are counted apart from collisions.
+:class:`CheckedPlanner` wraps a plug-in so that its failures never stop a simulation: anything
+``act`` (or ``reset``) raises (an exception, ``sys.exit()``, a ``KeyboardInterrupt`` of its own:
+:func:`~marl_edit.planners.containment.contain`), an action of the wrong shape, or a non-finite
+value marks the rows concerned *invalid* (``invalid`` [B], with a reason per row in
+``reasons``) and drives them with a safe action instead (a hard brake, :data:`SAFE_ACCEL` and
+zero steering; the meta-action SLOWER for META planners). Invalid drives are counted apart from
+collisions. The user's Ctrl-C still stops the job.
+
+A call that runs past the time limit is interrupted and **stops the job**: it raises
+:class:`~marl_edit.planners.containment.PlannerTimeoutError` (one line naming the planner, the
+limit and ``time_limit_s``; exit code 2 from the CLI), and every later call of the wrapper
+raises it again without calling the plug-in. Not "rows invalid and go on", as for a failure,
+because a planner that hangs once almost always hangs on every call (an infinite loop, a
+deadlock, a wait on something that never comes): going on would cost the limit on every call
+(the default stress run makes about 250 batched ``act`` calls, 4 hours at 60 s each; ``play``
+one per step of every episode) to yield rows that are all invalid; and the plug-in's state after
+an interruption mid-call is unknown, so it is not called again.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import inspect
+import os
 
 import numpy as np
 import torch
 
-from marl_edit.errors import InputError
+from marl_edit.errors import InputError, short_repr
 from marl_edit.geometry.lanes import LaneGeometry
+from marl_edit.planners.containment import (
+    DEFAULT_TIME_LIMIT_S,
+    PlannerTimeoutError,
+    PluginCall,
+    contain,
+)
 from marl_edit.scenario import Scenario
 from marl_edit.sim.controllers import MetaAction
 from marl_edit.sim.planner import ActionKind, Observation
@@ -67,11 +91,47 @@ def _takes_mask(reset) -> bool:
     return sum(p.kind in positional for p in params) >= 3
 
 
+TIME_LIMIT_ENV = "MARL_EDIT_PLANNER_TIME_LIMIT"
+"""Environment variable: the time limit per plug-in call [s] for every job (``inf``: none); it
+overrides the plug-in's own ``time_limit_s`` and reaches worker processes and Ray tasks."""
+
+
+def _env_time_limit() -> float | None:
+    text = os.environ.get(TIME_LIMIT_ENV, "").strip()
+    if not text:
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        value = None
+    if value is None or not value > 0:  # NaN, 0, negative, not a number
+        raise InputError(
+            f"{TIME_LIMIT_ENV}: must be a number of seconds > 0 (inf: no limit), got "
+            f"{short_repr(text)}"
+        )
+    return value
+
+
+def time_limit_of(planner, spec: str, given: float | None = None) -> float:
+    """The time limit per ``act`` / ``reset`` call [s]: ``given``, else the environment's
+    :data:`TIME_LIMIT_ENV`, else the plug-in's ``time_limit_s``, else
+    :data:`DEFAULT_TIME_LIMIT_S`; not a number > 0 is an InputError."""
+    if given is None:
+        given = _env_time_limit()
+    limit = getattr(planner, "time_limit_s", DEFAULT_TIME_LIMIT_S) if given is None else given
+    if isinstance(limit, bool) or not isinstance(limit, int | float) or not limit > 0:
+        raise InputError(
+            f"planner {spec!r}: time_limit_s must be a number of seconds > 0 (inf: no limit), "
+            f"got {short_repr(limit)}"
+        )
+    return float(limit)
+
+
 PLUGIN_FAILURES = (Exception, SystemExit, GeneratorExit)
-"""What a plug-in may raise and is contained as its own failure: every exception, and
-``sys.exit()`` (``SystemExit``, which ``except Exception`` lets through: a plug-in calling it
-ended the whole job silently, with exit code 0). ``KeyboardInterrupt`` is not among them: it is
-the user's Ctrl-C, which the jobs answer with a partial report and exit code 130."""
+"""What turning a plug-in's returned action into a tensor may raise (its ``__array__`` is its
+code) and is contained as its failure. Its calls themselves (import, ``__init__``, ``reset``,
+``act``) go through :func:`~marl_edit.planners.containment.contain`, which also contains a
+``KeyboardInterrupt`` the plug-in raises itself and limits their time."""
 
 
 def _copied(x):
@@ -93,15 +153,24 @@ class CheckedPlanner:
     failed since the last :meth:`reset` (a reset with a mask clears those rows only). The check
     is batched: one finiteness mask over the batch per step, and Python runs per row only to
     write the reasons of rows that failed.
+
+    ``time_limit_s``: the limit per ``act`` / ``reset`` call [s] (None: the plug-in's own
+    ``time_limit_s``, else :data:`DEFAULT_TIME_LIMIT_S`); past it the call raises
+    :class:`PlannerTimeoutError` (module docstring).
     """
 
-    def __init__(self, planner, spec: str):
+    def __init__(self, planner, spec: str, time_limit_s: float | None = None):
         act = getattr(planner, "act", None)
         if not callable(act):
             raise InputError(f"planner {spec!r}: {type(planner).__name__} has no callable act(obs)")
         self.planner = planner
         self.spec = spec
         self.action_kind = action_kind_of(planner, spec)
+        self.time_limit_s = time_limit_of(planner, spec, time_limit_s)
+        """The limit per ``act`` / ``reset`` call [s] (``math.inf``: none)."""
+        self.timed_out: str | None = None
+        """Set once a call ran past the limit: the error's text, which every later call raises
+        again."""
         reset = getattr(planner, "reset", None)
         self._reset = reset if callable(reset) else None
         self._reset_takes_mask = self._reset is not None and _takes_mask(self._reset)
@@ -114,6 +183,22 @@ class CheckedPlanner:
 
     def __repr__(self) -> str:
         return f"CheckedPlanner({self.spec!r})"
+
+    # ------------------------------------------------------------------------------ calls
+    def _call(self, what: str, fn, *args) -> PluginCall:
+        """``fn(*args)`` contained in time (:func:`contain`); a timeout is raised, and kept."""
+        if self.timed_out is None:
+            call = contain(fn, *args, limit_s=self.time_limit_s)
+            if not call.timed_out:
+                return call
+            self.timed_out = (
+                f"planner {self.spec!r}: {what} ran past its time limit of "
+                f"{self.time_limit_s:g} s per call (after {call.seconds:.3g} s), so the job stops: "
+                f"a planner that hangs once hangs on every call. Set {TIME_LIMIT_ENV}=SECONDS "
+                "(or time_limit_s on the planner class; default "
+                f"{DEFAULT_TIME_LIMIT_S:g} s, inf: none) if its calls need longer"
+            )
+        raise PlannerTimeoutError(self.timed_out)
 
     # ------------------------------------------------------------------------------ flags
     def _flag(self, bad: torch.Tensor, reason: str) -> None:
@@ -168,13 +253,11 @@ class CheckedPlanner:
                 self.reasons.pop(int(b), None)
         if self._reset is None:
             return
-        try:
-            view = self._copies(scenario, geometry)
-            if self._reset_takes_mask:
-                self._reset(*view, None if mask is None else mask.clone())
-            else:
-                self._reset(*view)
-        except PLUGIN_FAILURES as e:  # a plug-in's failure (sys.exit too) is an invalid drive
+        args = self._copies(scenario, geometry)
+        if self._reset_takes_mask:
+            args = (*args, None if mask is None else mask.clone())
+        e = self._call("reset", self._reset, *args).error
+        if e is not None:  # a plug-in's failure (sys.exit too) is an invalid drive
             rows = torch.ones(B, dtype=torch.bool, device=device) if mask is None else m
             self._flag(rows, f"the planner's reset raised {type(e).__name__}: {e}")
 
@@ -190,11 +273,12 @@ class CheckedPlanner:
         self._ensure(B, device)
         all_rows = torch.ones(B, dtype=torch.bool, device=device)
         safe = self._safe(B, device, dtype)
-        try:
-            raw = self.planner.act(self._view(obs))
-        except PLUGIN_FAILURES as e:  # a plug-in's failure (sys.exit too) is an invalid drive
+        call = self._call("act", self.planner.act, self._view(obs))
+        if call.error is not None:  # a plug-in's failure (sys.exit too) is an invalid drive
+            e = call.error
             self._flag(all_rows, f"the planner's act raised {type(e).__name__}: {e}")
             return safe
+        raw = call.value
         meta = self.action_kind is ActionKind.META
         try:
             if isinstance(raw, torch.Tensor):

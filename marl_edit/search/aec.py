@@ -103,6 +103,7 @@ def play_episode(env, policy, editor, seed: int | None) -> dict:
 
     from marl_edit.edits.base import Op
     from marl_edit.env.aec import EDIT_TERMS, EDITOR, FINAL_TERMS, PLANNER
+    from marl_edit.planners.containment import PlannerTimeoutError
 
     env.reset(seed=seed)
     terms = dict.fromkeys(EDITOR_TERMS, 0.0)
@@ -133,6 +134,8 @@ def play_episode(env, policy, editor, seed: int | None) -> dict:
             action = policy(obs)
             if not np.all(np.isfinite(np.asarray(action, dtype=np.float64))):
                 raise ValueError(f"non-finite planner action {action}")
+        except PlannerTimeoutError:  # a planner that hangs stops the job (planners.plugin)
+            raise
         except Exception as e:  # noqa: BLE001 - counted, reported, never fatal
             error = f"{type(e).__name__}: {e}"
             break

@@ -30,22 +30,7 @@ def spec(name: str) -> str:
     return f"{PLUGINS / name}"
 
 
-@pytest.fixture(scope="module")
-def scenarios(tmp_path_factory):
-    import os
-
-    from marl_edit.env import EnvConfig, load_pool
-
-    old = os.environ.get("MARL_EDIT_CACHE")
-    os.environ["MARL_EDIT_CACHE"] = str(tmp_path_factory.mktemp("cache"))
-    try:
-        pool = load_pool(EnvConfig(pool="highway", pool_size=4))
-    finally:
-        if old is None:
-            del os.environ["MARL_EDIT_CACHE"]
-        else:
-            os.environ["MARL_EDIT_CACHE"] = old
-    return pool.scenarios
+# the `scenarios` fixture: tests/planners/conftest.py
 
 
 # ------------------------------------------------------------------------------ built-ins
