@@ -30,10 +30,18 @@ import torch
 
 from marl_edit.config import to_dict
 from marl_edit.errors import MarlEditError
-from marl_edit.files import FileFormatError, atomic_torch_save, check_header, load_torch
+from marl_edit.files import (
+    FileFormatError,
+    atomic_torch_save,
+    check_header,
+    check_state_dict,
+    load_torch,
+)
 
 FORMAT = "marl_edit.training_checkpoint"
 VERSION = 1
+MAX_EPOCH = 10**9
+"""The most epochs (or rounds) a checkpoint may record done."""
 
 
 class CheckpointError(MarlEditError):
@@ -59,15 +67,16 @@ class Checkpoint:
         optimizer: torch.optim.Optimizer,
         generators: Mapping[str, torch.Generator],
     ) -> None:
-        """Load the saved state into ``model``, ``optimizer`` and the named ``generators``."""
+        """Load the saved state into ``model``, ``optimizer`` and the named ``generators``; what
+        does not fit (a key, a shape, a type) raises naming the file and the field."""
+        check_state_dict(self.model, model.state_dict(), self.path, "model", CheckpointError)
+        model.load_state_dict(self.model)
         try:
-            model.load_state_dict(self.model)
-        except (RuntimeError, ValueError, KeyError) as e:
-            raise CheckpointError(f"{self.path}: field 'model' does not fit: {e}") from None
-        try:
+            check_optimizer_state(self.optimizer, optimizer)
             optimizer.load_state_dict(self.optimizer)
-        except (RuntimeError, ValueError, KeyError) as e:
-            raise CheckpointError(f"{self.path}: field 'optimizer' does not fit: {e}") from None
+        except (RuntimeError, ValueError, KeyError, TypeError, IndexError) as e:
+            why = " ".join(str(e).split())
+            raise CheckpointError(f"{self.path}: field 'optimizer' does not fit ({why})") from None
         missing = sorted(set(generators) - set(self.rng))
         if missing:
             raise CheckpointError(f"{self.path}: field 'rng.{missing[0]}' is missing")
@@ -76,6 +85,44 @@ class Checkpoint:
                 gen.set_state(self.rng[key])
             except (RuntimeError, TypeError) as e:
                 raise CheckpointError(f"{self.path}: field 'rng.{key}' does not fit: {e}") from None
+
+
+def check_optimizer_state(state, optimizer: torch.optim.Optimizer) -> None:
+    """``state`` (read from a file) is a state dict of ``optimizer``'s layout: its groups and
+    their parameter counts, each per-parameter tensor of its parameter's shape, every float
+    hyper-parameter finite (``torch.optim`` takes a NaN learning rate, or a wrongly shaped
+    moment until the first step, without a word). Raises ValueError saying what differs."""
+    import math
+
+    if not isinstance(state, dict):
+        raise ValueError(f"a {type(state).__name__}, expected a mapping")
+    groups = state.get("param_groups")
+    if not isinstance(state.get("state"), dict) or not isinstance(groups, list):
+        raise ValueError("needs a 'state' mapping and a 'param_groups' list")
+    if len(groups) != len(optimizer.param_groups):
+        raise ValueError(f"{len(groups)} param_groups, expected {len(optimizer.param_groups)}")
+    shapes = {}
+    for i, (group, mine) in enumerate(zip(groups, optimizer.param_groups, strict=True)):
+        if not isinstance(group, dict) or not isinstance(group.get("params"), list):
+            raise ValueError(f"param_groups[{i}] is not a mapping with a 'params' list")
+        if len(group["params"]) != len(mine["params"]):
+            raise ValueError(
+                f"param_groups[{i}] has {len(group['params'])} params, expected "
+                f"{len(mine['params'])}"
+            )
+        shapes.update({k: p.shape for k, p in zip(group["params"], mine["params"], strict=True)})
+        for k, v in group.items():
+            for x in v if isinstance(v, list | tuple) and k != "params" else [v]:
+                if isinstance(x, float) and not math.isfinite(x):
+                    raise ValueError(f"param_groups[{i}].{k} is {x}")
+    for k, entry in state["state"].items():
+        if k not in shapes or not isinstance(entry, dict):
+            raise ValueError(f"state.{k} is not the state of one of the optimizer's params")
+        for name, v in entry.items():
+            if torch.is_tensor(v) and v.dim() > 0 and v.shape != shapes[k]:
+                raise ValueError(
+                    f"state.{k}.{name} has shape {tuple(v.shape)}, expected {tuple(shapes[k])}"
+                )
 
 
 def fingerprint(cfg, exclude: Iterable[str] = ()) -> dict:
@@ -148,8 +195,15 @@ def load(path: str | os.PathLike, *, name: str, fingerprint: dict) -> Checkpoint
     for key, tp in fields.items():
         if not isinstance(ck.get(key), tp) or (tp is int and isinstance(ck[key], bool)):
             raise CheckpointError(f"{path}: field '{key}' is missing or not a {tp.__name__}")
-    if ck["epoch"] < 0:
-        raise CheckpointError(f"{path}: field 'epoch' must be >= 0, got {ck['epoch']}")
+    if not 0 <= ck["epoch"] <= MAX_EPOCH:
+        raise CheckpointError(
+            f"{path}: field 'epoch' must be in [0, {MAX_EPOCH}], got {ck['epoch']}"
+        )
+    for key, v in ck["model"].items():
+        if not isinstance(v, torch.Tensor):
+            raise CheckpointError(
+                f"{path}: field 'model.{key}' is a {type(v).__name__}, expected a tensor"
+            )
     for key, state in ck["rng"].items():
         if not isinstance(state, torch.Tensor):
             raise CheckpointError(f"{path}: field 'rng.{key}' is not a tensor")

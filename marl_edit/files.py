@@ -7,7 +7,10 @@
   build a folder and swap it in).
 - :func:`check_header`: the ``format`` / ``version`` header every versioned project file carries,
   checked with errors that name the file and field.
-- :func:`load_torch`: ``torch.load(weights_only=True)`` with errors that name the file.
+- :func:`load_torch`: ``torch.load(weights_only=True)`` with errors that name the file; a NaN
+  or inf in any tensor of the file is refused, naming its key.
+- :func:`check_state_dict`: a state dict read from a file fits its model (keys, shapes, kinds),
+  the first bad key named.
 """
 
 from __future__ import annotations
@@ -149,12 +152,28 @@ def load_torch(path: str | os.PathLike, what: str, error: type[Exception] = File
     if not path.is_file():
         raise error(f"{path}: no such {what} file")
     try:
-        return torch.load(path, weights_only=True, map_location="cpu")
+        data = torch.load(path, weights_only=True, map_location="cpu")
     except Exception as e:  # noqa: BLE001 - torch raises many types for corrupt files
         why = str(e).split(". ")[0].splitlines()[0] if str(e) else ""  # torch's first sentence
         if isinstance(e, pickle.UnpicklingError):
             why = "not a torch file of plain tensors and containers (loaded with weights_only=True)"
         raise error(f"{path}: not a readable {what} file ({type(e).__name__}: {why})") from None
+    for key, t in _tensors(data):  # no project file holds a NaN or an inf tensor entry
+        if (t.is_floating_point() or t.is_complex()) and not bool(torch.isfinite(t).all()):
+            raise error(f"{path}: field '{key}' is not a finite tensor (NaN or inf)")
+    return data
+
+
+def _tensors(data, key: str = "", depth: int = 0) -> Iterator[tuple[str, object]]:
+    """(dotted key, tensor) of every tensor in nested dicts / lists / tuples ``data``."""
+    import torch
+
+    if torch.is_tensor(data):
+        yield key or "<top level>", data
+    elif depth < 64 and isinstance(data, dict | list | tuple):
+        items = data.items() if isinstance(data, dict) else enumerate(data)
+        for k, v in items:
+            yield from _tensors(v, f"{key}.{k}" if key else str(k), depth + 1)
 
 
 def check_finite_tensors(
@@ -164,6 +183,41 @@ def check_finite_tensors(
     ``where`` (a file) and ``field.<key>``."""
     import torch
 
+    if not isinstance(mapping, dict):
+        raise error(f"{where}: field '{field}' is a {type(mapping).__name__}, expected a mapping")
     for k, v in mapping.items():
         if not torch.is_tensor(v) or (v.is_floating_point() and not bool(torch.isfinite(v).all())):
             raise error(f"{where}: field '{field}.{k}' is not a finite tensor")
+
+
+def check_state_dict(
+    state, expected, where: str | os.PathLike, field: str, error: type[Exception] = FileFormatError
+) -> None:
+    """``state`` (a state dict read from file ``where``) fits ``expected`` (the state dict of the
+    module it is for; a module on the ``meta`` device will do): the same keys, each a tensor of
+    the same shape and kind (floating, integer or bool), finite. Raises ``error`` naming
+    ``where`` and the first bad ``field.<key>`` (``load_state_dict``'s own errors list every key
+    on many lines, or cast an integer tensor into a float parameter without a word)."""
+    import torch
+
+    def kind(t) -> str:
+        return "bool" if t.dtype == torch.bool else "float" if t.is_floating_point() else "int"
+
+    if not isinstance(state, dict):
+        raise error(f"{where}: field '{field}' is a {type(state).__name__}, expected a mapping")
+    for k, ref in expected.items():
+        v = state.get(k)
+        misfit = f"{where}: field '{field}' does not fit: key '{k}'"
+        if k not in state:
+            raise error(f"{misfit} is missing")
+        if not torch.is_tensor(v):
+            raise error(f"{misfit} is a {type(v).__name__}, expected a tensor")
+        if tuple(v.shape) != tuple(ref.shape):
+            raise error(f"{misfit} has shape {tuple(v.shape)}, expected {tuple(ref.shape)}")
+        if kind(v) != kind(ref):
+            raise error(f"{misfit} has dtype {v.dtype}, expected {ref.dtype}")
+        if v.is_floating_point() and not bool(torch.isfinite(v).all()):
+            raise error(f"{where}: field '{field}.{k}' is not a finite tensor (NaN or inf)")
+    extra = sorted(str(k) for k in state if k not in expected)
+    if extra:
+        raise error(f"{where}: field '{field}' does not fit: key '{extra[0]}' is unknown")

@@ -136,9 +136,21 @@ def load_yaml(path: str | os.PathLike) -> dict:
     """The top-level mapping of YAML file ``path``; errors name the file (and key, line)."""
     path = Path(path)
     try:
-        text = path.read_text()
+        raw = path.read_bytes()
     except OSError as e:
         raise ConfigError(f"{path}: cannot read config ({e.strerror or e})") from None
+    if b"\x00" in raw:  # UTF-16/32 text or a binary file (an image, an archive, a checkpoint)
+        raise ConfigError(
+            f"{path}: not a YAML text file (it holds a NUL byte at offset {raw.index(0)}: "
+            "binary, or UTF-16 text; save it as UTF-8)"
+        )
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise ConfigError(
+            f"{path}: not a YAML text file (byte {raw[e.start]:#04x} at offset {e.start} is not "
+            "UTF-8; save it as UTF-8)"
+        ) from None
     try:
         data = parse_yaml(text)
     except ConfigError as e:

@@ -6,11 +6,13 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import sys
 import time
 from pathlib import Path
 
 from marl_edit.config import ConfigError, to_dict
+from marl_edit.errors import short_repr
 from marl_edit.evaluation.comparison import (
     EDITOR_METHODS,
     FORMAT,
@@ -122,7 +124,7 @@ def run_cells(cfg: ComparisonConfig, out: Path) -> CellRun:
             if not path.is_file():
                 left.append(key)
                 continue
-            got = read_cell(path)
+            got = read_cell(path, cfg.budget)
             if m == "strive" and got.get("proxy") != cfg.strive_proxy(s, p):
                 raise ConfigError(
                     f"out: {path} was searched with STRIVE's {got.get('proxy')!r} proxy, this "
@@ -254,22 +256,143 @@ CELL_FIELDS = (
 """What a cell file of this version holds and the tables read (:func:`read_cell` checks)."""
 
 
-def read_cell(path: Path) -> dict:
-    """A cell file: readable JSON of this format, every field of :data:`CELL_FIELDS` there
-    (else a ConfigError naming the file and field: the tables would fail deep inside)."""
+def _count(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool) and v >= 0
+
+
+def _number(v) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool) and v >= 0
+
+
+def _rate(v) -> bool:
+    return _number(v) and v <= 1
+
+
+def _numbers(v) -> bool:
+    return isinstance(v, list) and all(_number(x) for x in v)
+
+
+def _histograms(v) -> bool:
+    """``{quantity: {"edges": [...], "base": [...], "final": [...]}}`` of numbers."""
+    return isinstance(v, dict) and all(
+        isinstance(h, dict) and all(isinstance(x, list) for x in h.values()) for h in v.values()
+    )
+
+
+CELL_KINDS: dict[str, tuple[str, object]] = {
+    "count": ("an int >= 0", _count),
+    "rate": ("a rate in [0, 1]", _rate),
+    "rate?": ("a rate in [0, 1] or null", lambda v: v is None or _rate(v)),
+    "number": ("a number >= 0", _number),
+    "number?": ("a number >= 0 or null", lambda v: v is None or _number(v)),
+    "interval": (
+        "a [low, high] pair of rates",
+        lambda v: isinstance(v, list) and len(v) == 2 and all(map(_rate, v)),
+    ),
+    "counts": ("a list of ints >= 0", lambda v: isinstance(v, list) and all(map(_count, v))),
+    "rates": ("a list of rates", lambda v: isinstance(v, list) and all(map(_rate, v))),
+    "numbers?": (
+        "a mapping of numbers or null",
+        lambda v: v is None or (isinstance(v, dict) and all(map(_number, v.values()))),
+    ),
+    "histograms?": ("a mapping of histograms or null", lambda v: v is None or _histograms(v)),
+    "mapping": ("a mapping", lambda v: isinstance(v, dict)),
+    "names": (
+        "a list of names",
+        lambda v: isinstance(v, list) and all(isinstance(x, str) for x in v),
+    ),
+    "name?": ("a name or null", lambda v: v is None or isinstance(v, str)),
+    "string": ("a string", lambda v: isinstance(v, str)),
+}
+"""Kind -> (what a value of it must be, its check)."""
+CELL_TYPES: dict[str, str] = {
+    **dict.fromkeys(("bases", "seed", "suite", "rollouts", "infeasible", "invalid"), "count"),
+    **dict.fromkeys(("collision_n", "at_fault_n", "region_finals_n", "l2_il_rows"), "count"),
+    **dict.fromkeys(("at_fault_region_n", "collision_region_n"), "count"),
+    **dict.fromkeys(("population", "generations"), "count"),
+    **dict.fromkeys(("collision", "at_fault", "region_finals"), "rate"),
+    **dict.fromkeys(("at_fault_region", "collision_region", "violations"), "rate?"),
+    **dict.fromkeys(("l2_il", "l2_il_base", "l2_av_il"), "number?"),
+    "wall_s": "number",
+    **dict.fromkeys(("collision_ci", "at_fault_ci"), "interval"),
+    **dict.fromkeys(("collision_per_base", "at_fault_per_base"), "counts"),
+    "budget_curve": "rates",
+    "jsd": "numbers?",
+    "histograms": "histograms?",
+    "depends": "mapping",
+    "ops": "names",
+    "proxy": "name?",
+    **dict.fromkeys(("set", "planner", "method", "shared", "fingerprint"), "string"),
+}
+"""Field -> its kind (:data:`CELL_KINDS`): every field a cell may hold that the tables, the
+report or a resumed run read (:func:`read_cell` checks those present)."""
+
+
+def _non_finite(v, key: str = "") -> str | None:
+    """The dotted key of the first NaN or infinite number in JSON data ``v``, else None."""
+    if isinstance(v, float) and not math.isfinite(v):
+        return key or "<top level>"
+    items = v.items() if isinstance(v, dict) else enumerate(v) if isinstance(v, list) else ()
+    for k, x in items:
+        bad = _non_finite(x, f"{key}.{k}" if key else str(k))
+        if bad is not None:
+            return bad
+    return None
+
+
+def read_cell(path: Path, budget: int | None = None) -> dict:
+    """A cell file: readable JSON of this format, every field of :data:`CELL_FIELDS` there, each
+    field of :data:`CELL_TYPES` of its type, no NaN or infinite number anywhere (a cell's
+    measures write null where they have no value), and (``budget`` given) a budget curve of
+    ``budget`` points. Else a ConfigError naming the file and field.
+
+    A damaged cell is refused, not recomputed: cells are written atomically, so a damaged one was
+    changed by something else, and the eval never replaces what it cannot recognise as its own
+    output (the one a stale cell's fingerprint names); removing the file reruns that cell."""
     try:
-        d = json.loads(path.read_text())
+        d = json.loads(path.read_bytes().decode("utf-8"))
     except (OSError, ValueError) as e:
+        why = " ".join(str(e).split())
         raise ConfigError(
-            f"out: {path} is not a readable cell ({e}); remove it to rerun it"
+            f"out: {path} is not a readable cell ({why}); remove it to rerun it"
         ) from None
     if not isinstance(d, dict) or d.get("format") != FORMAT:
         raise ConfigError(f"out: {path} is not an eval cell (format {FORMAT!r} expected)")
-    if d.get("version") == VERSION:  # an older version is another evaluation's: refused apart
-        missing = [k for k in CELL_FIELDS if k not in d]
-        if missing:
+    if d.get("version") != VERSION:  # an older version is another evaluation's: refused apart
+        return d
+    missing = [k for k in CELL_FIELDS if k not in d]
+    if missing:
+        raise ConfigError(
+            f"out: {path}: field {missing[0]!r} is missing (a damaged cell); remove it to rerun it"
+        )
+    bad = _non_finite(d)
+    if bad is not None:
+        raise ConfigError(
+            f"out: {path}: field {bad!r} is not a finite number (a damaged cell); remove it to "
+            "rerun it"
+        )
+    for key, kind in CELL_TYPES.items():
+        want, ok = CELL_KINDS[kind]
+        if key in d and not ok(d[key]):
             raise ConfigError(
-                f"out: {path}: field {missing[0]!r} is missing (a damaged cell); remove it to "
-                "rerun it"
+                f"out: {path}: field {key!r} is {short_repr(d[key], 60)}, expected {want} (a "
+                "damaged cell); remove it to rerun it"
             )
+    for key in ("collision_n", "at_fault_n", "region_finals_n", "infeasible", "invalid"):
+        if d[key] > d["bases"]:
+            raise ConfigError(
+                f"out: {path}: field {key!r} is {d[key]}, more than its {d['bases']} bases (a "
+                "damaged cell); remove it to rerun it"
+            )
+    for key in ("collision_per_base", "at_fault_per_base"):
+        if key in d and len(d[key]) != d["bases"]:
+            raise ConfigError(
+                f"out: {path}: field {key!r} has {len(d[key])} entries, expected one per base "
+                f"({d['bases']}) (a damaged cell); remove it to rerun it"
+            )
+    if budget is not None and len(d["budget_curve"]) != budget:
+        raise ConfigError(
+            f"out: {path}: field 'budget_curve' has {len(d['budget_curve'])} points, expected "
+            f"{budget} (the budget; a damaged cell); remove it to rerun it"
+        )
     return d

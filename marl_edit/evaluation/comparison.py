@@ -232,7 +232,10 @@ class Context:
                 ck = editor_weights.load(path)
             except editor_weights.EditorCheckpointError as e:  # names the file and its field
                 raise ConfigError(f"{fields[name]}: {e}") from None
-            self.env_cfgs[name] = build(EnvConfig, ck["env"], f"{path}: env")
+            try:
+                self.env_cfgs[name] = build(EnvConfig, ck["env"], "env")
+            except ConfigError as e:  # the file first, then the key (not a key with a path in it)
+                raise ConfigError(f"{fields[name]}: {path}: {e}") from None
         self.env_cfg = self.env_cfgs["editor"]
         for name, ec in self.env_cfgs.items():
             for f in ("max_agents", "max_regions"):  # the shared pools' padding

@@ -210,6 +210,10 @@ def _finetune(cfg: Config, stress, files: _Files) -> None:
     env_cfg = dataclasses.replace(
         stress.env.cfg, num_envs=cfg.finetune_envs, seed=cfg.seed, keep_logs=True
     )
+    try:  # the checkpoint's policy: a bad value names the file
+        policy = build_config(PolicyConfig, stress.ck["policy"], "policy")
+    except ConfigError as e:
+        raise ConfigError(f"{checkpoint_path(cfg.checkpoint)}: {e}") from None
     t = time.perf_counter()
     s = train.run(
         train.Config(
@@ -222,7 +226,7 @@ def _finetune(cfg: Config, stress, files: _Files) -> None:
             device=cfg.device,
             progress=not cfg.quiet,
             env=env_cfg,
-            policy=build_config(PolicyConfig, stress.ck["policy"], "editor checkpoint: policy"),
+            policy=policy,
         )
     )
     info = {

@@ -162,9 +162,11 @@ class HistogramEdges:
     def load(cls, path: str | Path) -> HistogramEdges:
         path = Path(path)
         try:
-            text = path.read_text()
+            text = path.read_text(encoding="utf-8")
         except OSError as e:
             raise HistogramEdgesError(f"{path}: cannot read histogram edges ({e})") from e
+        except UnicodeDecodeError as e:  # a binary file
+            raise HistogramEdgesError(f"{path}: not valid JSON ({e})") from None
         return cls.from_json(text, source=str(path))
 
 

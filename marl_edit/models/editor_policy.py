@@ -39,6 +39,7 @@ from tensordict import TensorDict
 from torch import nn
 
 from marl_edit.config import ConfigError, build
+from marl_edit.errors import InputError
 from marl_edit.models.forecast import load_encoder
 from marl_edit.models.hybrid_distribution import HybridDistribution, mask_logits
 from marl_edit.models.polylines import OBSERVATION_KEYS, history_view
@@ -155,6 +156,9 @@ class EditorActor(_EditorModel):
             ``num_meta`` defaults to the observation's ``meta_mask`` width.
     """
 
+    source: str = "editor actor"
+    """What a non-finite output names: the checkpoint file where one was loaded."""
+
     def __init__(
         self,
         obs: TensorDict,
@@ -212,12 +216,20 @@ class EditorActor(_EditorModel):
         masks: torch.Tensor | None = None,
         hidden_state: HiddenState = None,
         stochastic_output: bool = False,
+        check_finite: bool = False,
     ) -> torch.Tensor:
         """A flat action [B, 2 + P]: sampled (and the distribution updated) if
-        ``stochastic_output``, else the mode (``MLPModel.forward``'s contract)."""
+        ``stochastic_output``, else the mode (``MLPModel.forward``'s contract). ``check_finite``:
+        a NaN or inf in the head output raises :class:`~marl_edit.errors.InputError` naming
+        :attr:`source` (the mode of NaN logits would be a valid-looking action)."""
         if masks is not None:
             raise ValueError("EditorActor is not recurrent: masks must be None")
         out = self.head_output(obs)
+        if check_finite and not bool(torch.isfinite(out).all()):
+            raise InputError(
+                f"{self.source}: the editor's weights give non-finite action logits (NaN or "
+                "inf: weights too large or corrupt)"
+            )
         if stochastic_output:
             self.distribution.update(out)
             return self.distribution.sample()

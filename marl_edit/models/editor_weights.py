@@ -21,14 +21,26 @@ from pathlib import Path
 
 import torch
 
+from marl_edit.checkpoint import check_optimizer_state
 from marl_edit.config import ConfigError, to_dict
 from marl_edit.config.fields import check_int
 from marl_edit.errors import MarlEditError
-from marl_edit.files import FileFormatError, atomic_torch_save, check_header, load_torch
+from marl_edit.files import (
+    FileFormatError,
+    atomic_torch_save,
+    check_header,
+    check_state_dict,
+    load_torch,
+)
 from marl_edit.models.vectornet import SHIPPED_ENCODER, VectorNetConfig
 
 FORMAT = "marl_edit.editor_checkpoint"
 VERSION = 1
+ACTOR_KWARGS = ("encoder", "hidden_dims", "activation", "distribution_cfg")
+"""The ``actor_kwargs`` keys a checkpoint may give :class:`~marl_edit.models.EditorActor`: what
+:func:`actor_kwargs` writes, and the activation (never another file to load, nor a class)."""
+MAX_ITERATION = 10**9
+"""The largest ``iteration`` a checkpoint may record (a billion PPO iterations: years of work)."""
 
 
 class EditorCheckpointError(MarlEditError):
@@ -137,7 +149,8 @@ def slim(src: str | Path, dest: str | Path) -> Path:
 
 
 def load(path: str | Path) -> dict:
-    """Read and check an editor checkpoint (``torch.load(weights_only=True)``)."""
+    """Read and check an editor checkpoint (``torch.load(weights_only=True)``): the header, each
+    field's type, no NaN or inf in any tensor; errors name the file and field."""
     path = Path(path).expanduser()
     try:
         ck = load_torch(path, "editor checkpoint")
@@ -156,30 +169,110 @@ def load(path: str | Path) -> dict:
         "rng": dict,
     }
     for key, tp in fields.items():
-        if not isinstance(ck.get(key), tp):
+        if not isinstance(ck.get(key), tp) or (tp is int and isinstance(ck[key], bool)):
             raise EditorCheckpointError(f"{path}: field '{key}' is missing or not a {tp.__name__}")
+    check_int(
+        f"{path}: field 'iteration'", ck["iteration"], 0, EditorCheckpointError, MAX_ITERATION
+    )
+    for part in ("actor", "critic"):
+        for k, v in ck[part].items():
+            if not torch.is_tensor(v):
+                raise EditorCheckpointError(
+                    f"{path}: field '{part}.{k}' is a {type(v).__name__}, expected a tensor"
+                )
+    for k, v in ck["rng"].items():
+        if not torch.is_tensor(v) or v.dtype != torch.uint8:
+            raise EditorCheckpointError(f"{path}: field 'rng.{k}' is not a generator state")
+    unknown = sorted(str(k) for k in ck["actor_kwargs"] if k not in ACTOR_KWARGS)
+    if unknown:
+        raise EditorCheckpointError(
+            f"{path}: field 'actor_kwargs.{unknown[0]}' is unknown (known: "
+            f"{', '.join(ACTOR_KWARGS)})"
+        )
+    dist = ck["actor_kwargs"].get("distribution_cfg", {})
+    if not isinstance(dist, dict) or "class_name" in dist:  # never a class named by the file
+        raise EditorCheckpointError(
+            f"{path}: field 'actor_kwargs.distribution_cfg' must be a mapping of "
+            "HybridDistribution's arguments (no class_name)"
+        )
     return ck
 
 
 def load_actor(path: str | Path, obs, device: str = "cpu"):
     """(the trained :class:`~marl_edit.models.EditorActor` of checkpoint ``path`` in eval mode,
-    built for the observation TensorDict ``obs`` of an ``EditorVecEnv``; the checkpoint)."""
-    from marl_edit.models import EDITOR_OBS_GROUPS, EditorActor, HybridDistribution
+    built for the observation TensorDict ``obs`` of an ``EditorVecEnv``; the checkpoint).
 
+    The actor is built on the ``meta`` device first (no memory: a checkpoint's widths cannot
+    allocate a huge model) and the checkpoint's weights checked against it, key by key."""
     ck = load(path)
-    kw = copy.deepcopy(ck["actor_kwargs"])
-    kw["distribution_cfg"] = {"class_name": HybridDistribution, **kw.get("distribution_cfg", {})}
-    try:
-        actor = EditorActor(obs, copy.deepcopy(EDITOR_OBS_GROUPS), "actor", _action_dim(ck), **kw)
-        actor.load_state_dict(ck["actor"])
-    except (RuntimeError, KeyError, ValueError, TypeError, ConfigError) as e:
-        raise EditorCheckpointError(f"{path}: field 'actor' does not fit: {e}") from None
+    path = Path(path).expanduser()
+    with torch.device("meta"):
+        check_state_dict(
+            ck["actor"],
+            build_actor(ck, obs, path).state_dict(),
+            path,
+            "actor",
+            EditorCheckpointError,
+        )
+    actor = build_actor(ck, obs, path)
+    actor.load_state_dict(ck["actor"])
+    actor.source = str(path)  # named by a non-finite output (search.editors.actor_editor)
     return actor.to(device).eval(), ck
 
 
-def _action_dim(ck: dict) -> int:
+def build_actor(ck: dict, obs, path: Path):
+    """An untrained :class:`~marl_edit.models.EditorActor` of checkpoint ``ck``'s
+    ``actor_kwargs`` for observation ``obs``; a bad argument raises naming the file."""
+    from marl_edit.models import EDITOR_OBS_GROUPS, EditorActor, HybridDistribution
+
+    kw = copy.deepcopy(ck["actor_kwargs"])
+    kw["distribution_cfg"] = {**kw.get("distribution_cfg", {}), "class_name": HybridDistribution}
+    dim = _action_dim(ck, path)
+    try:
+        return EditorActor(obs, copy.deepcopy(EDITOR_OBS_GROUPS), "actor", dim, **kw)
+    except (RuntimeError, KeyError, ValueError, TypeError, AttributeError) as e:
+        why = " ".join(str(e).split())
+        raise EditorCheckpointError(
+            f"{path}: field 'actor_kwargs' does not build an editor actor ({why})"
+        ) from None
+
+
+def restore(ck: dict, path: str | Path, runner, env_generator: torch.Generator) -> None:
+    """Load checkpoint ``ck`` (of file ``path``, :func:`load`) into an rsl-rl ``runner`` to
+    continue its training: actor, critic, optimizer, iteration count, torch's global generator
+    and ``env_generator``. What does not fit raises naming the file and field."""
+    alg = runner.alg
+    for part in ("actor", "critic"):
+        module = getattr(alg, f"_raw_{part}", getattr(alg, part))  # rsl-rl's, not DDP's wrapper
+        check_state_dict(ck[part], module.state_dict(), path, part, EditorCheckpointError)
+    try:
+        check_optimizer_state(ck["optimizer"], alg.optimizer)
+        alg.load(
+            {
+                "actor_state_dict": ck["actor"],
+                "critic_state_dict": ck["critic"],
+                "optimizer_state_dict": ck["optimizer"],
+            },
+            None,
+            strict=True,
+        )
+    except (RuntimeError, KeyError, ValueError, TypeError, IndexError) as e:
+        why = " ".join(str(e).split())
+        raise EditorCheckpointError(f"{path}: field 'optimizer' does not fit ({why})") from None
+    runner.current_learning_iteration = ck["iteration"]
+    for key, set_state in (("torch", torch.set_rng_state), ("env", env_generator.set_state)):
+        if key not in ck["rng"]:
+            raise EditorCheckpointError(f"{path}: field 'rng.{key}' is missing")
+        try:
+            set_state(ck["rng"][key])
+        except (RuntimeError, TypeError, ValueError) as e:
+            why = " ".join(str(e).split())
+            raise EditorCheckpointError(f"{path}: field 'rng.{key}' does not fit ({why})") from None
+
+
+def _action_dim(ck: dict, path: Path) -> int:
     """The flat action width the actor was built for (2 + P, from its parameter head)."""
     for k, v in ck["actor"].items():
-        if k.endswith("param_head.weight"):
+        if str(k).endswith("param_head.weight") and torch.is_tensor(v) and v.dim() == 2:
             return 2 + int(v.shape[0])
-    raise EditorCheckpointError("editor checkpoint: field 'actor' has no param_head")
+    raise EditorCheckpointError(f"{path}: field 'actor' has no param_head.weight of shape [P, H]")

@@ -37,7 +37,13 @@ from torch import nn
 from marl_edit.config import ConfigError, build, to_dict
 from marl_edit.config.fields import check_int, check_number
 from marl_edit.errors import MarlEditError
-from marl_edit.files import FileFormatError, atomic_torch_save, check_header, load_torch
+from marl_edit.files import (
+    FileFormatError,
+    atomic_torch_save,
+    check_header,
+    check_state_dict,
+    load_torch,
+)
 from marl_edit.geometry import rotate, to_local
 from marl_edit.models.vectornet import VectorNet, VectorNetConfig
 
@@ -276,11 +282,11 @@ def load_encoder(path: str | os.PathLike, device: str | torch.device = "cpu") ->
             raise ModelFileError(f"{path}: field '{key}' is missing or not a mapping")
     try:
         cfg = build(VectorNetConfig, data["config"], "config")
-    except ConfigError as e:
-        raise ModelFileError(f"{path}: {e}") from None
+        with torch.device("meta"):  # its shapes, without memory (a huge width allocates nothing)
+            expected = VectorNet(cfg).state_dict()
+    except (ConfigError, RuntimeError, ValueError) as e:
+        raise ModelFileError(f"{path}: {' '.join(str(e).split())}") from None
+    check_state_dict(data["state_dict"], expected, path, "state_dict", ModelFileError)
     enc = VectorNet(cfg)
-    try:
-        enc.load_state_dict(data["state_dict"])
-    except (RuntimeError, KeyError) as e:
-        raise ModelFileError(f"{path}: field 'state_dict' does not fit: {e}") from None
+    enc.load_state_dict(data["state_dict"])
     return enc.to(device)

@@ -55,6 +55,7 @@ from marl_edit.files import (
     atomic_torch_save,
     check_finite_tensors,
     check_header,
+    check_state_dict,
     load_torch,
 )
 from marl_edit.geometry import lanes as L
@@ -249,20 +250,21 @@ def load_weights(path: str | os.PathLike, device: str | torch.device = "cpu") ->
     try:
         cfg = build(ILConfig, data["config"], "config")
         enc_cfg = build(VectorNetConfig, data["encoder_config"], "encoder_config")
-        model = ILModel(enc_cfg, cfg)
-    except ConfigError as e:
-        raise ILWeightsError(f"{path}: {e}") from None
-    try:
-        model.load_state_dict(data["state_dict"])
-    except (RuntimeError, KeyError) as e:
-        raise ILWeightsError(f"{path}: field 'state_dict' does not fit: {e}") from None
+        with torch.device("meta"):  # its shapes, without memory (a huge width allocates nothing)
+            expected = ILModel(enc_cfg, cfg).state_dict()
+    except (ConfigError, RuntimeError, ValueError) as e:
+        raise ILWeightsError(f"{path}: {' '.join(str(e).split())}") from None
+    check_state_dict(data["state_dict"], expected, path, "state_dict", ILWeightsError)
+    model = ILModel(enc_cfg, cfg)
+    model.load_state_dict(data["state_dict"])
     return model.to(device).eval()
 
 
 def load_meta(path: str | os.PathLike) -> dict:
     """The ``meta`` mapping of a weights file."""
     data = load_torch(Path(path), "IL planner weights", ILWeightsError)
-    return dict(data.get("meta") or {}) if isinstance(data, dict) else {}
+    meta = data.get("meta") if isinstance(data, dict) else None
+    return dict(meta) if isinstance(meta, dict) else {}
 
 
 @torch.no_grad()

@@ -32,6 +32,7 @@ from marl_edit.files import (
     atomic_torch_save,
     check_finite_tensors,
     check_header,
+    check_state_dict,
     load_torch,
 )
 from marl_edit.geometry.lanes import LaneGeometry
@@ -144,6 +145,21 @@ def load_weights(path: str | os.PathLike) -> dict:
             f"{kin.vehicles_count} x {len(kin.features)} entries"
         )
     check_finite_tensors(data["state_dict"], path, "state_dict", PlannerWeightsError)
+    dims = [obs_dim, *hidden, NUM_META]  # the MLP's weights: sum of (a + 1) b per layer
+    need = sum((a + 1) * b for a, b in zip(dims, dims[1:], strict=False))
+    have = sum(v.numel() for v in data["state_dict"].values())
+    if need > have:  # checked before the actor is built: a huge width would allocate it
+        raise PlannerWeightsError(
+            f"{path}: fields 'obs_dim' and 'hidden_dims' make an actor of {need} weights, its "
+            f"'state_dict' holds {have}"
+        )
+    try:  # torch's generator as it was (building initialises weights): no number changes
+        with torch.random.fork_rng(devices=[]):
+            expected = build_actor(obs_dim, hidden, data["activation"]).state_dict()
+    except (ValueError, TypeError, KeyError, RuntimeError) as e:
+        why = " ".join(str(e).split())
+        raise PlannerWeightsError(f"{path}: its fields do not build an actor ({why})") from None
+    check_state_dict(data["state_dict"], expected, path, "state_dict", PlannerWeightsError)
     return {**data, "observation": kin}
 
 

@@ -76,11 +76,11 @@ def model_from_payload(payload: dict, source: str) -> PlausibilityModel:
         cfg = build(cfg_cls, cfg_data, "config")
     except ConfigError as e:
         raise PlausibilityError(f"{where}{e}") from None
-    model = cls(cfg)
     state = payload.get("state_dict")
     if not isinstance(state, dict):
         raise PlausibilityError(f"{where}field 'state_dict' must be a mapping of tensors")
-    expected = model.state_dict()
+    with torch.device("meta"):  # the shapes without memory: a huge width allocates nothing
+        expected = cls(cfg).state_dict()
     for name, ref in expected.items():
         if name not in state:
             raise PlausibilityError(f"{where}field 'state_dict.{name}' is missing")
@@ -97,6 +97,7 @@ def model_from_payload(payload: dict, source: str) -> PlausibilityModel:
         raise PlausibilityError(
             f"{where}field 'state_dict.{extra[0]}' is unknown to {cls.__name__}"
         )
+    model = cls(cfg)
     model.load_state_dict(state)
     norm = payload.get("normalizer")
     if norm is not None:

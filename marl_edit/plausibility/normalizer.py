@@ -138,7 +138,7 @@ class PiecewiseNormalizer:
             d = json.loads(path.read_text())
         except OSError as e:
             raise NormalizerError(f"{path}: cannot read normaliser ({e.strerror})") from None
-        except json.JSONDecodeError as e:
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:  # a binary file is not UTF-8
             raise NormalizerError(f"{path}: not valid JSON ({e})") from None
         return cls.from_dict(d, source=str(path))
 

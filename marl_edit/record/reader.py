@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import warnings
 from pathlib import Path
@@ -22,6 +23,11 @@ from marl_edit.errors import InputError
 from marl_edit.record import palette as C
 
 ROW_ID = "rerun.controls.RowId"
+FOOTER = b"RRF2FOOT"
+"""What the last bytes of a closed .rrd file hold (rerun's footer; a truncated file lacks it)."""
+MAX_COORD = 1e8
+"""The largest coordinate a recording's geometry may hold [m] (100 000 km: beyond any map's
+coordinates, UTM's included)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -99,9 +105,15 @@ class Recording:
 
 
 def _time(v) -> object:
+    """A timeline's value: seconds (float) of a duration, an int of a sequence; a date (rerun's
+    own ``log_time``, which our recordings switch off) as seconds since the epoch."""
+    if v is None:
+        return None
     if hasattr(v, "total_seconds"):
         return round(float(v.total_seconds()), 9)
-    return int(v) if v is not None else None
+    if hasattr(v, "timestamp"):
+        return round(float(v.timestamp()), 9)
+    return int(v)
 
 
 def read_rows(path: str | os.PathLike) -> dict[str, list[Row]]:
@@ -109,6 +121,13 @@ def read_rows(path: str | os.PathLike) -> dict[str, list[Row]]:
     p = Path(path)
     if not p.is_file():
         raise InputError(f"recording {p}: no such file")
+    with open(p, "rb") as f:  # a closed recording ends with rerun's footer; rerun would read a
+        f.seek(max(0, p.stat().st_size - 64))  # truncated file up to its last whole message
+        if FOOTER not in f.read():
+            raise InputError(
+                f"recording {p}: not a complete .rrd file (no end-of-file footer: truncated, "
+                "or not a recording)"
+            )
     try:
         from rerun.chunk import RrdReader
 
@@ -153,13 +172,22 @@ def _last(rows: list[Row], key: str):
     return last
 
 
-def _strips(row: Row | None) -> list[np.ndarray]:
+def _strips(row: Row | None, where: str = "recording") -> list[np.ndarray]:
+    """The row's line strips, each [P, 2] float64 [m]; a NaN, an inf or a coordinate beyond
+    :data:`MAX_COORD` raises naming ``where`` (a picture of it would be empty or fail)."""
     if row is None:
         return []
-    return [
+    out = [
         np.asarray(s, dtype=np.float64).reshape(-1, 2)
         for s in row.data.get("LineStrips2D:strips") or []
     ]
+    for s in out:
+        if not np.isfinite(s).all() or (np.abs(s) > MAX_COORD).any():
+            raise InputError(
+                f"{where}: a line strip holds a coordinate that is not finite or beyond "
+                f"{MAX_COORD:g} m"
+            )
+    return out
 
 
 def _color(row: Row) -> tuple[int, int, int, int]:
@@ -167,13 +195,31 @@ def _color(row: Row) -> tuple[int, int, int, int]:
 
 
 def _doc(rows: list[Row], where: str) -> dict:
+    """The JSON object of an entity's last TextDocument (NaN and inf refused)."""
     text = rows[-1].data.get("TextDocument:text") if rows else None
     if not text:
         raise InputError(f"{where}: missing")
+
+    def constant(name: str):
+        raise ValueError(f"{name} is not a JSON number")
+
     try:
-        return json.loads(text[0])
-    except (json.JSONDecodeError, TypeError) as e:
-        raise InputError(f"{where}: not JSON ({e})") from None
+        doc = json.loads(text[0], parse_constant=constant)
+    except (json.JSONDecodeError, TypeError, ValueError) as e:
+        raise InputError(f"{where}: not JSON ({' '.join(str(e).split())})") from None
+    if not isinstance(doc, dict):
+        raise InputError(f"{where}: not a JSON object (got {type(doc).__name__})")
+    return doc
+
+
+def _outcome(o: dict, where: str) -> Outcome:
+    """An :class:`Outcome` from the ``outcome`` document, each field of its JSON type."""
+    fields = {"collided": bool, "at_fault": bool, "collided_with": int, "first_collision": int}
+    for key, tp in fields.items():
+        v = o.get(key)
+        if not isinstance(v, tp) or (tp is int and isinstance(v, bool)):
+            raise InputError(f"{where}: field {key!r} is {v!r}, expected a JSON {tp.__name__}")
+    return Outcome(o["collided"], o["at_fault"], o["collided_with"], o["first_collision"])
 
 
 def read_recording(path: str | os.PathLike) -> Recording:
@@ -185,13 +231,8 @@ def read_recording(path: str | os.PathLike) -> Recording:
     meta = {str(k): str(v) for k, v in _doc(rows["meta"], f"recording {p}: entity 'meta'").items()}
     outcome = None
     if "outcome" in rows:
-        o = _doc(rows["outcome"], f"recording {p}: entity 'outcome'")
-        outcome = Outcome(
-            bool(o["collided"]),
-            bool(o["at_fault"]),
-            int(o["collided_with"]),
-            int(o["first_collision"]),
-        )
+        where = f"recording {p}: entity 'outcome'"
+        outcome = _outcome(_doc(rows["outcome"], where), where)
     edit_rows = [r for r in rows.get("edits", []) if "TextLog:text" in r.data]
     edit_rows.sort(key=lambda r: r.times.get("edit_step", 0))
     edits = tuple(r.data["TextLog:text"][0] for r in edit_rows)
@@ -204,25 +245,44 @@ def read_recording(path: str | os.PathLike) -> Recording:
         )
         return tuple(float(r.data["Scalars:scalars"][0]) for r in rs)
 
+    def strips(entity: str, row: Row | None) -> list[np.ndarray]:
+        return _strips(row, f"recording {p}: entity {entity!r}")
+
+    n_safe = scalars("risk/n_safe")
+    bad = [x for x in n_safe if not (math.isfinite(x) and x >= 0)]
+    if bad:
+        raise InputError(f"recording {p}: entity 'risk/n_safe' holds {bad[0]}, expected a count")
+
     rewards = {e.split("/", 1)[1]: scalars(e) for e in rows if e.startswith("reward/")}
     boxes, box_colors, anchors, anchor_colors = {}, {}, {}, {}
     now = _last(rows.get("world/now", []), "LineStrips2D:strips")  # the last edit_step's boxes
     if now is not None:
         slots = now.data.get("LineStrips2D:class_ids") or []
         colors = now.data.get("LineStrips2D:colors") or []
-        for i, (slot, strip) in enumerate(zip(slots, _strips(now), strict=True)):
+        boxes_now = strips("world/now", now)
+        if len(slots) != len(boxes_now) or (boxes_now and not colors):
+            raise InputError(
+                f"recording {p}: entity 'world/now' has {len(boxes_now)} boxes, {len(slots)} "
+                f"slots and {len(colors)} colours"
+            )
+        for i, (slot, strip) in enumerate(zip(slots, boxes_now, strict=True)):
             boxes[int(slot)] = strip
             box_colors[int(slot)] = C.unpack(int(colors[min(i, len(colors) - 1)]))
     av = _last(rows.get("world/av", []), "LineStrips2D:strips")
-    if av is not None and _strips(av):
-        boxes[0], box_colors[0] = _strips(av)[0], _color(av)
+    if av is not None and strips("world/av", av):
+        boxes[0], box_colors[0] = strips("world/av", av)[0], _color(av)
     for entity, rs in rows.items():
         parts = entity.split("/")
         if len(parts) == 4 and parts[:3] == ["world", "av", "anchors"]:
+            if not parts[3].isdigit():
+                raise InputError(f"recording {p}: entity {entity!r} is not an anchor number")
             row = _last(rs, "LineStrips2D:strips")
-            if row is not None and _strips(row):
-                anchors[int(parts[3])], anchor_colors[int(parts[3])] = _strips(row)[0], _color(row)
-    driven = _strips(_last(rows.get("world/av/rollout", []), "LineStrips2D:strips"))
+            if row is not None and strips(entity, row):
+                m = int(parts[3])
+                anchors[m], anchor_colors[m] = strips(entity, row)[0], _color(row)
+    driven = strips(
+        "world/av/rollout", _last(rows.get("world/av/rollout", []), "LineStrips2D:strips")
+    )
     timelines = sorted({t for rs in rows.values() for r in rs for t in r.times})
     return Recording(
         path=str(p),
@@ -230,9 +290,13 @@ def read_recording(path: str | os.PathLike) -> Recording:
         edits=edits,
         accepted=accepted,
         rewards=rewards,
-        n_safe=tuple(int(round(x)) for x in scalars("risk/n_safe")),
-        lanes=tuple(_strips(rows["world/lanes"][-1])) if rows.get("world/lanes") else (),
-        regions=tuple(_strips(_last(rows.get("world/regions", []), "LineStrips2D:strips"))),
+        n_safe=tuple(int(round(x)) for x in n_safe),
+        lanes=tuple(strips("world/lanes", rows["world/lanes"][-1]))
+        if rows.get("world/lanes")
+        else (),
+        regions=tuple(
+            strips("world/regions", _last(rows.get("world/regions", []), "LineStrips2D:strips"))
+        ),
         boxes=dict(sorted(boxes.items())),
         box_colors=dict(sorted(box_colors.items())),
         anchors=dict(sorted(anchors.items())),

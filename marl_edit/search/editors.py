@@ -22,6 +22,7 @@ from pathlib import Path
 import torch
 
 from marl_edit.config import ConfigError
+from marl_edit.errors import MarlEditError
 
 Editor = Callable[[object, torch.Generator], torch.Tensor]
 """(observation TensorDict, generator) -> flat actions [B, 2 + P]."""
@@ -96,14 +97,18 @@ def perturb_only_editor(num_params: int, p_terminate: float = 0.2) -> Editor:
 
 def actor_editor(actor, greedy: bool = False) -> Editor:
     """A trained :class:`~marl_edit.models.EditorActor`: samples (seeded by the generator; torch's
-    global generator is left as it was) or its mode."""
+    global generator is left as it was) or its mode. A non-finite head output (weights that
+    overflow) raises :class:`~marl_edit.errors.InputError` naming the checkpoint."""
+    from marl_edit.models import EditorActor
+
+    check = {"check_finite": True} if isinstance(actor, EditorActor) else {}
 
     def act(obs, g: torch.Generator) -> torch.Tensor:
         state = torch.get_rng_state()
         torch.manual_seed(int(torch.randint(0, 2**62, (1,), generator=g)))
         try:
             with torch.inference_mode():
-                return actor(obs, stochastic_output=not greedy).clone()
+                return actor(obs, stochastic_output=not greedy, **check).clone()
         finally:
             torch.set_rng_state(state)
 
@@ -133,6 +138,7 @@ def editor_env(
     from marl_edit.config import build as build_config
     from marl_edit.env import EditorVecEnv, EnvConfig
     from marl_edit.models import editor_weights
+    from marl_edit.models.editor_weights import EditorCheckpointError
     from marl_edit.planners import resolve
     from marl_edit.record.policy import RecordingPolicy
 
@@ -140,7 +146,10 @@ def editor_env(
     if not path.is_file():
         raise ConfigError(f"checkpoint: no such file {path}")
     ck = editor_weights.load(path)
-    env_cfg = build_config(EnvConfig, ck["env"], f"{path}: env")
+    try:
+        env_cfg = build_config(EnvConfig, ck["env"], "env")
+    except ConfigError as e:
+        raise ConfigError(f"{path}: {e}") from None
     changes = {"num_envs": num_envs, "seed": seed, "device": device, "keep_logs": True}
     if scenarios is not None:
         changes["pool"] = scenarios
@@ -149,7 +158,12 @@ def editor_env(
     if pool_seed is not None:
         changes["pool_seed"] = pool_seed
     env_cfg = dataclasses.replace(env_cfg, **changes)
-    frozen, spec = resolve(str(ck["planner"]) if planner is None else planner, device)
+    try:
+        frozen, spec = resolve(str(ck["planner"]) if planner is None else planner, device)
+    except MarlEditError as e:
+        if planner is not None:
+            raise
+        raise EditorCheckpointError(f"{path}: field 'planner': {e}") from None
     torch.manual_seed(seed)
     env = EditorVecEnv(
         env_cfg, frozen, record=record or RecordingPolicy(), record_dir=record_dir, pool=pool

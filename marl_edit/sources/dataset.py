@@ -805,6 +805,14 @@ def load(path: str | os.PathLike, *, split: Split | None = None) -> Dataset:
     for k in INDEX_FIELDS:
         if k not in idx:
             raise DatasetError(f"{ipath}: field '{k}' is missing")
+        want_float = k == "origin"  # the window's frame [x, y, yaw]; the rest are indices
+        if idx[k].is_floating_point() != want_float or idx[k].dim() != (2 if want_float else 1):
+            raise DatasetError(
+                f"{ipath}: field '{k}' is a {idx[k].dtype} tensor of shape {tuple(idx[k].shape)}, "
+                f"expected {'float [W, 3]' if want_float else 'int [W]'}"
+            )
+        if want_float and not bool(torch.isfinite(idx[k]).all()):
+            raise DatasetError(f"{ipath}: field '{k}' holds a NaN or inf")
         if idx[k].shape[0] != windows.batch_size:
             raise DatasetError(
                 f"{ipath}: field '{k}' has {idx[k].shape[0]} rows for {windows.batch_size} windows"

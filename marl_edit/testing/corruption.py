@@ -1,12 +1,24 @@
-"""Corrupted scenarios for the entry-check fuzz tests.
+"""Corrupted scenarios and corrupted files for the entry-check fuzz tests.
 
 :func:`ragged_batch` is a small valid batch with every kind of masked entry (padded agents,
 lanes, polyline points and regions, agents that appear late or leave early). The ``with_*``
 functions each return a copy with one corruption; the tables say where each corruption applies
 and which field a check must then name.
+
+Files (``tests/test_hostile_inputs.py``): :data:`BYTE_CORRUPTIONS` damage any file's bytes
+(truncated, emptied, random, a NUL inside, a foreign header); :func:`with_entry` puts one bad
+value into a copy of nested plain data (a checkpoint, a JSON document) at a dotted key, the
+values of :data:`BAD_VALUES` (NaN, inf, a string, a list, a huge or negative number) among
+them; :func:`first_float_key` finds the tensor to spoil; :func:`safetensors_with` rewrites one
+tensor of a safetensors file keeping its metadata.
 """
 
 from __future__ import annotations
+
+import copy
+import json
+import random
+from collections.abc import Callable
 
 import torch
 
@@ -175,3 +187,99 @@ def with_bad_lane_index(sc: Scenario, field: str, pick: int, offset: int) -> Sce
     loc = pick_entry(torch.ones_like(v, dtype=torch.bool), pick)
     bad = sc.num_lanes + offset if offset >= 0 else offset - 1
     return with_value(sc, field, loc, bad)
+
+
+# ----------------------------------------------------------------------------- files
+def truncated(data: bytes) -> bytes:
+    """The first half of ``data`` (an interrupted copy)."""
+    return data[: len(data) // 2]
+
+
+def emptied(data: bytes) -> bytes:
+    """No bytes at all (a file created, never written)."""
+    return b""
+
+
+def random_bytes(data: bytes, seed: int = 0) -> bytes:
+    """As many seeded random bytes as ``data`` has (at least 64): not any format."""
+    return random.Random(seed).randbytes(max(len(data), 64))
+
+
+def nul_inside(data: bytes) -> bytes:
+    """``data`` with a NUL byte in its middle (a binary file, a UTF-16 text)."""
+    mid = len(data) // 2
+    return data[:mid] + b"\x00" + data[mid:]
+
+
+def png_header(data: bytes) -> bytes:
+    """A PNG's first bytes, then ``data``: a picture given where a project file belongs."""
+    return b"\x89PNG\r\n\x1a\n\x00\x00\x00\rIHDR" + data
+
+
+BYTE_CORRUPTIONS: dict[str, Callable[[bytes], bytes]] = {
+    "truncated": truncated,
+    "empty": emptied,
+    "random": random_bytes,
+    "nul": nul_inside,
+    "png": png_header,
+}
+"""Name -> a damage to a file's bytes; every project file must refuse each in one line."""
+
+BAD_VALUES: dict[str, object] = {
+    "nan": float("nan"),
+    "inf": float("inf"),
+    "string": "abc",
+    "list": [1, 2],
+    "none": None,
+    "huge": 10**30,
+    "negative": -1,
+}
+"""Name -> a value put where a number, a mapping or a tensor belongs."""
+
+
+def with_entry(data, key: str | tuple, value):
+    """A deep copy of nested dicts / lists ``data`` with entry ``key`` set to ``value``: a dotted
+    string (list indices and int dict keys as digits) or a tuple of keys (for keys with dots: a
+    state dict's); a key that is not there is added."""
+    out = copy.deepcopy(data)
+    *path, last = key.split(".") if isinstance(key, str) else key
+
+    def at(cur, part):  # a list index, or a dict key (an int key given as digits too)
+        if isinstance(cur, list):
+            return int(part)
+        return int(part) if part not in cur and str(part).isdigit() and int(part) in cur else part
+
+    cur = out
+    for part in path:
+        cur = cur[at(cur, part)]
+    cur[at(cur, last)] = value
+    return out
+
+
+def first_float_key(tensors: dict) -> str:
+    """The first key of ``tensors`` whose value is a floating-point tensor."""
+    return next(k for k, v in tensors.items() if torch.is_tensor(v) and v.is_floating_point())
+
+
+def scaled_floats(tensors: dict, factor: float, skip: tuple[str, ...] = ()) -> dict:
+    """A copy of state dict ``tensors`` with every float tensor times ``factor`` (huge weights:
+    finite in the file, overflowing in a forward pass), keys containing a ``skip`` word kept."""
+    return {
+        k: v * factor if v.is_floating_point() and not any(w in k for w in skip) else v
+        for k, v in tensors.items()
+    }
+
+
+def safetensors_with(data: bytes, key: str, tensor: torch.Tensor | None) -> bytes:
+    """The safetensors file ``data`` with tensor ``key`` replaced by ``tensor`` (None: removed),
+    its metadata kept (so the file still passes its header check)."""
+    from safetensors.torch import load, save
+
+    n = int.from_bytes(data[:8], "little")
+    meta = json.loads(data[8 : 8 + n]).get("__metadata__")
+    tensors = load(data)
+    if tensor is None:
+        tensors.pop(key)
+    else:
+        tensors[key] = tensor
+    return save(tensors, meta)

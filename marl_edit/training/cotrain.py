@@ -58,6 +58,7 @@ from marl_edit.env.mixed import MixedPlannerEnv
 from marl_edit.env.planner_vec_env import PlannerEnvConfig, PlannerVecEnv, ScenarioBuffer
 from marl_edit.env.pool import load_pool
 from marl_edit.evaluation.drives import drive_normal, drive_suite, heldout_suite, normal_suite
+from marl_edit.files import check_state_dict
 from marl_edit.models import editor_weights
 from marl_edit.planners import ppo
 from marl_edit.scenario import Scenario
@@ -117,6 +118,53 @@ def restore_buffer(buffer: ScenarioBuffer, state: dict) -> None:
     buffer.size, buffer.cursor, buffer.added = state["size"], state["cursor"], state["added"]
 
 
+def check_resume_extra(extra: dict, path: Path) -> None:
+    """The ``extra`` of a co-training checkpoint (:meth:`CoTrainer.save_round`) has every field,
+    each of its type, its numbers finite; else a :class:`~marl_edit.checkpoint.CheckpointError`
+    naming ``path`` and the field (the buffer's tensors are checked against the buffer when
+    restored)."""
+
+    def bad(field: str, what: str):
+        return checkpoint.CheckpointError(f"{path}: field 'extra.{field}' {what}")
+
+    def number(field: str, v, low: float) -> None:
+        ok = isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+        if not ok or v < low:
+            raise bad(field, f"is {v!r}, expected a finite number >= {low}")
+
+    for key, tp in (
+        ("planner_optimizer", dict),
+        ("learning_rate", dict),
+        ("iteration", dict),
+        ("buffer", dict),
+        ("history", list),
+        ("before", dict),
+        ("times", dict),
+    ):
+        if not isinstance(extra.get(key), tp):
+            raise bad(key, f"is missing or not a {tp.__name__}")
+    for who in ("editor", "planner"):
+        number(f"learning_rate.{who}", extra["learning_rate"].get(who), 0.0)
+        it = extra["iteration"].get(who)
+        if not isinstance(it, int) or isinstance(it, bool) or not 0 <= it <= checkpoint.MAX_EPOCH:
+            raise bad(
+                f"iteration.{who}", f"is {it!r}, expected an int in [0, {checkpoint.MAX_EPOCH}]"
+            )
+    buf = extra["buffer"]
+    if not isinstance(buf.get("tensors"), dict):
+        raise bad("buffer.tensors", "is missing or not a mapping")
+    for key in ("size", "cursor", "added"):
+        v = buf.get(key)
+        if not isinstance(v, int) or isinstance(v, bool) or v < 0:
+            raise bad(f"buffer.{key}", f"is {v!r}, expected an int >= 0")
+    for key, v in extra["times"].items():
+        number(f"times.{key}", v, 0.0)
+    try:
+        measures_line(extra["before"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise bad("before", f"is not a measurement ({type(e).__name__}: {e})") from None
+
+
 def planner_weights(spec: str) -> tuple[Path, dict]:
     """(file, weights) of the planner to co-train: ``ppo`` (the shipped one) or a file."""
     path = ppo.SHIPPED if spec == "ppo" else Path(spec).expanduser()
@@ -169,6 +217,8 @@ class CoTrainer:
     ):
         self.cfg, self.out, self.ck_path, self.log = cfg, Path(out), ck_path, log
         self.fingerprint = fingerprint
+        if ck is not None:
+            check_resume_extra(ck.extra, ck_path)  # before any work: a bad field names the file
         self.times: dict[str, float] = dict(ck.extra["times"]) if ck is not None else {}
         self.t_all = time.perf_counter()
         self.weights_path, self.weights = planner_weights(cfg.planner)
@@ -312,7 +362,25 @@ class CoTrainer:
     def _restore(self, ck) -> None:
         e_alg, p_alg = self.editor_runner.alg, self.planner_runner.alg
         ck.restore(self.models, e_alg.optimizer, self.gens)
-        p_alg.optimizer.load_state_dict(ck.extra["planner_optimizer"])
+        try:
+            checkpoint.check_optimizer_state(ck.extra["planner_optimizer"], p_alg.optimizer)
+            p_alg.optimizer.load_state_dict(ck.extra["planner_optimizer"])
+        except (RuntimeError, ValueError, KeyError, TypeError, IndexError) as e:
+            raise checkpoint.CheckpointError(
+                f"{self.ck_path}: field 'extra.planner_optimizer' does not fit "
+                f"({' '.join(str(e).split())})"
+            ) from None
+        state = ck.extra["buffer"]["tensors"]
+        mine = self.buffer.scenarios.tensors()
+        check_state_dict(
+            state, mine, self.ck_path, "extra.buffer.tensors", checkpoint.CheckpointError
+        )
+        for key in ("size", "cursor"):
+            if ck.extra["buffer"][key] > self.buffer.capacity:
+                raise checkpoint.CheckpointError(
+                    f"{self.ck_path}: field 'extra.buffer.{key}' is {ck.extra['buffer'][key]}, "
+                    f"more than the buffer's capacity ({self.buffer.capacity})"
+                )
         e_alg.learning_rate = ck.extra["learning_rate"]["editor"]
         p_alg.learning_rate = ck.extra["learning_rate"]["planner"]
         self.editor_runner.current_learning_iteration = ck.extra["iteration"]["editor"]

@@ -30,7 +30,7 @@ from rsl_rl.runners import OnPolicyRunner
 from marl_edit.checkpoint import first_difference
 from marl_edit.config import ConfigError, to_dict
 from marl_edit.env import EditorVecEnv, StepResult
-from marl_edit.files import atomic_with
+from marl_edit.files import atomic_with, check_state_dict
 from marl_edit.models import EDITOR_OBS_GROUPS, editor_weights
 from marl_edit.models.editor_weights import PolicyConfig
 from marl_edit.training.hooked_env import HookedVecEnv
@@ -85,6 +85,10 @@ def init_checkpoint(spec: str | None, policy: PolicyConfig) -> dict | None:
 def load_init(alg, init: dict) -> None:
     """``init``'s actor (and its critic where it holds one: a slimmed editor does not) into
     rsl-rl's ``alg``; weights that do not fit are one :class:`ConfigError`."""
+    parts = ("actor", "critic") if init["critic"] else ("actor",)
+    for part in parts:  # the first key that does not fit, named (not torch's list of them all)
+        module = getattr(alg, f"_raw_{part}", getattr(alg, part))
+        check_state_dict(init[part], module.state_dict(), f"init {init['path']}", part, ConfigError)
     try:
         alg.actor.load_state_dict(init["actor"], strict=True)
         if init["critic"]:
@@ -206,19 +210,9 @@ class EditorTrainer:
         self.runner = OnPolicyRunner(
             hooked, editor_train_cfg(policy, ppo), log_dir=str(self.out / "tb"), device=self.device
         )
-        if resume is not None:
-            self.runner.alg.load(
-                {
-                    "actor_state_dict": resume["actor"],
-                    "critic_state_dict": resume["critic"],
-                    "optimizer_state_dict": resume["optimizer"],
-                },
-                None,
-                strict=True,
-            )
-            self.runner.current_learning_iteration = resume["iteration"]
-            torch.set_rng_state(resume["rng"]["torch"])
-            env.core.generator.set_state(resume["rng"]["env"])
+        if resume is not None:  # what does not fit is one error naming the file and field
+            where = resume.get("path", "resume checkpoint")
+            editor_weights.restore(resume, where, self.runner, env.core.generator)
             env.reset()
         if init is not None:
             load_init(self.runner.alg, init)
