@@ -11,7 +11,18 @@ from marl_edit import suite
 from marl_edit.edits.log import EditLog
 from marl_edit.sources.synthetic import AgentSpec, make_scenario
 
-ENTRY = {k: 0 for k in suite.REQUIRED} | {"base_id": "b", "planner": "idm", "traffic": "replay"}
+ENTRY = {
+    "base_id": "b",
+    "base_index": 0,
+    "planner": "idm",
+    "traffic": "replay",
+    "collided": False,
+    "at_fault": False,
+    "invalid": False,
+    "first_collision": -1,
+    "collided_with": 0,
+    "env_config": {},
+}
 
 
 def _final():
@@ -64,3 +75,26 @@ def test_a_final_with_nan_is_refused_and_leaves_nothing(tmp_path):
     with pytest.raises(ScenarioError):
         suite.write(tmp_path, "0000_b", ENTRY, EditLog(base_id="b").to_json(), bad)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_an_entry_off_its_schema_is_refused_on_write_and_on_read(tmp_path):
+    """The writer checks what the reader checks (``suite.SCHEMA``): a NaN return is never
+    written; one written by hand is refused by name on read."""
+    log = EditLog(base_id="b").to_json()
+    with pytest.raises(suite.SuiteError, match=r"suite entry 0000_b: field 'return' is nan"):
+        suite.write(tmp_path, "0000_b", {**ENTRY, "return": float("nan")}, log, _final())
+    assert list(tmp_path.iterdir()) == []
+    folder = suite.write(tmp_path, "0000_b", ENTRY, log, _final())
+    f = folder / suite.SCENARIO_FILE
+    data = json.loads(f.read_text())
+    for key, value, expected in (
+        ("collided", 0, "true or false"),
+        ("base_index", -1, "a whole number >= 0"),
+        ("version", True, None),
+    ):
+        f.write_text(json.dumps({**data, key: value}))
+        with pytest.raises(suite.SuiteError, match=rf"scenario.json: field '{key}' is "):
+            suite.read(folder)
+        if expected:
+            with pytest.raises(suite.SuiteError, match=expected):
+                suite.read(folder)

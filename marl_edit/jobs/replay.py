@@ -15,6 +15,13 @@ and ``final.scn.safetensors``. Replay:
 3. compares collided, at fault, the first collision step and the agent hit with the recording.
    With the recorded planner they must all agree (``reproduced``); with another planner the
    outcome is reported, not compared.
+
+Every scenario's files are checked before any drive (:mod:`marl_edit.suite`: ``scenario.json``
+against its schema, the final scenario, the edit log against the scene); then the pool's own
+checks (``env_config`` builds, ``base_index`` is in the pool and names ``base_id``) and the
+recorded planner loads as each scenario replays. A scenario that fails one is *refused*: its
+line names the file, the field and the value (``REFUSED`` in the report, in the summary's
+``refused``), the other scenarios still replay, and the job exits 1 (:func:`exit_code`).
 """
 
 from __future__ import annotations
@@ -29,7 +36,8 @@ import tyro
 
 from marl_edit import suite
 from marl_edit.config import ConfigError
-from marl_edit.suite import SCENARIO_FILE, SuiteError
+from marl_edit.errors import MarlEditError, short_repr
+from marl_edit.suite import LOG_FILE, SCENARIO_FILE, SuiteError
 
 OUTCOME = ("collided", "at_fault", "first_collision", "collided_with")
 """The outcome fields that must agree with the recorded planner."""
@@ -54,21 +62,38 @@ def _pool(env_config: dict, where: Path, cache: dict):
     from marl_edit.env import EnvConfig, load_pool
 
     try:
-        cfg = build(EnvConfig, env_config, f"{where}: env_config")
-    except ConfigError as e:
-        raise SuiteError(str(e)) from None
+        cfg = build(EnvConfig, env_config, "env_config")
+    except ConfigError as e:  # the file first, then the config's own line (the dotted key)
+        raise SuiteError(f"{where}: {e}") from None
     key = json.dumps(
         {k: env_config.get(k) for k in ("pool", "pool_size", "pool_seed", "max_agents")},
         sort_keys=True,
         default=str,
     )
     if key not in cache:
-        cache[key] = (load_pool(cfg), cfg)
-    return cache[key]
+        try:
+            cache[key] = (load_pool(cfg), cfg)
+        except MarlEditError as e:  # every scenario of this pool is refused, it is built once
+            cache[key] = SuiteError(f"{where}: env_config: {e}")
+    if isinstance(cache[key], SuiteError):
+        raise cache[key]
+    pool, _ = cache[key]
+    return pool, cfg
+
+
+def check_files(folder: Path, cfg: Config):
+    """Read and check one suite scenario's files (module docstring); returns (scenario, final
+    scene, edit log or None where ``check_log`` is off). A :class:`SuiteError` (or another
+    :class:`~marl_edit.errors.MarlEditError`) names the file, the field and the value."""
+    scn = suite.read(folder)
+    final = scn.final(cfg.device)
+    log = scn.log(final.num_agents) if cfg.check_log else None
+    return scn, final, log
 
 
 def replay_one(folder: Path, cfg: Config, planners: dict, pools: dict) -> dict:
-    """Replay one suite scenario (module docstring); returns its row."""
+    """Replay one suite scenario (module docstring); returns its row. A file or field that
+    does not check is a :class:`~marl_edit.errors.MarlEditError` naming it."""
     import torch
 
     from marl_edit.edits.log import replay as replay_log
@@ -77,35 +102,44 @@ def replay_one(folder: Path, cfg: Config, planners: dict, pools: dict) -> dict:
     from marl_edit.sim.rollout import rollout
     from marl_edit.sim.traffic import TrafficMode
 
-    scn = suite.read(folder)
+    scn, final, log = check_files(folder, cfg)
     info = scn.entry
-    final = scn.final(cfg.device)
+    where = folder / SCENARIO_FILE
     log_ok = None
-    if cfg.check_log:
-        log = scn.log()
-        pool, env_cfg = _pool(info["env_config"], folder / SCENARIO_FILE, pools)
-        base = pool.scenarios.index([int(info["base_index"])])
+    if log is not None:
+        pool, env_cfg = _pool(info["env_config"], where, pools)
+        n = pool.scenarios.batch_size
+        if info["base_index"] >= n:
+            raise SuiteError(
+                f"{where}: field 'base_index' is {info['base_index']}, expected a scenario of "
+                f"the pool: 0..{n - 1}"
+            )
+        base = pool.scenarios.index([info["base_index"]])
         if base.scenario_id and base.scenario_id[0] != info["base_id"]:
             raise SuiteError(
-                f"{folder / SCENARIO_FILE}: base_index {info['base_index']} is "
-                f"{base.scenario_id[0]!r} in the pool, not base_id {info['base_id']!r}"
+                f"{where}: field 'base_id' is {short_repr(info['base_id'])}, but base_index "
+                f"{info['base_index']} is {short_repr(base.scenario_id[0])} in the pool"
             )
-        again = replay_log(base, log, env_cfg.edits)
+        if base.num_agents != final.num_agents:
+            raise SuiteError(
+                f"{where}: field 'env_config.max_agents' gives base scenes of {base.num_agents} "
+                f"agent slots, but {suite.FINAL_FILE} has {final.num_agents}"
+            )
+        again = replay_log(base, log, env_cfg.edits, where=str(folder / LOG_FILE))
         log_ok = all(
             torch.equal(getattr(again, k), getattr(final, k).to(getattr(again, k).device))
             for k in FIELDS
         )
-    spec = cfg.planner if cfg.planner is not None else str(info["planner"])
+    spec = cfg.planner if cfg.planner is not None else info["planner"]
     if spec not in planners:
-        planners[spec] = load(spec, cfg.device)
+        try:
+            planners[spec] = load(spec, cfg.device)
+        except MarlEditError as e:  # a recorded spec: each of its scenarios is refused
+            planners[spec] = SuiteError(f"{where}: field 'planner': {e}")
     planner = planners[spec]
-    try:
-        traffic = TrafficMode(info["traffic"])
-    except ValueError:
-        raise SuiteError(
-            f"{folder / SCENARIO_FILE}: field 'traffic' is {info['traffic']!r}, expected one of "
-            f"{[m.value for m in TrafficMode]}"
-        ) from None
+    if isinstance(planner, SuiteError):
+        raise planner
+    traffic = TrafficMode(info["traffic"])  # checked by suite.read
     with torch.no_grad():
         out = rollout(final, planner, traffic=traffic)
     invalid = bool(out.invalid[0])
@@ -115,7 +149,7 @@ def replay_one(folder: Path, cfg: Config, planners: dict, pools: dict) -> dict:
         "first_collision": int(out.first_collision[0]),
         "collided_with": int(out.collided_with[0]),
     }
-    same_planner = spec == str(info["planner"])
+    same_planner = spec == info["planner"]
     row = {
         "scenario": folder.name,
         "planner": spec,
@@ -141,8 +175,12 @@ def run(cfg: Config) -> dict:
     if not cfg.path.strip():
         raise ConfigError("path: give a suite scenario folder or a suite folder")
     folders = suite.folders(Path(cfg.path).expanduser())
-    for f in folders:  # every file readable before any drive
-        suite.read(f)
+    refused: dict[Path, str] = {}  # folder -> the error line naming its file, field and value
+    for f in folders:  # every file checked before any drive
+        try:
+            check_files(f, cfg)
+        except MarlEditError as e:
+            refused[f] = " ".join(str(e).split())  # one line
     t0 = time.perf_counter()
     planners: dict = {}
     if cfg.planner is not None:
@@ -150,45 +188,59 @@ def run(cfg: Config) -> dict:
 
         planners[cfg.planner] = load(cfg.planner, cfg.device)  # a bad spec fails first
     pools: dict = {}
-    rows = [replay_one(f, cfg, planners, pools) for f in folders]
+    rows = []
+    for f in folders:
+        if f in refused:
+            continue
+        try:
+            rows.append(replay_one(f, cfg, planners, pools))
+        except MarlEditError as e:
+            refused[f] = " ".join(str(e).split())  # one line
     compared = [r for r in rows if r["compared"]]
+    bad = [{"scenario": f.name, "error": refused[f]} for f in folders if f in refused]
+    checked = bool(compared or bad)
     return {
         "path": str(cfg.path),
-        "scenarios": len(rows),
+        "scenarios": len(folders),
         "compared": len(compared),
         "reproduced": sum(bool(r["reproduced"]) for r in compared),
-        "all_reproduced": all(r["reproduced"] for r in compared) if compared else None,
+        "all_reproduced": all(r["reproduced"] for r in compared) and not bad if checked else None,
         "logs_checked": sum(r["log_replays"] is not None for r in rows),
         "logs_replay": sum(bool(r["log_replays"]) for r in rows),
         "collisions": sum(r["replayed"]["collided"] for r in rows),
         "at_fault": sum(r["replayed"]["at_fault"] for r in rows),
         "invalid_episodes": sum(r["invalid"] for r in rows),
+        "refused": bad,
         "seconds": round(time.perf_counter() - t0, 2),
         "rows": rows,
     }
 
 
 def exit_code(s: dict) -> int:
-    """1 when a scenario replayed with its recorded planner differs from its recording or its
-    edit log does not replay (the CLI exits with it: a check that fails is not a success; each
-    one's line goes to stderr), else 0."""
+    """1 when a scenario was refused (a file or field that does not check), or replayed with
+    its recorded planner differs from its recording, or its edit log does not replay (the CLI
+    exits with it: a check that fails is not a success; each one's line goes to stderr), else
+    0."""
     import sys
 
     bad = mismatches(s)
     for line in bad:
-        print(f"marl-edit replay: DIFFERS {line}", file=sys.stderr)
+        print(f"marl-edit replay: {line}", file=sys.stderr)
     return 1 if bad else 0
 
 
 def mismatches(s: dict) -> list[str]:
-    """One line per scenario that differs: its name and the fields (recorded -> replayed)."""
+    """One line per scenario that differs (``DIFFERS``: its name and the fields, recorded ->
+    replayed) or was refused (``REFUSED``: its name and the error, which names the file, the
+    field and the value)."""
     out = []
     for r in s["rows"]:
         what = list(r.get("differs") or [])
         if r["log_replays"] is False:
             what.append("edit_log: does not replay to final.scn.safetensors")
         if what:
-            out.append(f"{r['scenario']}: {'; '.join(what)}")
+            out.append(f"DIFFERS {r['scenario']}: {'; '.join(what)}")
+    out += [f"REFUSED {r['scenario']}: {r['error']}" for r in s.get("refused", ())]
     return out
 
 
@@ -210,8 +262,11 @@ def report(s: dict) -> str:
             check[False] += f" ({', '.join(r['differs'])})"
         log = {True: "; edit log replays", False: "; edit log DIFFERS", None: ""}[r["log_replays"]]
         lines.append(f"{r['scenario']}: {r['planner']}: {what}; {check[r['reproduced']]}{log}")
+    refused = s.get("refused", ())
+    lines += [f"{r['scenario']}: REFUSED: {r['error']}" for r in refused]
+    n = f"{s['scenarios']} scenarios" + (f" ({len(refused)} refused)" if refused else "")
     lines.append(
-        f"replay: {s['scenarios']} scenarios, {s['collisions']} collisions ({s['at_fault']} at "
+        f"replay: {n}, {s['collisions']} collisions ({s['at_fault']} at "
         f"fault, {s['invalid_episodes']} invalid); {s['reproduced']}/{s['compared']} reproduced "
         f"with their recorded planner; {s['logs_replay']}/{s['logs_checked']} edit logs replay; "
         f"{s['seconds']} s"

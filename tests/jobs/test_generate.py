@@ -135,5 +135,5 @@ def test_replay_catches_a_changed_outcome_or_scenario(crash_suite, tmp_path, cap
     assert "edit_log: does not replay" in err[0]
     del info["traffic"]
     (bad / "scenario.json").write_text(json.dumps(info))
-    assert main(["replay", str(bad)]) == 2
+    assert main(["replay", str(bad)]) == 1  # refused, named (tests/test_suite_schema.py)
     assert "field 'traffic' is missing" in capsys.readouterr().err
