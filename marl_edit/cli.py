@@ -428,10 +428,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         _error(f"config error: {e}")
     except MarlEditError as e:
         _error(f"error: {e}")
-    except OSError as e:
-        if e.filename is None:
-            raise
-        _error(f"error: {e.filename}: {e.strerror or e}")
+    except OSError as e:  # a full disk, a folder removed under the job: one line, no traceback
+        where = f"{e.filename}: " if e.filename is not None else ""
+        _error(f"error: {where}{e.strerror or e}")
     return 2
 
 

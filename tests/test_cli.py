@@ -312,6 +312,23 @@ def test_unwritable_out_is_one_line(tmp_path, capsys):
     assert str(out) in err
 
 
+def test_a_full_disk_while_writing_is_one_line_and_leaves_no_folder(tmp_path, capsys, monkeypatch):
+    """An OSError without a file name (ENOSPC from a write) is one line, not a traceback, and
+    the stress folder the run made is removed (it wrote nothing)."""
+    import errno
+
+    from marl_edit.evaluation import stress
+
+    def full(*args, **kwargs):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(stress.StressRun, "drive_bases", full)
+    out = tmp_path / "s"
+    assert main(["stress", "--out", str(out), "--quiet", "--episodes", "2"]) == 2
+    assert _one_line(capsys.readouterr().err) == "marl-edit: error: No space left on device"
+    assert not out.exists()
+
+
 def test_module_entry_point_and_exit_code(tmp_path):
     r = _run("simulate", "--n", "0", env_cache=str(tmp_path))
     assert r.returncode == 2 and _one_line(r.stderr).endswith("(see marl-edit simulate --help)")
