@@ -106,7 +106,7 @@ def forward_speed(state: engine.SimState) -> torch.Tensor:
     """v cos(yaw - lane heading) of the AV on its current lane [m/s]. Shape: [B]."""
     ego = state.agent_state[:, 0]
     lane = state.ego_lane[:, None]
-    s, _, _ = L.project(state.geometry, lane, ego[:, None, :2])
+    s, _ = state.lane_coords.at(lane, torch.zeros_like(lane))  # the step's projection
     heading = L.heading_at(state.geometry, lane, s)[:, 0]
     return ego[:, 3] * torch.cos(ego[:, 2] - heading)
 

@@ -247,6 +247,57 @@ def position_at(geom: LaneGeometry, lane: torch.Tensor, s: torch.Tensor, lat: to
     return p0 + d * ds[..., None] + normal * lat[..., None]
 
 
+@dataclasses.dataclass(frozen=True)
+class LaneCoords:
+    """Lane coordinates of M points on every lane of their scenario, computed once
+    (:func:`project_points`) and read by every consumer of a step (lane tracking, IDM/MOBIL,
+    the controllers, the observation, the contact classification) instead of projecting again.
+    ``s``, ``lat`` equal :func:`project` / :func:`project_many` of the same points, bit for bit.
+    Shapes: [B, L, M] [m]."""
+
+    s: torch.Tensor
+    lat: torch.Tensor
+
+    def rows(self, lane: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(s, lat) of every point on lanes ``lane`` [B, K] (-1 reads lane 0, as
+        :func:`project_many`). Returns [B, K, M] each."""
+        return gather_lane(self.s, lane), gather_lane(self.lat, lane)
+
+    def at(self, lane: torch.Tensor, index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(s, lat) of point ``index`` on lane ``lane`` (both [B, K...]; lane -1 reads lane 0,
+        as :func:`project`). Returns [B, K...] each."""
+        B, n_lanes, M = self.s.shape
+        flat = (lane.clamp(min=0) * M + index).reshape(B, -1)
+        pick = lambda t: t.reshape(B, n_lanes * M).gather(1, flat).view(lane.shape)  # noqa: E731
+        return pick(self.s), pick(self.lat)
+
+    def cat(self, other: LaneCoords) -> LaneCoords:
+        """These points, then ``other``'s (along M)."""
+        return LaneCoords(torch.cat([self.s, other.s], -1), torch.cat([self.lat, other.lat], -1))
+
+
+def project_points(geom: LaneGeometry, xy: torch.Tensor) -> LaneCoords:
+    """Coordinates of M points on every lane: xy [B, M, 2] -> :class:`LaneCoords` [B, L, M]
+    (:func:`project_many` on all lanes, without its lane gather; chunked like :func:`on_road`)."""
+    B, n_lanes = geom.lane_length.shape
+    Q = geom.packed.shape[2]
+    g = geom.packed[:, :, None]  # [B, L, 1, Q, 9]
+    chunk = max(1, MAX_PROJECTIONS // max(1, B * n_lanes * Q))
+    out_s, out_lat = [], []
+    for lo in range(0, max(1, xy.shape[1]), chunk):
+        tc, lat, dist2 = _project_segments(g, xy[:, None, lo : lo + chunk])
+        if Q == 1:  # single-segment lanes (straight maps): nothing to choose
+            out_s.append(g[..., 0, 6] + tc[..., 0])
+            out_lat.append(lat[..., 0])
+            continue
+        seg = dist2.argmin(-1, keepdim=True)
+        out_s.append((g[..., 6].expand_as(tc).gather(-1, seg) + tc.gather(-1, seg)).squeeze(-1))
+        out_lat.append(lat.gather(-1, seg).squeeze(-1))
+    if len(out_s) == 1:
+        return LaneCoords(out_s[0], out_lat[0])
+    return LaneCoords(torch.cat(out_s, -1), torch.cat(out_lat, -1))
+
+
 def closest_lane(
     geom: LaneGeometry,
     xy: torch.Tensor,
@@ -449,17 +500,27 @@ def project_all(geom: LaneGeometry, xy: torch.Tensor, with_segment: bool = False
 
 
 def track_lane(
-    geom: LaneGeometry, lane: torch.Tensor, candidates: torch.Tensor, xy: torch.Tensor
+    geom: LaneGeometry,
+    lane: torch.Tensor,
+    candidates: torch.Tensor,
+    xy: torch.Tensor,
+    coords: LaneCoords | None = None,
+    index: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Update the lane a vehicle is on by choosing the closest among candidate lanes.
 
     Approximates highway-env's per-step ``get_closest_lane_index`` over a short candidate list
     (current lane, its neighbours and successors, the target lane). lane [B, K];
-    candidates [B, K, C] (-1 = none); xy [B, K, 2]. Returns [B, K].
+    candidates [B, K, C] (-1 = none); xy [B, K, 2]; ``coords`` / ``index`` [B, K]: the points'
+    coordinates already computed (:func:`project_points`), xy being point ``index`` of them.
+    Returns [B, K].
     """
     B, K, C = candidates.shape
     cand = candidates.clamp(min=0).reshape(B, K * C)
-    s, lat, _ = project(geom, cand, xy[:, :, None].expand(B, K, C, 2).reshape(B, K * C, 2))
+    if coords is not None:  # the points' coordinates are known on every lane
+        s, lat = coords.at(cand, index[:, :, None].expand(B, K, C).reshape(B, K * C))
+    else:
+        s, lat, _ = project(geom, cand, xy[:, :, None].expand(B, K, C, 2).reshape(B, K * C, 2))
     length = gather_lane(geom.lane_length, cand)
     dist = lat.abs() + (s - length).clamp(min=0) + (-s).clamp(min=0)
     dist = dist.view(B, K, C)

@@ -83,12 +83,13 @@ class IDMPlanner:
         current = torch.where(self.target_lane < 0, lane, self.target_lane)
         state = obs.ego[:, None]
         xy = state[..., :2]
-        s_t, lat_t, _ = L.project(geom, current, xy)  # reused while the target holds
+        coords = obs.coords()  # the step's one projection of every agent and region
+        index = torch.zeros_like(lane)
+        s_t, lat_t = coords.at(current, index)
         target = C.follow_road(geom, sc.lane_succ, current, xy, self.route, s=s_t)
         limit = L.gather_lane(sc.lane_speed_limit, lane)[:, 0]
         v0 = torch.where(limit > 0, torch.minimum(self.desired_speed, limit), self.desired_speed)
-        target_speed = obs.agent_state[..., 3].clone()
-        target_speed[:, 0] = v0
+        target_speed = torch.cat([v0[:, None], obs.agent_state[:, 1:, 3]], 1)
         view = idm.with_obstacles(
             idm.TrafficView(
                 obs.agent_state[..., :2],
@@ -100,13 +101,12 @@ class IDMPlanner:
             sc.region_box,
             sc.region_valid,
         )
-        index = torch.zeros_like(lane)
         if self.enable_lane_change:
-            decide, any_decide = obs.steps_where(idm.decision_period(sc.dt))
-            if any_decide:
-                decide = (
-                    torch.ones_like(lane, dtype=torch.bool) if decide is None else decide[:, None]
-                )
+            decide, may_decide = idm.decision_steps(
+                obs.step, obs.common_step, idm.decision_period(sc.dt)
+            )
+            if may_decide:  # a mask on the step counter, no host sync
+                decide = decide[:, None]
                 target = idm.mobil_decision(
                     geom,
                     sc.lane_left,
@@ -117,10 +117,10 @@ class IDMPlanner:
                     view,
                     self.params,
                     decide,
+                    coords,
                 )
-        if bool((target != current).any()):  # a new target lane: project again
-            s_t, lat_t, _ = L.project(geom, target, xy)
-        accel = idm.idm_step(geom, lane, target, index, view, self.params)
+        s_t, lat_t = coords.at(target, index)
+        accel = idm.idm_step(geom, lane, target, index, view, self.params, coords)
         if not self.allow_reverse:
             accel = torch.maximum(accel, -state[..., 3].clamp(min=0) / sc.dt)
         steer = C.steering_control(geom, target, state, coords=(s_t, lat_t))

@@ -233,6 +233,9 @@ class CheckedPlanner:
             agent_valid=obs.agent_valid.clone(),
             ego_lane=obs.ego_lane.clone(),
             step=obs.step.clone(),
+            lane_coords=None
+            if obs.lane_coords is None
+            else type(obs.lane_coords)(obs.lane_coords.s.clone(), obs.lane_coords.lat.clone()),
             scenario=scenario,
             geometry=geometry,
         )

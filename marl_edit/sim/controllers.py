@@ -142,6 +142,8 @@ def apply_meta_action(
     action: torch.Tensor,
     state: torch.Tensor,
     target_speeds: torch.Tensor,
+    coords: L.LaneCoords | None = None,
+    index: torch.Tensor | None = None,
 ) -> MetaActionState:
     """Update targets for meta-action indices ``action [B, K]`` (``MDPVehicle.act``).
 
@@ -165,7 +167,10 @@ def apply_meta_action(
             torch.full_like(st.target_lane, -1),
         ),
     )
-    s, lat, _ = L.project(geom, side.clamp(min=0), state[..., :2])
+    if coords is not None:
+        s, lat = coords.at(side.clamp(min=0), index)
+    else:
+        s, lat, _ = L.project(geom, side.clamp(min=0), state[..., :2])
     width = L.gather_lane(geom.width, side)
     length = L.gather_lane(geom.lane_length, side)
     reachable = (side >= 0) & (lat.abs() <= 2 * width) & (s >= 0) & (s < length + VEHICLE_LENGTH)
@@ -183,17 +188,27 @@ def meta_action_control(
     state: torch.Tensor,
     target_speeds: torch.Tensor,
     route_choice: torch.Tensor | None = None,
+    coords: L.LaneCoords | None = None,
+    index: torch.Tensor | None = None,
 ) -> tuple[MetaActionState, torch.Tensor, torch.Tensor]:
     """One ``MDPVehicle.act(action)``: follow the road, update targets, run both controllers.
 
+    ``coords`` / ``index`` [B, K]: the vehicles' coordinates on every lane where already known
+    (:func:`~marl_edit.geometry.lanes.project_points`; the vehicles are points ``index``).
     Returns (new targets, accel [B, K], steer [B, K]).
     """
+    at = (lambda lane: coords.at(lane, index)) if coords is not None else None  # noqa: E731
+    s = at(st.target_lane)[0] if at is not None else None
     st = MetaActionState(
-        follow_road(geom, lane_succ, st.target_lane, state[..., :2], route_choice),
+        follow_road(geom, lane_succ, st.target_lane, state[..., :2], route_choice, s=s),
         st.speed_index,
         st.target_speed,
     )
-    st = apply_meta_action(geom, lane_left, lane_right, st, action, state, target_speeds)
-    steer = steering_control(geom, st.target_lane, state)
+    st = apply_meta_action(
+        geom, lane_left, lane_right, st, action, state, target_speeds, coords, index
+    )
+    steer = steering_control(
+        geom, st.target_lane, state, coords=at(st.target_lane) if at is not None else None
+    )
     accel = speed_control(state[..., 3], st.target_speed)
     return st, accel, steer

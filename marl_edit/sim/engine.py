@@ -58,7 +58,10 @@ class SimConfig:
 @dataclasses.dataclass(frozen=True)
 class SimState:
     """Everything a step needs, batched over B scenarios. Tensors are never modified in place
-    by :func:`step` except the scratch tables ``box_table`` and ``valid_table``."""
+    by :func:`step`: it returns a new state (what is fixed at reset, the scenario, its geometry
+    and lane tables, is shared by both); it makes no host sync and takes no Python branch on a
+    tensor value (``any_*`` and ``common_step`` are host values fixed at reset / counted on the
+    host)."""
 
     scenario: Scenario
     """The scenarios (static context, sizes, logged trajectories)."""
@@ -133,9 +136,17 @@ class SimState:
     static_table: torch.Tensor
     """Rows of ``box_table`` that are static (a parked object or a region). [B, N + R]."""
     box_table: torch.Tensor
-    """Scratch: agents' then regions' boxes, refreshed in place by each step. [B, N + R, 5]."""
+    """Agents' then regions' boxes now (built by each step, not modified). [B, N + R, 5]."""
     valid_table: torch.Tensor
-    """Scratch: validity of the rows of ``box_table``, refreshed in place. [B, N + R]."""
+    """Validity of the rows of ``box_table``. [B, N + R]."""
+    region_coords: L.LaneCoords
+    """Every region centre's coordinates on every lane, fixed at reset. [B, L, R] each."""
+    lane_coords: L.LaneCoords
+    """The step's one projection: every agent's coordinates on every lane (``agent_state``),
+    then ``region_coords``; read by lane tracking, IDM/MOBIL, the controllers, the observation
+    and the planners. [B, L, N + R] each."""
+    hit_s: torch.Tensor
+    """The AV's arc length on ``hit_lane`` at its first collision (0 if none) [m]. Shape: [B]."""
 
     @property
     def batch_size(self) -> int:
@@ -217,6 +228,7 @@ def reset(
     if H < 1:
         raise InputError(f"sim.reset: horizon must be >= 1, got {H}")
     geom = L.LaneGeometry.from_scenario(sc)
+    geom.uniform  # noqa: B018 - its one host sync here, at reset, not in a step
     logged_state, logged_valid = _time_major(sc)
     state, valid = logged_state[sc.t_now], logged_valid[sc.t_now]
     lanes_all = L.closest_lane(geom, state[..., :2], state[..., 2])  # [B, N]
@@ -252,6 +264,7 @@ def reset(
     static_table = torch.cat([sc.agent_type == int(AgentType.STATIC), sc.region_valid | True], 1)
     valid_table = torch.cat([valid, sc.region_valid], 1)
     zeros = torch.zeros(B, dtype=torch.long, device=dev)
+    region_coords = L.project_points(geom, sc.region_box[..., :2].to(state.dtype))
     return SimState(
         scenario=sc,
         geometry=geom,
@@ -289,6 +302,9 @@ def reset(
         static_table=static_table,
         box_table=box_table,
         valid_table=valid_table,
+        region_coords=region_coords,
+        lane_coords=L.project_points(geom, state[..., :2]).cat(region_coords),
+        hit_s=torch.zeros_like(state[:, 0, 0]),
     )
 
 
@@ -378,6 +394,7 @@ def reset_where(
     changes["any_log_idm"] = bool(changes["log_idm"].any())
     changes["any_open_end"] = bool(changes["scenario"].lane_open.any())
     changes["common_step"] = 0 if rows.numel() == state.batch_size else None
+    changes["geometry"].uniform  # noqa: B018 - its host sync here, at reset, not in a step
     return dataclasses.replace(state, **changes)
 
 
@@ -400,10 +417,20 @@ def observe(state: SimState) -> Observation:
             others_valid,
             state.config.obs_config,
             state.is_vehicle,
+            state.lane_coords,
         )
 
     return Observation(
-        agents[:, 0], agents, valid, ego_lane, state.step, sc, geom, kinematics, state.common_step
+        agents[:, 0],
+        agents,
+        valid,
+        ego_lane,
+        state.step,
+        sc,
+        geom,
+        kinematics,
+        state.common_step,
+        state.lane_coords,
     )
 
 
@@ -424,14 +451,18 @@ def _reactive_step(state: SimState, next_state, next_valid):
         sc.region_box,
         sc.region_valid,
     )
-    target = C.follow_road(geom, sc.lane_succ, state.reactive_target, agents[..., :2])
-    period = idm.decision_period(sc.dt)
-    if state.common_step is not None:  # aligned batch: decide on the host, no sync
-        decide, any_decide = None, state.common_step % period == 0
-    else:
-        decide = state.step % period == 0  # [B]
-        any_decide = bool(decide.any())
-    if any_decide:
+    coords = state.lane_coords
+    target = C.follow_road(
+        geom,
+        sc.lane_succ,
+        state.reactive_target,
+        agents[..., :2],
+        s=coords.at(state.reactive_target, index)[0],
+    )
+    decide, may_decide = idm.decision_steps(
+        state.step, state.common_step, idm.decision_period(sc.dt)
+    )
+    if may_decide:  # a mask on the step counter; skipped only where the host knows none decides
         target = idm.mobil_decision(
             geom,
             sc.lane_left,
@@ -441,23 +472,31 @@ def _reactive_step(state: SimState, next_state, next_valid):
             index,
             view,
             p,
-            mask if decide is None else mask & decide[:, None],
+            mask & decide[:, None],
+            coords,
         )
-    acc = idm.idm_step(geom, state.reactive_lane, target, index, view, p)
-    steer = C.steering_control(geom, target, agents)
+    acc = idm.idm_step(geom, state.reactive_lane, target, index, view, p, coords)
+    steer = C.steering_control(geom, target, agents, coords=coords.at(target, index))
     moved = bicycle_step(agents, acc, steer, sc.dt)
     next_state = torch.where(mask[..., None], moved, next_state)
     next_valid = next_valid | mask
+    return next_state, next_valid, target
+
+
+def _track_reactive(state: SimState, target: torch.Tensor, coords: L.LaneCoords) -> torch.Tensor:
+    """The lane of every agent after the step (its lane, target, neighbours or successors
+    nearest to it), from the step's new ``coords``. Shape: [B, N]."""
+    sc = state.scenario
+    B, N = state.reactive.shape
+    index = torch.arange(N, device=target.device).expand(B, N)
     cand = L.lane_candidates(state.reactive_lane, target, sc.lane_left, sc.lane_right, sc.lane_succ)
-    lane = L.track_lane(geom, state.reactive_lane, cand, next_state[..., :2])
-    return next_state, next_valid, lane, target
+    return L.track_lane(state.geometry, state.reactive_lane, cand, None, coords, index)
 
 
 def _off_log(state: SimState) -> torch.Tensor:
     """Agents that do not follow their log: the AV and IDM/MOBIL drivers. Shape: [B, N]."""
-    off = state.reactive.clone()
-    off[:, 0] = True
-    return off
+    av = torch.ones_like(state.reactive[:, :1])
+    return torch.cat([av, state.reactive[:, 1:]], 1)
 
 
 def step(state: SimState, action: torch.Tensor) -> tuple[SimState, StepInfo]:
@@ -483,6 +522,8 @@ def step(state: SimState, action: torch.Tensor) -> tuple[SimState, StepInfo]:
             action.view(B, 1).long(),
             agents[:, :1],
             ts,
+            coords=state.lane_coords,
+            index=torch.zeros_like(meta.target_lane),
         )
         applied = torch.stack([acc[:, 0], steer[:, 0]], -1)
         clipped = torch.zeros_like(state.collided)
@@ -497,7 +538,7 @@ def step(state: SimState, action: torch.Tensor) -> tuple[SimState, StepInfo]:
     next_state, next_valid = _logged_at(state, sc.t_now + state.step + 1)
     r_lane, r_target = state.reactive_lane, state.reactive_target
     if state.any_reactive:
-        next_state, next_valid, r_lane, r_target = _reactive_step(state, next_state, next_valid)
+        next_state, next_valid, r_target = _reactive_step(state, next_state, next_valid)
     log_s = state.log_s
     if state.any_log_idm:
         moved, moved_s = replay_idm_step(
@@ -519,15 +560,16 @@ def step(state: SimState, action: torch.Tensor) -> tuple[SimState, StepInfo]:
         m = state.log_idm
         next_state = torch.where(m[..., None], moved, next_state)
         log_s = torch.where(m, moved_s, log_s)
-    next_state = next_state.clone()
-    next_state[:, 0] = ego_next
-    next_valid = next_valid.clone()
-    next_valid[:, 0] = True
+    next_state = torch.cat([ego_next[:, None], next_state[:, 1:]], 1)
+    next_valid = torch.cat([torch.ones_like(next_valid[:, :1]), next_valid[:, 1:]], 1)
+    # The step's one projection of every agent onto every lane, read from here on.
+    coords = L.project_points(geom, next_state[..., :2]).cat(state.region_coords)
+    if state.any_reactive:
+        r_lane = _track_reactive(state, r_target, coords)
 
-    # Safety checks of the AV after the step: one [B, N + R] box table, refreshed in place.
-    box, valid_all = state.box_table, state.valid_table
-    box[:, :N, :3] = next_state[..., :3]
-    valid_all[:, :N] = next_valid
+    # Safety checks of the AV after the step: one [B, N + R] box table, built anew.
+    box = torch.cat([torch.cat([next_state[..., :3], sc.agent_size], -1), sc.region_box], 1)
+    valid_all = torch.cat([next_valid, sc.region_valid], 1)
     overlap = overlap_with(box[:, :1], box[:, 1:], valid_all[:, 1:])[:, 0]
     collision = overlap.any(-1)
     new = collision & ~state.collided
@@ -538,7 +580,8 @@ def step(state: SimState, action: torch.Tensor) -> tuple[SimState, StepInfo]:
     cand = L.lane_candidates(
         state.ego_lane[:, None], state.ego_lane[:, None], sc.lane_left, sc.lane_right, sc.lane_succ
     )
-    ego_lane = L.track_lane(geom, state.ego_lane[:, None], cand, ego_next[:, None, :2])[:, 0]
+    zero = torch.zeros_like(state.ego_lane[:, None])
+    ego_lane = L.track_lane(geom, state.ego_lane[:, None], cand, None, coords, zero)[:, 0]
     # Beyond an open end of the map, a box outside the drivable area is off the map, not off road.
     if state.any_open_end:
         past = L.beyond_open_end(sc.lane_xy, sc.lane_valid, sc.lane_open, ego_lane, ego_next[:, :2])
@@ -567,6 +610,10 @@ def step(state: SimState, action: torch.Tensor) -> tuple[SimState, StepInfo]:
             new, state.static_table[:, 1:].gather(1, hit_row[..., 0])[:, 0], state.hit_static
         ),
         hit_lane=torch.where(new, ego_lane, state.hit_lane),
+        box_table=box,
+        valid_table=valid_all,
+        lane_coords=coords,
+        hit_s=torch.where(new, coords.at(ego_lane[:, None], zero)[0][:, 0], state.hit_s),
     )
     return nxt, StepInfo(applied, collision, new, off, off_map, clipped)
 
@@ -574,9 +621,7 @@ def step(state: SimState, action: torch.Tensor) -> tuple[SimState, StepInfo]:
 def contacts(state: SimState) -> tuple[torch.Tensor, torch.Tensor]:
     """Contact type (:class:`~marl_edit.sim.contact.Contact`) and fault of every scenario's first
     collision (NONE / False where the AV has not collided). Shapes: [B] (long), [B] (bool)."""
-    xy = state.hit_av[:, None, :2]
     lane = state.hit_lane[:, None]
-    s, _, _ = L.project(state.geometry, lane, xy)
-    heading = L.heading_at(state.geometry, lane, s)[:, 0]
+    heading = L.heading_at(state.geometry, lane, state.hit_s[:, None])[:, 0]
     size = state.scenario.agent_size[:, 0]
     return classify(state.hit_av, size, state.hit_box, state.hit_static, heading, state.collided)

@@ -36,6 +36,17 @@ def decision_period(dt: float) -> int:
     return max(1, round(LANE_CHANGE_DELAY / dt))
 
 
+def decision_steps(
+    step: torch.Tensor, common_step: int | None, period: int
+) -> tuple[torch.Tensor, bool]:
+    """Which scenarios take a periodic decision now: (mask [B] ``step % period == 0``, whether
+    the decision's work can run at all). No host sync: the mask is a tensor op on the step
+    counter; the flag is False only where the host already knows that no scenario decides (an
+    aligned batch, ``common_step`` not a multiple of ``period``), so the work is skipped there
+    and masked everywhere else."""
+    return step % period == 0, common_step is None or common_step % period == 0
+
+
 @dataclasses.dataclass(frozen=True)
 class IDMParams:
     """Driver parameters, broadcastable to [B, K]. Defaults are highway-env's ``IDMVehicle``."""
@@ -67,13 +78,19 @@ def neighbours_on_lane(
     self_index: torch.Tensor,
     agent_xy: torch.Tensor,
     agent_valid: torch.Tensor,
+    coords: L.LaneCoords | None = None,
 ) -> Neighbours:
-    """lane, self_index [B, K]; self_xy [B, K, 2]; agent_xy [B, N, 2]; agent_valid [B, N].
+    """lane, self_index [B, K]; self_xy [B, K, 2]; agent_xy [B, N, 2]; agent_valid [B, N];
+    ``coords``: the coordinates of ``agent_xy`` on every lane where already known
+    (:func:`~marl_edit.geometry.lanes.project_points`, [B, L, N]).
 
     ``self_xy`` must be ``agent_xy`` at ``self_index`` (the vehicle is one of the agents); its own
     arc length is read from the projection of all agents.
     """
-    s, lat = L.project_many(geom, lane, agent_xy)  # [B, K, N]
+    if coords is not None:
+        s, lat = coords.rows(lane)  # [B, K, N]
+    else:
+        s, lat = L.project_many(geom, lane, agent_xy)  # [B, K, N]
     s_self = s.gather(-1, self_index[..., None]).squeeze(-1)  # [B, K]
     width = L.gather_lane(geom.width, lane)[..., None]
     length = L.gather_lane(geom.lane_length, lane)[..., None]
@@ -211,19 +228,21 @@ def idm_step(
     index: torch.Tensor,
     view: TrafficView,
     p: IDMParams,
+    coords: L.LaneCoords | None = None,
 ) -> torch.Tensor:
     """IDM acceleration of K controlled agents (``index`` [B, K]) on their lane, and on their
     target lane while changing lanes (the minimum of both), clipped to +-ACC_MAX. Returns [B, K].
+    ``coords``: ``view.xy`` on every lane where already known ([B, L, M]).
     """
-    xy = _gather(view.xy, index)
-    nb = neighbours_on_lane(geom, lane, xy, index, view.xy, view.valid)
+    K = index.shape[1]
+    # Both lanes in one search of 2K rows (a mask where not changing lanes, no host sync).
+    both, twice = torch.cat([lane, target_lane], 1), torch.cat([index, index], 1)
+    xy = _gather(view.xy, twice)
+    nb = neighbours_on_lane(geom, both, xy, twice, view.xy, view.valid, coords)
     ok = torch.ones_like(nb.has_front)
-    a = _pair_accel(view, index, ok, nb.front, nb.front_gap, nb.has_front, p)
-    changing = lane != target_lane
-    if bool(changing.any()):  # one host sync; skips the second lane search most steps
-        nb_t = neighbours_on_lane(geom, target_lane, xy, index, view.xy, view.valid)
-        a_t = _pair_accel(view, index, ok, nb_t.front, nb_t.front_gap, nb_t.has_front, p)
-        a = torch.where(changing, torch.minimum(a, a_t), a)
+    a_both = _pair_accel(view, twice, ok, nb.front, nb.front_gap, nb.has_front, p)
+    a, a_t = a_both[:, :K], a_both[:, K:]
+    a = torch.where(lane != target_lane, torch.minimum(a, a_t), a)
     return a.clamp(-ACC_MAX, ACC_MAX)
 
 
@@ -237,6 +256,7 @@ def mobil_decision(
     view: TrafficView,
     p: IDMParams,
     decide: torch.Tensor,
+    coords: L.LaneCoords | None = None,
 ) -> torch.Tensor:
     """MOBIL lane choice for K agents; returns the new target lane [B, K].
 
@@ -245,10 +265,11 @@ def mobil_decision(
     highway-env's loop). A side lane is taken if it is reachable, safe for the new follower
     (a_new_follower_pred >= -b_safe) and worth it:
     a_self_pred - a_self + politeness (dA_new_follower + dA_old_follower) >= a_threshold.
+    ``coords``: ``view.xy`` on every lane where already known ([B, L, M]).
     """
     xy = _gather(view.xy, index)
     speed = _gather(view.speed, index)
-    nb_old = neighbours_on_lane(geom, lane, xy, index, view.xy, view.valid)
+    nb_old = neighbours_on_lane(geom, lane, xy, index, view.xy, view.valid, coords)
     a_self = _pair_accel(
         view, index, torch.ones_like(decide), nb_old.front, nb_old.front_gap, nb_old.has_front, p
     )
@@ -264,11 +285,14 @@ def mobil_decision(
     for side_of in (lane_left, lane_right):
         side = L.gather_lane(side_of, lane)
         exists = side >= 0
-        s, lat, _ = L.project(geom, side.clamp(min=0), xy)
+        if coords is not None:
+            s, lat = coords.at(side.clamp(min=0), index)
+        else:
+            s, lat, _ = L.project(geom, side.clamp(min=0), xy)
         width = L.gather_lane(geom.width, side)
         length = L.gather_lane(geom.lane_length, side)
         reachable = exists & (lat.abs() <= 2 * width) & (s >= 0) & (s < length + VEHICLE_LENGTH)
-        nb = neighbours_on_lane(geom, side.clamp(min=0), xy, index, view.xy, view.valid)
+        nb = neighbours_on_lane(geom, side.clamp(min=0), xy, index, view.xy, view.valid, coords)
         nf_a = _pair_accel(
             view, nb.rear, nb.has_rear, nb.front, nb.rear_gap + nb.front_gap, nb.has_front, p
         )

@@ -61,16 +61,23 @@ def kinematics_observation(
     other_valid: torch.Tensor,
     cfg: KinematicsConfig = KinematicsConfig(),
     other_is_vehicle: torch.Tensor | None = None,
+    coords: L.LaneCoords | None = None,
 ) -> torch.Tensor:
     """ego_state [B, 4], ego_lane [B], n_side_lanes [B], other_state [B, C, 4] (agents, then
     obstacles with speed 0), other_valid [B, C], other_is_vehicle [B, C] (obstacles always obey
-    the behind filter). Returns [B, V, F] float.
+    the behind filter); ``coords``: the ego's then the others' coordinates on every lane where
+    already known (:func:`~marl_edit.geometry.lanes.project_points`, [B, L, 1 + C]).
+    Returns [B, V, F] float.
     """
     B = ego_state.shape[0]
     rel = other_state[..., :2] - ego_state[:, None, :2]
     dist = rel.norm(dim=-1)
-    s, _ = L.project_many(geom, ego_lane[:, None], other_state[..., :2])
-    s_ego, _ = L.project_many(geom, ego_lane[:, None], ego_state[:, None, :2])
+    if coords is not None:
+        s_all = coords.rows(ego_lane[:, None])[0]  # [B, 1, 1 + C]
+        s, s_ego = s_all[..., 1:], s_all[..., :1]
+    else:
+        s, _ = L.project_many(geom, ego_lane[:, None], other_state[..., :2])
+        s_ego, _ = L.project_many(geom, ego_lane[:, None], ego_state[:, None, :2])
     lane_dist = (s - s_ego)[:, 0]  # [B, C]
     ok = other_valid & (dist < PERCEPTION_DISTANCE)
     not_behind = lane_dist > -2 * SEE_BEHIND_LENGTH

@@ -14,7 +14,7 @@ from typing import Protocol, runtime_checkable
 
 import torch
 
-from marl_edit.geometry.lanes import LaneGeometry
+from marl_edit.geometry.lanes import LaneCoords, LaneGeometry, project_points
 from marl_edit.scenario import Scenario
 
 
@@ -52,6 +52,18 @@ class Observation:
     common_step: int | None = None
     """``step`` as a Python int when every scenario shares it (no partial reset so far), else
     None: lets a planner make a periodic decision without reading the tensor back."""
+    lane_coords: LaneCoords | None = None
+    """Every agent's coordinates on every lane, then every region centre's (s, lat each
+    [B, L, N + R] [m]): the step's one projection, which the built-in planners read instead of
+    projecting again (:func:`~marl_edit.geometry.lanes.project_points`). None where the
+    observation was built by hand: :meth:`coords` computes it then."""
+
+    def coords(self) -> LaneCoords:
+        """:attr:`lane_coords`, computed from ``agent_state`` and the regions where not given."""
+        if self.lane_coords is not None:
+            return self.lane_coords
+        xy = torch.cat([self.agent_state[..., :2], self.scenario.region_box[..., :2]], 1)
+        return project_points(self.geometry, xy.to(self.agent_state.dtype))
 
     def steps_where(self, period: int) -> tuple[torch.Tensor | None, bool]:
         """Which scenarios are at a multiple of ``period`` steps: (mask [B] or None, any).

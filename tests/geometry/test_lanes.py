@@ -97,3 +97,25 @@ def test_scenario_default_and_replaced_lanes():
     stacked = Scenario.stack([sc, sc3])
     assert stacked.lane_half_width.shape == (2, 3, 2, 2)
     assert float(stacked.lane_half_width[0, 2].abs().sum()) == 0.0  # padding
+
+
+def test_project_points_equals_project_and_project_many_bit_for_bit():
+    # A bent two-segment lane and a straight one, padded: every point on every lane, read back
+    # by LaneCoords.rows / .at, is what project_many / project give for the same lane and point.
+    xy = torch.tensor(
+        [[[[0.0, 0.0], [30.0, 0.0], [50.0, 12.0]], [[0.0, 4.0], [60.0, 4.0], [0.0, 0.0]]]]
+    )
+    valid = torch.tensor([[[True, True, True], [True, True, False]]])
+    geom = L.LaneGeometry.from_lanes(xy, valid, torch.full((1, 2), 4.0))
+    pts = torch.tensor([[[-3.0, 1.0], [29.0, 2.5], [45.0, 6.0], [70.0, -9.0], [31.0, 4.1]]])
+    coords = L.project_points(geom, pts)
+    lanes = torch.tensor([[0, 1, -1]])
+    s, lat = L.project_many(geom, lanes, pts)
+    rs, rlat = coords.rows(lanes)
+    assert torch.equal(rs, s) and torch.equal(rlat, lat)
+    index = torch.tensor([[0, 3, 4]])
+    s1, lat1, _ = L.project(geom, lanes, pts.gather(1, index[..., None].expand(1, 3, 2)))
+    as_, alat = coords.at(lanes, index)
+    assert torch.equal(as_, s1) and torch.equal(alat, lat1)
+    both = coords.cat(L.project_points(geom, pts[:, :2]))
+    assert both.s.shape == (1, 2, 7) and torch.equal(both.s[..., 5:], coords.s[..., :2])

@@ -152,3 +152,38 @@ def test_reset_refuses_non_finite_values_under_a_valid_mask():
     valid[1, 2, sc.t_now + 3] = False
     masked = reset(sc.replace(agent_xy=xy, agent_valid=valid))
     assert torch.isfinite(masked.logged_state).all()
+
+
+@pytest.mark.parametrize("reactive", [False, True])
+def test_one_projection_onto_the_lanes_per_step(reactive, monkeypatch):
+    # observe, IDMPlanner.act and step read the state's LaneCoords: the agents are projected
+    # onto the lanes once per step (project_points), never point by point again; no host sync
+    # (Tensor.__bool__ / .item()) happens inside them on an aligned batch.
+    from marl_edit.geometry import lanes as L
+
+    sc = _scenes([10.0, 18.0, 26.0])
+    planner = IDMPlanner()
+    state = reset(sc, SimConfig(planner.action_kind), reactive=reactive)
+    planner.reset(state.scenario, state.geometry)
+    calls = {"points": 0, "other": 0, "sync": 0}
+    points, project, many = L.project_points, L.project, L.project_many
+
+    def count(key, fn):
+        def wrapped(*a, **k):
+            calls[key] += 1
+            return fn(*a, **k)
+
+        return wrapped
+
+    monkeypatch.setattr(L, "project_points", count("points", points))
+    monkeypatch.setattr(L, "project", count("other", project))
+    monkeypatch.setattr(L, "project_many", count("other", many))
+    monkeypatch.setattr(torch.Tensor, "__bool__", count("sync", torch.Tensor.__bool__))
+    monkeypatch.setattr(torch.Tensor, "item", count("sync", torch.Tensor.item))
+    for _ in range(12):  # past a MOBIL decision step (every 10)
+        obs = observe(state)
+        obs.kinematics  # noqa: B018
+        state, _ = step(state, planner.act(obs))
+    assert calls == {"points": 12, "other": 0, "sync": 0}
+    n_points = sc.num_agents + sc.region_box.shape[1]  # agents, then region centres
+    assert state.lane_coords.s.shape == (3, state.geometry.lane_length.shape[1], n_points)
