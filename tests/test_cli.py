@@ -345,7 +345,14 @@ def test_pretrain_commands_write_loadable_files(tmp_path, capsys, monkeypatch):
 
     if default_data_dir() is None:
         pytest.skip("NGSIM data not found; set MARL_EDIT_DATA")
-    monkeypatch.setenv("MARL_EDIT_CACHE", str(tmp_path / "cache"))
+    from marl_edit.sources.highway import default_cache_dir
+
+    built = default_cache_dir() / "datasets" / "ngsim-train"
+    cache = tmp_path / "cache"
+    if (built / "manifest.json").is_file():  # built by an earlier test: 30 s not spent again
+        (cache / "datasets").mkdir(parents=True)
+        (cache / "datasets" / "ngsim-train").symlink_to(built, target_is_directory=True)
+    monkeypatch.setenv("MARL_EDIT_CACHE", str(cache))
     assert main(["pretrain", "anchors", "--k", "4", "--out", str(tmp_path / "a.pt")]) == 0
     assert load_prototypes(tmp_path / "a.pt").shape == (4, 50, 3)
     args = [

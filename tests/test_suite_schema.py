@@ -151,11 +151,13 @@ def _spoil(folder: Path, file: str, key: str, value) -> None:
 
 @pytest.fixture(scope="module")
 def source(tmp_path_factory):
-    """A real suite of the cheapest stress run with collisions: (its first scenario folder)."""
+    """A real suite of the cheapest stress run with collisions: (its first scenario folder).
+    Four bases, not the editor's 64: a cold scenario cache (CI's) generates the pool, 2 s a
+    scene; 4 episodes on them give a suite scenario."""
     n = torch.get_num_threads()
     torch.set_num_threads(1)
     out = tmp_path_factory.mktemp("stress") / "run"
-    argv = ["stress", "--out", str(out), "--quiet", "--json", "--episodes", "2"]
+    argv = ["stress", "--out", str(out), "--quiet", "--json", "--episodes", "4", "pool_size=4"]
     argv += ["--num-envs", "2", "--planner", SPEEDING, "recording.mode=off"]
     try:
         assert main(argv) == 0

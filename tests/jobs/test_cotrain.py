@@ -19,8 +19,13 @@ from marl_edit.scenario import io as scenario_io
 CI = str(Path(__file__).resolve().parents[2] / "configs" / "cotrain_ci.yaml")
 
 
+SMALL_POOL = "env.pool_size=8"
+"""8 base scenes, not the config's 64: a cold scenario cache (CI's) generates the training and
+the held-out pools at about 2 s a scene; 8 still fill the 8 envs and the 8 held-out episodes."""
+
+
 def cotrain_cli(out, *extra) -> int:
-    return main(["cotrain", "--config", CI, f"output={out}", "--json", *extra])
+    return main(["cotrain", "--config", CI, f"output={out}", "--json", SMALL_POOL, *extra])
 
 
 def planner_state(out: Path) -> dict:

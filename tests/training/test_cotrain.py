@@ -18,7 +18,13 @@ def test_hooks_see_every_step_and_add_up_to_the_history(tmp_path):
     cfg = load_config(
         CI,
         cotrain.Config,
-        [("rounds", 1), ("heldout_episodes", 2), ("output", str(tmp_path)), ("progress", False)],
+        [
+            ("rounds", 1),
+            ("heldout_episodes", 2),
+            ("output", str(tmp_path)),
+            ("progress", False),
+            ("env.pool_size", 8),  # not 64: a cold scenario cache generates the pool
+        ],
     )
     editor_steps, planner_steps = [], []
 
