@@ -145,13 +145,14 @@ def claim(
     return Output(path, job, made=False, fresh=True)
 
 
-def _only_scaffolding(path: Path) -> bool:
-    """Whether ``path`` holds nothing but the manifest and (recursively) empty folders."""
+def _only_scaffolding(path: Path, top: bool = True) -> bool:
+    """Whether ``path`` holds nothing but its manifest (``top``) and (recursively) empty
+    folders."""
     for p in path.iterdir():
         if p.is_dir() and not p.is_symlink():
-            if not _only_scaffolding(p):
+            if not _only_scaffolding(p, top=False):
                 return False
-        elif p.name != MANIFEST or p.parent != path:
+        elif not (top and p.name == MANIFEST):
             return False
     return True
 

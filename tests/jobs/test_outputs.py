@@ -99,12 +99,13 @@ def test_a_bad_manifest_is_named_not_trusted(tmp_path, text):
         outputs.claim("out", tmp_path, "stress")
 
 
-def test_a_run_that_wrote_something_keeps_it(tmp_path):
+@pytest.mark.parametrize("name", ["x.json", outputs.MANIFEST])
+def test_a_run_that_wrote_something_keeps_it(tmp_path, name):
     out = outputs.claim("out", tmp_path / "new", "stress")
     (out.path / "suite").mkdir()
-    (out.path / "suite" / "x.json").write_text("{}")
+    (out.path / "suite" / name).write_text("{}")  # a manifest's name deeper down is a file too
     assert not outputs.release(out)
-    assert (out.path / "suite" / "x.json").exists() and (out.path / outputs.MANIFEST).exists()
+    assert (out.path / "suite" / name).exists() and (out.path / outputs.MANIFEST).exists()
 
 
 def test_a_failure_inside_claimed_removes_the_new_folder(tmp_path):
