@@ -22,7 +22,8 @@ absolute timing is a pass/fail.
    called from Python (no aten op above them).
 2. **Equality**: the old and new rollouts of every timed case agree on the collision flags
    (per step), the first collision step and the party hit, and the AV's final state within
-   ``TOL`` (1e-5; the max difference is printed). A mismatch exits 1 at the end.
+   ``TOL`` (1e-5; the max difference is printed); the compiled side within ``ULPS`` float32
+   spacings of the value (fused kernels reorder sums). A mismatch exits 1 at the end.
 3. **Rollouts** (``sim.rollout``, 50 steps, 30 agents): B = 64 and 256 x replay, replay-idm, idm
    traffic; old and new seconds per rollout and the new/old speed ratio.
 4. **EditorVecEnv** at B = 256 (highway pool, every reward term and the final rollout; random
@@ -32,8 +33,14 @@ absolute timing is a pass/fail.
    per side, ``PYTHONPATH`` at the old tree (``marl_edit`` unrenamed) or this one; wall times,
    ratio, and whether the two ``report.json`` agree apart from wall times and keys one side lacks.
 
+**Compiled** (``--compiled``, the default without ``--quick``): a third side, the new code with
+``compile="on"`` (:mod:`marl_edit.sim.compiled`; ``MARL_EDIT_COMPILE=on`` for the env and the
+stress job): its aten events and compiled-graph calls per step, its rollouts (the first call,
+which compiles, timed apart: graphs and seconds), its edits/s and its stress wall time and
+report, each against the old code.
+
     python tools/bench_sim_step.py [--base cf69010] [--quick] [--repeats 5]
-                                   [--skip ops,rollout,env,stress]
+                                   [--skip ops,rollout,env,stress] [--no-compiled]
 
 ``--quick``: B = 16, ops of 4 - 2 steps, 8-step rollouts, 1 repeat, no env or stress part (what
 ``tests/test_bench_sim_step.py`` runs with ``--base HEAD``).
@@ -67,9 +74,14 @@ REPO = Path(__file__).resolve().parents[1]
 BASE_PACKAGE = "marl_edit_base"
 TOL = 1e-5
 """Largest allowed difference of the AV's final state, old vs new [m, rad, m/s]."""
+ULPS = 2
+"""Compiled vs old: fused kernels reorder float32 sums, and a position of x metres is held to
+a float32 spacing of up to x * 2**-23 (3.05e-5 m between 256 and 512 m): the allowed
+difference is max(TOL, ULPS * 2**-23 * the largest |value|)."""
 TRAFFIC = ("replay", "replay-idm", "idm")
 SPLIT = ("engine.step", "IDMPlanner.act", "engine.observe")
 PARTS = ("ops", "rollout", "env", "stress")
+COMPILE_VAR = "MARL_EDIT_COMPILE"
 
 
 # ---------------------------------------------------------------- the old tree, side by side
@@ -167,6 +179,9 @@ class Side:
     name: str
     package: str
     root: Path
+    compile: str | None = None
+    """``sim.rollout``'s ``compile`` (new code only; None: the old code, which has none), and
+    ``MARL_EDIT_COMPILE`` while this side's env or stress job runs."""
 
     def mod(self, sub: str) -> types.ModuleType:
         return importlib.import_module(f"{self.package}.{sub}")
@@ -176,7 +191,31 @@ class Side:
         return self.mod("sim.engine")
 
     def rollout(self, *args, **kw):
+        if self.compile is not None:
+            kw["compile"] = self.compile
         return self.mod("sim.rollout").rollout(*args, **kw)
+
+    @contextlib.contextmanager
+    def switched(self) -> Iterator[None]:
+        """``MARL_EDIT_COMPILE`` set to this side's ``compile`` (where it has one) meanwhile."""
+        if self.compile is None:
+            yield
+            return
+        before = os.environ.get(COMPILE_VAR)
+        os.environ[COMPILE_VAR] = self.compile
+        try:
+            yield
+        finally:
+            if before is None:
+                os.environ.pop(COMPILE_VAR, None)
+            else:
+                os.environ[COMPILE_VAR] = before
+
+    def stats(self) -> dict:
+        """Compile graphs / seconds so far (the compiled side; zeros elsewhere)."""
+        if self.compile is None:
+            return {"graphs": 0, "seconds": 0.0}
+        return self.mod("sim.compiled").STATS.as_dict()
 
     def planner(self):
         return self.mod("planners").IDMPlanner()
@@ -196,7 +235,7 @@ def load_sides(base: str, tmp: Path) -> tuple[Side, Side]:
     import marl_edit
 
     old = Side("old", BASE_PACKAGE, Path(old_pkg.__file__).parent)
-    new = Side("new", "marl_edit", Path(marl_edit.__file__).parent)
+    new = Side("new", "marl_edit", Path(marl_edit.__file__).parent, compile="off")
     for side in (old, new):  # load what the benchmark uses before checking the origins
         side.mod("sim.rollout"), side.mod("planners"), side.mod("env")
     n_old, n_new = check_origins(old.root)
@@ -311,7 +350,27 @@ def ops_per_step(side: Side, sc, traffic: str, short: int, long: int) -> dict:
     return res
 
 
-def run_ops(old: Side, new: Side, batch: int, seed: int, short: int, long: int) -> dict:
+def compiled_ops(side: Side, sc, traffic: str, short: int, long: int) -> dict:
+    """The compiled side's events per step, counted as :func:`ops_per_step` counts: ``aten::``
+    events (all / top) and calls of compiled graphs."""
+    per = long - short
+    counts = {}
+    for n in (short, long):
+        run = lambda n=n: side.rollout(sc, side.planner(), n, traffic=traffic)  # noqa: E731
+        run()  # compiled (once per traffic mode) before counting
+        events = _profiled(run)
+        counts[n] = {
+            "all": sum(e[0].startswith("aten::") for e in events),
+            "graphs": sum("CompiledFxGraph" in e[0] for e in events),
+        }
+    res = {k: (counts[long][k] - counts[short][k]) / per for k in ("all", "graphs")}
+    res["top"] = res["all"]
+    return res
+
+
+def run_ops(
+    old: Side, new: Side, batch: int, seed: int, short: int, long: int, comp: Side | None
+) -> dict:
     sc = scenes(batch, seed)
     print(
         f"\n== aten operations per simulator step, B = {batch}, IDM planner "
@@ -333,6 +392,13 @@ def run_ops(old: Side, new: Side, batch: int, seed: int, short: int, long: int) 
                 f"{traffic:<11} {k:<4} {o[k]:8.1f} {n[k]:8.1f} {n[k] / max(o[k], 1e-9):8.3f}"
                 f"   {split}   (old {split_old})"
             )
+        if comp is not None:
+            c = table[traffic]["compiled"] = compiled_ops(comp, sc, traffic, short, long)
+            print(
+                f"{traffic:<11} {'compiled':<8} aten {c['all']:6.1f} per step "
+                f"({c['all'] / max(o['all'], 1e-9):.4f} of old), compiled-graph calls "
+                f"{c['graphs']:.1f} per step"
+            )
     return table
 
 
@@ -343,13 +409,14 @@ def run_ops(old: Side, new: Side, batch: int, seed: int, short: int, long: int) 
 class Agreement:
     same_flags: bool
     max_diff: float
+    tol: float = TOL
 
     @property
     def ok(self) -> bool:
-        return self.same_flags and self.max_diff <= TOL
+        return self.same_flags and self.max_diff <= self.tol
 
 
-def compare(a, b) -> Agreement:
+def compare(a, b, ulps: int = 0) -> Agreement:
     """Old vs new rollout: collision flags, first collision, party hit; final AV state."""
     same = (
         torch.equal(a.collision, b.collision)
@@ -357,7 +424,8 @@ def compare(a, b) -> Agreement:
         and torch.equal(a.collided_with, b.collided_with)
     )
     diff = (a.ego[:, -1].double() - b.ego[:, -1].double()).abs().max().item()
-    return Agreement(same, diff)
+    scale = a.ego[:, -1].abs().max().item()
+    return Agreement(same, diff, max(TOL, ulps * 2.0**-23 * scale))
 
 
 # ---------------------------------------------------------------- timing
@@ -377,14 +445,22 @@ def interleaved(runs: dict[str, Callable[[], object]], repeats: int) -> tuple[di
     return {k: statistics.median(v) for k, v in times.items()}, last
 
 
-def run_rollouts(old: Side, new: Side, batches, steps: int, repeats: int, seed: int) -> list:
+def run_rollouts(
+    old: Side, new: Side, batches, steps: int, repeats: int, seed: int, comp: Side | None
+) -> list:
     print(
         f"\n== sim.rollout, IDM planner, {steps} steps, 30 agents "
         f"({repeats} interleaved repeats, median)"
+        + (f"; 'compiled' = the new code with compile='on' ({COMPILE_VAR})" if comp else "")
     )
     print(
         f"{'B':>4} {'traffic':<11} {'old [s]':>9} {'new [s]':>9} {'new/old speed':>14}  "
         f"{'same':>5} {'max |d final AV|':>17}"
+        + (
+            f" {'compiled [s]':>12} {'comp/old speed':>15} {'same':>5} {'max |d|':>9}"
+            if comp
+            else ""
+        )
     )
     rows = []
     for batch in batches:
@@ -397,13 +473,32 @@ def run_rollouts(old: Side, new: Side, batches, steps: int, repeats: int, seed: 
                 ),
                 "new": lambda s=sc, tr=traffic: new.rollout(s, new.planner(), steps, traffic=tr),
             }
+            extra = ""
+            if comp is not None:
+                runs["compiled"] = lambda s=sc, tr=traffic: comp.rollout(
+                    s, comp.planner(), steps, traffic=tr
+                )
+                before, t0 = comp.stats(), time.perf_counter()
+                runs["compiled"]()  # the compile, timed apart from the runs
+                first, after = time.perf_counter() - t0, comp.stats()
+                made = after["graphs"] - before["graphs"]
+                print(
+                    f"     compiled {traffic}: first call {first:.1f} s "
+                    f"({made} graph(s) compiled in {after['seconds'] - before['seconds']:.1f} s)"
+                )
             t, last = interleaved(runs, repeats)
             agree = compare(last["old"], last["new"])
-            rows.append((batch, traffic, t["old"], t["new"], agree))
+            agree_c = compare(last["old"], last["compiled"], ULPS) if comp is not None else None
+            rows.append((batch, traffic, t["old"], t["new"], agree, t.get("compiled"), agree_c))
+            if comp is not None:
+                extra = (
+                    f" {t['compiled']:12.4f} {t['old'] / t['compiled']:14.2f}x "
+                    f"{str(agree_c.same_flags):>5} {agree_c.max_diff:9.2e}"
+                )
             print(
                 f"{batch:4d} {traffic:<11} {t['old']:9.4f} {t['new']:9.4f} "
                 f"{t['old'] / t['new']:13.2f}x  {str(agree.same_flags):>5} "
-                f"{agree.max_diff:17.2e}"
+                f"{agree.max_diff:17.2e}{extra}"
             )
     return rows
 
@@ -423,6 +518,7 @@ class EnvRunner:
     """One side's EditorVecEnv stepped in blocks of ``steps`` random-action calls."""
 
     def __init__(self, side: Side, batch: int, seed: int):
+        self.side = side
         env_mod = side.mod("env")
         cfg = env_mod.EnvConfig(pool="highway", pool_size=64, num_envs=batch, seed=seed)
         self.env = env_mod.EditorVecEnv(cfg, side.planner())
@@ -432,6 +528,10 @@ class EnvRunner:
         self.rewards: list[torch.Tensor] = []
 
     def block(self, steps: int) -> None:
+        with self.side.switched():
+            self._block(steps)
+
+    def _block(self, steps: int) -> None:
         for _ in range(steps):
             self.obs, reward, _, _ = self.env.step(
                 random_actions(self.obs, self.gen, self.n_params)
@@ -439,22 +539,41 @@ class EnvRunner:
             self.rewards.append(reward.clone())
 
 
-def run_env(old: Side, new: Side, batch: int, steps: int, repeats: int, seed: int) -> dict:
+def run_env(
+    old: Side, new: Side, batch: int, steps: int, repeats: int, seed: int, comp: Side | None
+) -> dict:
     print(
         f"\n== EditorVecEnv, B = {batch}, highway pool, all reward terms + final rollout, "
         f"blocks of {steps} steps ({repeats} interleaved repeats, median)"
     )
-    envs = {s.name: EnvRunner(s, batch, seed) for s in (old, new)}
+    sides = (old, new) if comp is None else (old, new, comp)
+    envs = {s.name: EnvRunner(s, batch, seed) for s in sides}
+    if comp is not None:
+        t0 = time.perf_counter()
+        envs["compiled"].block(steps)  # compiles its graphs
+        print(f"     compiled env: first block {time.perf_counter() - t0:.1f} s, {comp.stats()}")
+        envs["compiled"].rewards.clear()
+        envs["compiled"] = EnvRunner(comp, batch, seed)  # the same draws as the others
     t, _ = interleaved({k: lambda e=e: e.block(steps) for k, e in envs.items()}, repeats)
     edits = {k: batch * steps / v for k, v in t.items()}
-    ro, rn = torch.stack(envs["old"].rewards), torch.stack(envs["new"].rewards)
-    diff = (ro.double() - rn.double()).abs().max().item() if ro.shape == rn.shape else float("inf")
-    print(
+    ro = torch.stack(envs["old"].rewards)
+    diffs = {}
+    for k in envs:
+        r = torch.stack(envs[k].rewards)
+        diffs[k] = (
+            (ro.double() - r.double()).abs().max().item() if ro.shape == r.shape else float("inf")
+        )
+    line = (
         f"edits/s old {edits['old']:9.1f}   new {edits['new']:9.1f}   "
-        f"new/old {edits['new'] / edits['old']:6.2f}x   max |d reward| {diff:.2e} "
-        f"over {ro.shape[0]} steps"
+        f"new/old {edits['new'] / edits['old']:6.2f}x   max |d reward| {diffs['new']:.2e}"
     )
-    return {"edits_per_s": edits, "max_reward_diff": diff}
+    if comp is not None:
+        line += (
+            f"   compiled {edits['compiled']:9.1f}   compiled/old "
+            f"{edits['compiled'] / edits['old']:6.2f}x   max |d reward| {diffs['compiled']:.2e}"
+        )
+    print(line + f" over {ro.shape[0]} steps")
+    return {"edits_per_s": edits, "max_reward_diff": diffs}
 
 
 WALL_KEYS = ("seconds", "wall", "time", "elapsed")
@@ -498,12 +617,15 @@ def _one_side(a, b, path: str = "") -> Iterator[str]:
             yield from _one_side(x, y, f"{path}[*]")
 
 
-def run_stress(old_tree: Path, tmp: Path, repeats: int, extra: list[str]) -> dict:
+def run_stress(old_tree: Path, tmp: Path, repeats: int, extra: list[str], compiled: bool) -> dict:
     print(
         f"\n== marl-edit stress (defaults{' ' + ' '.join(extra) if extra else ''}), "
         f"one subprocess per side, {repeats} interleaved repeat(s)"
     )
     paths = {"old": old_tree, "new": REPO}
+    switch = {"old": {}, "new": {COMPILE_VAR: "off"}}
+    if compiled:
+        paths["compiled"], switch["compiled"] = REPO, {COMPILE_VAR: "on"}
     for k, p in paths.items():
         got = subprocess.run(
             [sys.executable, "-c", "import marl_edit; print(marl_edit.__file__)"],
@@ -525,7 +647,7 @@ def run_stress(old_tree: Path, tmp: Path, repeats: int, extra: list[str]) -> dic
             t0 = time.perf_counter()
             proc = subprocess.run(
                 cmd,
-                env={**os.environ, "PYTHONPATH": str(paths[k])},
+                env={**os.environ, "PYTHONPATH": str(paths[k]), **switch[k]},
                 cwd=tmp,
                 capture_output=True,
                 text=True,
@@ -536,18 +658,23 @@ def run_stress(old_tree: Path, tmp: Path, repeats: int, extra: list[str]) -> dic
             paths_of = {str(out.resolve()): "<out>", str(out): "<out>", str(paths[k]): "<root>"}
             reports[k] = _strip(json.loads((out / "report.json").read_text()), paths_of)
     t = {k: statistics.median(v) for k, v in times.items()}
-    a, b = reports["old"], reports["new"]
-    diff = sorted(set(_differing(a, b)))
-    only = sorted(set(_one_side(a, b)))
-    print(
-        f"wall old {t['old']:.1f} s   new {t['new']:.1f} s   new/old speed "
-        f"{t['old'] / t['new']:.2f}x"
-    )
-    print(
-        f"reports apart from wall times: {'same' if not diff else 'DIFFER at ' + ', '.join(diff)}"
-        f"{'; keys on one side only: ' + ', '.join(only) if only else ''}"
-    )
-    return {"seconds": t, "differ": diff, "one_side": only}
+    out = {"seconds": t}
+    for k in paths:
+        if k == "old":
+            continue
+        a, b = reports["old"], reports[k]
+        diff = sorted(set(_differing(a, b)))
+        only = sorted(set(_one_side(a, b)))
+        print(
+            f"wall old {t['old']:.1f} s   {k} {t[k]:.1f} s   {k}/old speed {t['old'] / t[k]:.2f}x"
+        )
+        print(
+            f"{k} vs old report apart from wall times: "
+            f"{'same' if not diff else 'DIFFER at ' + ', '.join(diff)}"
+            f"{'; keys on one side only: ' + ', '.join(only) if only else ''}"
+        )
+        out[k] = {"differ": diff, "one_side": only}
+    return out
 
 
 # ---------------------------------------------------------------- main
@@ -576,6 +703,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--keep", default=None, help="work in this new folder and keep it")
     ap.add_argument("--json", default=None, help="write the numbers to this file")
+    ap.add_argument(
+        "--compiled",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="also time the new code compiled (sim.compiled; default: on, off with --quick)",
+    )
     args = ap.parse_args(argv)
     skip = {s for s in args.skip.split(",") if s}
     if skip - set(PARTS):
@@ -590,12 +723,14 @@ def main(argv: list[str] | None = None) -> int:
     result: dict = {"base": args.base}
     with workdir(args.keep) as tmp:
         old, new = load_sides(args.base, tmp)
+        use_compiled = args.compiled if args.compiled is not None else not args.quick
+        comp = dataclasses.replace(new, name="compiled", compile="on") if use_compiled else None
         if "ops" not in skip:
-            result["ops"] = run_ops(old, new, ops_b, args.seed, short, long)
+            result["ops"] = run_ops(old, new, ops_b, args.seed, short, long, comp)
         ok = True
         if "rollout" not in skip:
-            rows = run_rollouts(old, new, roll_b, steps, repeats, args.seed)
-            ok = all(r[-1].ok for r in rows)
+            rows = run_rollouts(old, new, roll_b, steps, repeats, args.seed, comp)
+            ok = all(r[4].ok and (r[6] is None or r[6].ok) for r in rows)
             result["rollout"] = [
                 {
                     "batch": b,
@@ -604,20 +739,32 @@ def main(argv: list[str] | None = None) -> int:
                     "new_s": n,
                     "same_flags": a.same_flags,
                     "max_diff": a.max_diff,
+                    "compiled_s": c,
+                    "compiled_same_flags": None if ac is None else ac.same_flags,
+                    "compiled_max_diff": None if ac is None else ac.max_diff,
                 }
-                for b, tr, o, n, a in rows
+                for b, tr, o, n, a, c, ac in rows
             ]
-            worst = max(r[-1].max_diff for r in rows)
-            print(
-                f"equality old vs new: {'OK' if ok else 'MISMATCH'} (flags "
-                f"{'same' if all(r[-1].same_flags for r in rows) else 'differ'}, max |d final "
-                f"AV state| {worst:.2e}, tolerance {TOL:g})"
-            )
+            for k, i in (("new", 4), ("compiled", 6)):
+                agree = [r[i] for r in rows if r[i] is not None]
+                if not agree:
+                    continue
+                worst = max(a.max_diff for a in agree)
+                print(
+                    f"equality old vs {k}: {'OK' if all(a.ok for a in agree) else 'MISMATCH'} "
+                    f"(flags {'same' if all(a.same_flags for a in agree) else 'differ'}, max |d "
+                    f"final AV state| {worst:.2e}, tolerance "
+                    f"{max(a.tol for a in agree):.2g})"
+                )
+            if comp is not None:
+                result["compile"] = comp.stats()
         if "env" not in skip:
-            result["env"] = run_env(old, new, 256, args.env_steps, repeats, args.seed)
+            result["env"] = run_env(old, new, 256, args.env_steps, repeats, args.seed, comp)
         if "stress" not in skip:
             extra = args.stress_args.split()
-            result["stress"] = run_stress(tmp / "tree", tmp, args.stress_repeats, extra)
+            result["stress"] = run_stress(
+                tmp / "tree", tmp, args.stress_repeats, extra, comp is not None
+            )
     result["ok"] = ok
     if args.json:
         Path(args.json).write_text(json.dumps(result, indent=1, default=str))

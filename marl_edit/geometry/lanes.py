@@ -159,8 +159,18 @@ class LaneGeometry:
 _OFFSETS: dict = {}
 
 
+def chunk_starts(n: int, chunk: int):
+    """Start indices of the chunks of ``chunk`` items that cover ``n``: ``(0,)`` when one chunk
+    covers them (in a compiled graph this is a bound on the symbolic size ``n``, where a
+    ``range`` over it would fix ``n`` to its traced value)."""
+    return (0,) if n <= chunk else range(0, n, chunk)
+
+
 def _batch_offsets(B: int, n_lanes: int, device: torch.device) -> torch.Tensor:
-    """Cached row offsets b * L of a flattened [B * L, ...] table. Shape: [B]."""
+    """Cached row offsets b * L of a flattened [B * L, ...] table (made anew inside a compiled
+    graph, where the sizes are symbols and the cache would fix them). Shape: [B]."""
+    if torch.compiler.is_compiling():
+        return torch.arange(0, B * n_lanes, n_lanes, device=device)
     key = (B, n_lanes, device)
     off = _OFFSETS.get(key)
     if off is None:
@@ -284,7 +294,7 @@ def project_points(geom: LaneGeometry, xy: torch.Tensor) -> LaneCoords:
     g = geom.packed[:, :, None]  # [B, L, 1, Q, 9]
     chunk = max(1, MAX_PROJECTIONS // max(1, B * n_lanes * Q))
     out_s, out_lat = [], []
-    for lo in range(0, max(1, xy.shape[1]), chunk):
+    for lo in chunk_starts(xy.shape[1], chunk):
         tc, lat, dist2 = _project_segments(g, xy[:, None, lo : lo + chunk])
         if Q == 1:  # single-segment lanes (straight maps): nothing to choose
             out_s.append(g[..., 0, 6] + tc[..., 0])
@@ -344,7 +354,7 @@ def on_road(geom: LaneGeometry, xy: torch.Tensor, margin: float = 0.0) -> torch.
     lo_s = geom.reach[..., 0, None] - margin
     hi = geom.reach[..., 1, None] + margin
     out = []
-    for lo in range(0, xy.shape[1], chunk):
+    for lo in chunk_starts(xy.shape[1], chunk):
         if uniform:  # constant symmetric strips: the old |lat| <= width / 2 test, exactly
             s, lat = project_many(geom, lanes, xy[:, lo : lo + chunk])  # [B, L, m]
             inside = lat.abs() <= geom.width[..., None] / 2 + margin
@@ -384,7 +394,7 @@ def _boxes_off_road_straight(
     half = torch.where(geom.lane_valid, geom.width / 2 + margin, never)[lane]  # invalid: nothing
     lo_t, hi = (geom.reach[..., 0] - margin)[lane], (geom.reach[..., 1] + margin)[lane]
     out = []
-    for lo in range(0, box.shape[0], chunk):
+    for lo in chunk_starts(box.shape[0], chunk):
         sl = slice(lo, lo + chunk)
         px, py = corner_xy(box[sl][:, None])  # [b, 1, K, 4] each
         dx, dy = px - sx[sl], py - sy[sl]  # [b, L, K, 4]
@@ -412,7 +422,7 @@ def _boxes_off_road_straight_extent(
     length, dl, dr = e[..., 0][lane], e[..., 2][lane], e[..., 4][lane]
     lo_t, hi = (geom.reach[..., 0] - margin)[lane], (geom.reach[..., 1] + margin)[lane]
     out = []
-    for lo in range(0, box.shape[0], chunk):
+    for lo in chunk_starts(box.shape[0], chunk):
         sl = slice(lo, lo + chunk)
         px, py = corner_xy(box[sl][:, None])  # [b, 1, K, 4] each
         dx, dy = px - sx[sl], py - sy[sl]  # [b, L, K, 4]
@@ -470,7 +480,7 @@ def boxes_off_road(
         return _boxes_off_road_straight(geom, flat, margin, step).view(b, *lead)
     geom.uniform  # noqa: B018 - computed once here, kept by the row slices below
     out = []
-    for lo in range(0, b, step):
+    for lo in chunk_starts(b, step):
         sl = slice(lo, lo + step)
         sub = geom.rows(sl)
         corners = box_corners(flat[sl]).reshape(-1, k * 4, 2)
@@ -488,7 +498,7 @@ def project_all(geom: LaneGeometry, xy: torch.Tensor, with_segment: bool = False
     chunk = max(1, MAX_PROJECTIONS // max(1, B * L * Q))
     outs = []
     g = gather_lane(geom.packed, lanes)[:, :, None]  # [B, L, 1, Q, 9]
-    for lo in range(0, xy.shape[1], chunk):
+    for lo in chunk_starts(xy.shape[1], chunk):
         tc, lat, dist2 = _project_segments(g, xy[:, None, lo : lo + chunk])
         seg = dist2.argmin(-1, keepdim=True)
         rows = g.expand(*tc.shape, g.shape[-1]).gather(-2, seg[..., None].expand(*seg.shape, 9))

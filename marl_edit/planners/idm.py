@@ -78,17 +78,34 @@ class IDMPlanner:
         self.desired_speed = torch.where(m, v0, self.desired_speed)
 
     def act(self, obs: Observation) -> torch.Tensor:
+        action, (self.target_lane, _, _) = self.act_with(obs, self.act_state())
+        return action
+
+    def act_state(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(target lane, route, desired speed): what :meth:`act_with` reads
+        (:class:`~marl_edit.sim.compiled.CompilablePlanner`)."""
+        return self.target_lane, self.route, self.desired_speed
+
+    def set_act_state(self, state: tuple[torch.Tensor, torch.Tensor, torch.Tensor]) -> None:
+        self.target_lane, self.route, self.desired_speed = state
+
+    def act_with(
+        self, obs: Observation, state: tuple[torch.Tensor, torch.Tensor, torch.Tensor]
+    ) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+        """:meth:`act` as a function of ``state`` (:meth:`act_state`): (action, next state).
+        No host sync, no branch on a tensor value: what the compiled closed loop traces."""
+        target_lane, route, desired_speed = state
         sc, geom = obs.scenario, obs.geometry
         lane = obs.ego_lane[:, None]
-        current = torch.where(self.target_lane < 0, lane, self.target_lane)
-        state = obs.ego[:, None]
-        xy = state[..., :2]
+        current = torch.where(target_lane < 0, lane, target_lane)
+        ego = obs.ego[:, None]
+        xy = ego[..., :2]
         coords = obs.coords()  # the step's one projection of every agent and region
         index = torch.zeros_like(lane)
         s_t, lat_t = coords.at(current, index)
-        target = C.follow_road(geom, sc.lane_succ, current, xy, self.route, s=s_t)
+        target = C.follow_road(geom, sc.lane_succ, current, xy, route, s=s_t)
         limit = L.gather_lane(sc.lane_speed_limit, lane)[:, 0]
-        v0 = torch.where(limit > 0, torch.minimum(self.desired_speed, limit), self.desired_speed)
+        v0 = torch.where(limit > 0, torch.minimum(desired_speed, limit), desired_speed)
         target_speed = torch.cat([v0[:, None], obs.agent_state[:, 1:, 3]], 1)
         view = idm.with_obstacles(
             idm.TrafficView(
@@ -122,7 +139,6 @@ class IDMPlanner:
         s_t, lat_t = coords.at(target, index)
         accel = idm.idm_step(geom, lane, target, index, view, self.params, coords)
         if not self.allow_reverse:
-            accel = torch.maximum(accel, -state[..., 3].clamp(min=0) / sc.dt)
-        steer = C.steering_control(geom, target, state, coords=(s_t, lat_t))
-        self.target_lane = target
-        return torch.stack([accel[:, 0], steer[:, 0]], -1)
+            accel = torch.maximum(accel, -ego[..., 3].clamp(min=0) / sc.dt)
+        steer = C.steering_control(geom, target, ego, coords=(s_t, lat_t))
+        return torch.stack([accel[:, 0], steer[:, 0]], -1), (target, route, desired_speed)

@@ -154,15 +154,15 @@ def apply_meta_action(
     speed = state[..., 3]
     n = target_speeds.shape[-1]
     cur = speed_to_index(speed, target_speeds)
-    idx = torch.where(action == MetaAction.FASTER, cur + 1, st.speed_index)
-    idx = torch.where(action == MetaAction.SLOWER, cur - 1, idx).clamp(0, n - 1)
-    changed = (action == MetaAction.FASTER) | (action == MetaAction.SLOWER)
+    idx = torch.where(action == int(MetaAction.FASTER), cur + 1, st.speed_index)
+    idx = torch.where(action == int(MetaAction.SLOWER), cur - 1, idx).clamp(0, n - 1)
+    changed = (action == int(MetaAction.FASTER)) | (action == int(MetaAction.SLOWER))
     target_speed = torch.where(changed, target_speeds[idx], st.target_speed)
     side = torch.where(
-        action == MetaAction.LANE_LEFT,
+        action == int(MetaAction.LANE_LEFT),
         L.gather_lane(lane_left, st.target_lane),
         torch.where(
-            action == MetaAction.LANE_RIGHT,
+            action == int(MetaAction.LANE_RIGHT),
             L.gather_lane(lane_right, st.target_lane),
             torch.full_like(st.target_lane, -1),
         ),

@@ -53,6 +53,11 @@ class SimConfig:
     offroad_margin: float = L.OFFROAD_MARGIN
     """How far a box corner may be outside the drivable area before the AV counts as off road
     [m] (the tolerance of ``sim.rules.offroad`` and the risk model's road check)."""
+    compile: str = "auto"
+    """Run the closed loop compiled (:mod:`marl_edit.sim.compiled`): ``"on"``, ``"off"``, or
+    ``"auto"`` (the ``MARL_EDIT_COMPILE`` environment variable where set, else on CUDA only).
+    Read by :func:`~marl_edit.sim.rollout.rollout`; compiled and eager steps agree within
+    float32 rounding."""
 
 
 @dataclasses.dataclass(frozen=True)

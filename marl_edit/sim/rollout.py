@@ -13,8 +13,8 @@ from collections.abc import Sequence
 import torch
 
 from marl_edit.scenario import Scenario
+from marl_edit.sim import compiled, engine, idm
 from marl_edit.sim import controllers as C
-from marl_edit.sim import engine, idm
 from marl_edit.sim.observation import KinematicsConfig
 from marl_edit.sim.planner import Planner
 from marl_edit.sim.traffic import TrafficMode
@@ -102,6 +102,7 @@ def rollout(
     obs_config: KinematicsConfig = KinematicsConfig(),
     idm_params: idm.IDMParams = idm.IDMParams(),
     target_speeds: tuple[float, ...] = C.DEFAULT_TARGET_SPEEDS,
+    compile: str | bool | None = None,
 ) -> Rollout:
     """Drive ``planner`` for ``horizon`` steps (default: to the end of the logged window).
 
@@ -111,25 +112,39 @@ def rollout(
     The loop runs under ``torch.inference_mode()`` (about 15 % faster on CPU than plain eager);
     the planner is called inside it, so a planner that must backpropagate does so elsewhere.
     The returned tensors are ordinary tensors (cloned out of inference mode).
+
+    ``compile``: run the steps compiled (``"on"`` / ``"off"`` / ``"auto"``, a bool; None =
+    ``"auto"``: see :func:`marl_edit.sim.compiled.resolve`): the whole closed loop as one graph
+    for a compilable planner (the IDM planner), ``engine.step`` alone for any other.
     """
-    config = engine.SimConfig(planner.action_kind, obs_config, idm_params, target_speeds)
+    config = engine.SimConfig(
+        planner.action_kind, obs_config, idm_params, target_speeds, compile=compiled.mode(compile)
+    )
     with torch.inference_mode():
         out = _rollout(scenario, planner, horizon, traffic, reactive, config)
     return Rollout(**{f.name: getattr(out, f.name).clone() for f in dataclasses.fields(out)})
 
 
 def _rollout(scenario, planner, horizon, traffic, reactive, config) -> Rollout:
+    use = compiled.resolve(config.compile, scenario.agent_xy.device)
+    rows = scenario.batch_size
+    if use and isinstance(planner, compiled.CompilablePlanner):
+        scenario, rows = compiled.pad_for_graph(scenario)
+        if isinstance(reactive, torch.Tensor) and reactive.shape[0] < scenario.batch_size:
+            reactive = reactive[[i % rows for i in range(scenario.batch_size)]]
     state = engine.reset(scenario, config, traffic=traffic, reactive=reactive, horizon=horizon)
+    if use:
+        state = compiled.prepare(state)
     planner.reset(state.scenario, state.geometry)
+    advance = compiled.stepper(planner, use, state.agent_state.device)
     agents, valid, steps = [state.agent_state], [state.agent_valid], []
     for _ in range(state.horizon):
-        state, info = engine.step(state, planner.act(engine.observe(state)))
+        state, info = advance(state)
         agents.append(state.agent_state)
         valid.append(state.agent_valid)
         steps.append(info)
-    return stack_rollout(
-        agents, valid, steps, state, invalid=planner_invalid(planner, state.first_collision)
-    )
+    invalid = planner_invalid(planner, state.first_collision)[:rows]
+    return stack_rollout(agents, valid, steps, state, rows=slice(0, rows), invalid=invalid)
 
 
 def stack_rollout(
