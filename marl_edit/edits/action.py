@@ -16,14 +16,17 @@ and agent slots are valid now) is part of the observation: :func:`action_mask`.
 from __future__ import annotations
 
 import dataclasses
+from typing import TYPE_CHECKING
 
-import gymnasium as gym
 import numpy as np
 import torch
 
 from marl_edit.edits import add_agent, perturb, reconfigure, terminate, undrivable
 from marl_edit.edits.base import AV, Op, occupied
 from marl_edit.scenario import AgentType, Scenario
+
+if TYPE_CHECKING:
+    import gymnasium as gym
 
 OP_MODULES = {
     Op.PERTURB: perturb,
@@ -78,6 +81,8 @@ def to_flat(action: HybridAction) -> torch.Tensor:
 
 def gym_space(num_agents: int) -> gym.spaces.Dict:
     """The AEC env's action space for N agent slots (P = :data:`NUM_PARAMS`)."""
+    import gymnasium as gym  # the AEC view's only: the editing core does without it
+
     return gym.spaces.Dict(
         {
             "meta": gym.spaces.Discrete(NUM_OPS),

@@ -80,7 +80,7 @@ def _highway_pool(cfg: EnvConfig, kind: PoolKind) -> Scenario:
     traffic = highway.TrafficConfig()  # the default: shares the generation cache
     if traffic.n_agents > cfg.max_agents:
         traffic = dataclasses.replace(traffic, n_agents=cfg.max_agents)
-    return highway.generate(
+    return highway.generate(  # a cached pool is read back without importing highway-env
         kind.value,
         cfg.pool_size,
         cfg.pool_seed,

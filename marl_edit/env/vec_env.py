@@ -66,6 +66,7 @@ from marl_edit.errors import InputError
 from marl_edit.models.polylines import OBSERVATION_KEYS
 from marl_edit.record.episode import rollout_row
 from marl_edit.record.policy import RecordingPolicy
+from marl_edit.scenario import Scenario
 from marl_edit.sim.planner import Planner
 
 POLICY_KEYS = OBSERVATION_KEYS
@@ -124,6 +125,8 @@ class EditorVecEnv(VecEnv):
         self.last_result: StepResult | None = None
         """The core's :class:`~marl_edit.env.core.StepResult` of the last step (every term, the
         finished rows' final scenarios and edit logs); None before the first step."""
+        self._scenes = _SceneHistory(core) if self.recorder is not None else None
+        """The scenes of the running episodes, for the recordings (None: nothing recorded)."""
 
     @property
     def episode_length_buf(self) -> torch.Tensor:
@@ -152,6 +155,8 @@ class EditorVecEnv(VecEnv):
     def reset(self, seed: int | None = None) -> TensorDict:
         """Start B new episodes (:meth:`EditorCore.reset`); returns :meth:`get_observations`."""
         self.core.reset(seed)
+        if self._scenes is not None:
+            self._scenes.restart()
         return self.get_observations()
 
     def get_observations(self) -> TensorDict:
@@ -176,6 +181,8 @@ class EditorVecEnv(VecEnv):
                 f"got {tuple(actions.shape)}"
             )
         action = from_flat(actions.to(self.device), self.cfg.max_agents)
+        if self._scenes is not None:
+            self._scenes.before_step()
         res = self.core.step(action)
         self.last_result = res
         self._record(res)
@@ -192,17 +199,24 @@ class EditorVecEnv(VecEnv):
             for k, b in enumerate(rows):
                 index = int(res.base_index[b])
                 drive = None if res.final_rollout is None else rollout_row(res.final_rollout, k)
+                final = res.final_scenario.index([k])
+                collided = None if drive is None else bool(drive.collided[0])
+                scenes = None
+                if self.recorder.policy.should_record(self.episodes_finished + k, collided):
+                    scenes = self._scenes.of_row(b, final)
                 path = self.recorder.finished(
                     self.episodes_finished + k,
                     pool.scenarios.index([index]),
                     res.finished_logs[b],
                     base_index=index,
-                    final=res.final_scenario.index([k]),
+                    final=final,
                     drive=drive,
                     meta={"seed": str(int(res.seed[b]) >> EDIT_INDEX_BITS), "row": str(b)},
+                    scenes=scenes,
                 )
                 if path is not None:
                     self.last_recordings[b] = path
+            self._scenes.after_step(rows)
         self.episodes_finished += len(rows)
 
     def log_of(self, res: StepResult, meta: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -243,3 +257,51 @@ class EditorVecEnv(VecEnv):
                 )
                 log["episode/invalid"] = res.invalid[done].to(torch.float32).mean()
         return log
+
+
+class _SceneHistory:
+    """The scenes each running episode of ``core`` went through (its base, then the scene after
+    each edit), so a recording gets them as the episode made them instead of replaying its edit
+    log (:func:`~marl_edit.record.episode.write_episode` with ``scenes``; the same tensors: the
+    edits are batch invariant, ``marl_edit.edits.log``). Holds the core's batched scenario before
+    each step since the oldest running episode began (the core never writes one in place).
+
+    Where the core's scenario changed outside :meth:`EditorVecEnv.step` / ``reset`` (the core
+    driven directly), the history no longer knows the episodes: :meth:`of_row` answers None
+    (the recording replays the log) until the next reset."""
+
+    def __init__(self, core: EditorCore):
+        self.core = core
+        self.restart()
+
+    def restart(self) -> None:
+        """Every row starts an episode now (after the core's reset)."""
+        self.batches: list = []  # the core's scenario before step first + i
+        self.first = 0
+        self.began = [0] * self.core.num_envs  # the step each row's episode began at
+        self.seen = self.core.scenario
+        self.known = True
+
+    def before_step(self) -> None:
+        sc = self.core.scenario
+        if sc is not self.seen:
+            self.known = False
+        self.batches.append(sc)
+
+    def of_row(self, b: int, final: Scenario) -> list[Scenario] | None:
+        """Row ``b``'s scenes (B = 1 each), its final scenario last; None if unknown."""
+        if not self.known:
+            return None
+        start = self.began[b] - self.first
+        return [sc.index([b]) for sc in self.batches[start:]] + [final]
+
+    def after_step(self, finished: list[int]) -> None:
+        """Rows ``finished`` start new episodes at the next step; drop what no row needs."""
+        now = self.first + len(self.batches)
+        for b in finished:
+            self.began[b] = now
+        drop = min(self.began) - self.first
+        if drop > 0:
+            del self.batches[:drop]
+            self.first += drop
+        self.seen = self.core.scenario

@@ -229,16 +229,19 @@ def realism(base, finals, undrivable=None) -> dict:
     breaking each rule at least once) of both. ``undrivable``: the env's
     :class:`~marl_edit.edits.undrivable.UndrivableConfig`, whose gates are the region rules
     (its limits, and whether the traffic reacts to regions); None: the defaults, replay."""
-    from marl_edit.metrics import fit_motion_edges, motion_jsd, rule_violation_rate
+    from marl_edit.geometry.motion import smoothed_motion
+    from marl_edit.metrics import rule_violation_rate
+    from marl_edit.metrics.histogram import motion_edges_of, motion_jsd_of
 
     out: dict = {"jsd": None, "rule_violations": None}
     if finals is None:
         return out
     bxy, bvalid = vehicle_tracks(base)
     fxy, fvalid = vehicle_tracks(finals)
-    try:
-        edges = fit_motion_edges(bxy, bvalid, base.dt, fitted_on="stress base scenarios")
-        jsd = motion_jsd(bxy, bvalid, fxy, fvalid, base.dt, edges)
+    try:  # motion_jsd on edges fitted on the bases, the bases' motion smoothed once
+        kin = smoothed_motion(bxy, bvalid, base.dt)
+        edges = motion_edges_of(kin, fitted_on="stress base scenarios")
+        jsd = motion_jsd_of(kin, smoothed_motion(fxy, fvalid, base.dt), edges)
         out["jsd"] = {k: round(v, 6) for k, v in jsd.items()}
     except ValueError as e:  # too few valid samples (tiny pools)
         out["jsd_error"] = str(e)

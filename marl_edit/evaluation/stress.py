@@ -32,6 +32,7 @@ editor's own pool). Objects run in this process only (``workers`` 1, no Ray).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import sys
 import time
@@ -45,6 +46,11 @@ from marl_edit.record.policy import RecordingPolicy
 
 RANDOM = "random"
 """``editor`` value: a uniform-random editor (the baseline at the same rollout budget)."""
+LOCAL_THREADS = 1
+"""torch intra-op threads of the phases run in this process when ``threads`` is 0. The
+batches are small (``num_envs`` rows, tensors of a few thousand elements): extra threads only
+wake and spin. The default stress (128 episodes) on a 2-core machine shared with other jobs:
+67-75 s wall with torch's 2 threads, 21-22 s with 1, the same report (2026-12-24)."""
 FORMAT = "marl-edit stress report"
 VERSION = 2
 """Of :meth:`StressResult.to_json` (version 1: the report before it had a header)."""
@@ -202,7 +208,9 @@ class StressRun:
     ``random``; ``episodes`` stressed episodes (cut to what ``budget`` planner rollouts leave,
     the base drives counted) in chunks of ``num_envs``, on ``workers`` local processes or Ray
     (``ray``: ``local`` or a cluster address); ``pool_size`` / ``pool_seed``: the pool's (None:
-    the editor's); ``greedy``: the policy's mode; ``threads``: torch threads (0: as is);
+    the editor's); ``greedy``: the policy's mode; ``threads``: torch threads (0: automatic:
+    :data:`LOCAL_THREADS` while this process drives, edits and measures, torch's count
+    restored after each phase; a worker's share of torch's count);
     ``record``: which episodes are recorded (default none; the bytes reach ``on_episode``);
     ``worst``: the worst scenarios listed."""
 
@@ -255,16 +263,17 @@ class StressRun:
 
             planner, _ = resolve(planner, device)  # a plug-in object behind the checks, once
         # the probe: the pool, its traffic and the planner as the chunks will see them
-        self.env, _, self.ck, self.spec = editor_env(
-            self.checkpoint,
-            scenarios=scenarios,
-            num_envs=1,
-            seed=seed,
-            device=device,
-            planner=planner,
-            pool_size=pool_size,
-            pool_seed=pool_seed,
-        )
+        with self.local_threads():
+            self.env, _, self.ck, self.spec = editor_env(
+                self.checkpoint,
+                scenarios=scenarios,
+                num_envs=1,
+                seed=seed,
+                device=device,
+                planner=planner,
+                pool_size=pool_size,
+                pool_seed=pool_seed,
+            )
         self.planner = planner if not isinstance(planner, str) else None
         """The planner object every chunk shares (None: each builds one from the spec)."""
         self.base: list[dict] = []
@@ -284,6 +293,11 @@ class StressRun:
         """A context in which the run's Ray cluster (if any) is up."""
         return Cluster(self.ray_module, self.ray, self.workers)
 
+    def local_threads(self):
+        """A context in which torch uses :data:`LOCAL_THREADS` intra-op threads (``threads``
+        0; a given count was set once, for the whole process)."""
+        return torch_threads(0 if self.threads else LOCAL_THREADS)
+
     def drive_bases(self) -> None:
         """The planner's unedited drive of every base scenario of the pool."""
         from marl_edit.evaluation.measure import base_drives
@@ -291,7 +305,8 @@ class StressRun:
 
         t = time.perf_counter()
         planner = self.planner if self.planner is not None else resolve(self.spec, self.device)[0]
-        self.base = base_drives(self.env.core.pool, planner, self.env.core.traffic)
+        with self.local_threads():
+            self.base = base_drives(self.env.core.pool, planner, self.env.core.traffic)
         self.rollouts["base"] = len(self.base)
         self.seconds["base"] = round(time.perf_counter() - t, 2)
 
@@ -354,20 +369,22 @@ class StressRun:
         bar = tqdm(
             total=self.planned, desc="stress", unit="ep", file=sys.stderr, disable=not progress
         )
+        here = self.ray_module is None and self.workers == 1
         try:
-            if self.ray_module is not None:
-                events = on_ray(self.ray_module, _chunk_events, tasks)
-            elif self.workers > 1:
-                events = on_processes(self.workers, _chunk_events, tasks)
-            else:
-                events = (e for task in tasks for e in iter_chunk(task))
-            for kind, value in events:
-                if kind == "rollouts":
-                    self.rollouts["stressed"] += int(value)
+            with self.local_threads() if here else contextlib.nullcontext():
+                if self.ray_module is not None:
+                    events = on_ray(self.ray_module, _chunk_events, tasks)
+                elif self.workers > 1:
+                    events = on_processes(self.workers, _chunk_events, tasks)
                 else:
-                    self._consume(value, on_episode)
-                    bar.update(1)
-                self.seconds["stressed"] = round(time.perf_counter() - t, 2)
+                    events = (e for task in tasks for e in iter_chunk(task))
+                for kind, value in events:
+                    if kind == "rollouts":
+                        self.rollouts["stressed"] += int(value)
+                    else:
+                        self._consume(value, on_episode)
+                        bar.update(1)
+                    self.seconds["stressed"] = round(time.perf_counter() - t, 2)
         finally:
             bar.close()
             self.seconds["stressed"] = round(time.perf_counter() - t, 2)
@@ -386,6 +403,10 @@ class StressRun:
 
     # ------------------------------------------------------------------------- result
     def result(self) -> StressResult:
+        with self.local_threads():
+            return self._result()
+
+    def _result(self) -> StressResult:
         from marl_edit.evaluation.measure import contacts, failure_breakdown, realism
         from marl_edit.scenario import Scenario
         from marl_edit.search.editors import checkpoint_path
@@ -465,6 +486,22 @@ def _threads() -> int:
     import torch
 
     return torch.get_num_threads()
+
+
+@contextlib.contextmanager
+def torch_threads(n: int):
+    """torch's intra-op thread count set to ``n`` inside (0: left as it is), restored after."""
+    import torch
+
+    old = torch.get_num_threads()
+    if not n or n == old:
+        yield
+        return
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
 
 
 def iter_chunk(task: dict):

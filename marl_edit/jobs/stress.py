@@ -107,7 +107,9 @@ class Config:
     """Run the chunks as Ray tasks: ``local`` starts a local cluster of ``workers`` CPUs, an
     address (``host:6379``, ``ray://host:10001``) joins a running one (``marl-edit[ray]``)."""
     threads: int = 0
-    """torch CPU threads per process (0: torch's default here; its share per worker)."""
+    """torch CPU threads per process (0: automatic: one in this process while it drives, edits
+    and measures (:data:`~marl_edit.evaluation.stress.LOCAL_THREADS`: the batches are small),
+    a worker's share of torch's count)."""
     worst: int = 5
     """Worst scenarios listed in the report."""
     device: str = "cpu"

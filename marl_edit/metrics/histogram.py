@@ -25,7 +25,7 @@ import torch
 
 from marl_edit.errors import MarlEditError
 from marl_edit.files import atomic_text, check_header
-from marl_edit.geometry.motion import QUANTITIES, smoothed_motion
+from marl_edit.geometry.motion import QUANTITIES, Motion, smoothed_motion
 from marl_edit.metrics.registry import register
 
 N_BINS = 50
@@ -254,7 +254,24 @@ def fit_motion_edges(
     fitted_on: str = "",
 ) -> HistogramEdges:
     """Edges for speed/accel/jerk from (training) tracks xy [..., T, 2], valid [..., T]."""
-    kin = smoothed_motion(xy, valid, dt)
+    return motion_edges_of(
+        smoothed_motion(xy, valid, dt),
+        n_bins=n_bins,
+        quantile_range=quantile_range,
+        fitted_on=fitted_on,
+    )
+
+
+def motion_edges_of(
+    kin: Motion,
+    *,
+    n_bins: int = N_BINS,
+    quantile_range: tuple[float, float] = QUANTILE_RANGE,
+    fitted_on: str = "",
+) -> HistogramEdges:
+    """:func:`fit_motion_edges` of tracks' smoothed motion ``kin``
+    (:func:`~marl_edit.geometry.motion.smoothed_motion`, computed once by a caller that also
+    wants their histograms)."""
     edges = {}
     for name in QUANTITIES:
         v, m = kin.get(name)
@@ -275,7 +292,11 @@ def motion_histograms(
     xy [..., T, 2], valid [..., T]; select the agents to include (e.g. drop static ones) before the
     call. Returns name -> probs [K_name]. Raises ValueError naming a quantity with no valid sample.
     """
-    kin = smoothed_motion(xy, valid, dt)
+    return motion_histograms_of(smoothed_motion(xy, valid, dt), edges)
+
+
+def motion_histograms_of(kin: Motion, edges: HistogramEdges) -> dict[str, torch.Tensor]:
+    """:func:`motion_histograms` of tracks' smoothed motion ``kin``."""
     out = {}
     for name in QUANTITIES:
         v, m = kin.get(name)
@@ -301,6 +322,13 @@ def motion_jsd(
 
     Returns {"speed": ..., "accel": ..., "jerk": ...}, each in [0, 1].
     """
-    p = motion_histograms(real_xy, real_valid, dt, edges)
-    q = motion_histograms(gen_xy, gen_valid, dt, edges)
+    return motion_jsd_of(
+        smoothed_motion(real_xy, real_valid, dt), smoothed_motion(gen_xy, gen_valid, dt), edges
+    )
+
+
+def motion_jsd_of(real: Motion, gen: Motion, edges: HistogramEdges) -> dict[str, float]:
+    """:func:`motion_jsd` of the real and generated tracks' smoothed motion."""
+    p = motion_histograms_of(real, edges)
+    q = motion_histograms_of(gen, edges)
     return {name: float(js_divergence(p[name], q[name])) for name in QUANTITIES}

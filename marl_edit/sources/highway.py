@@ -435,7 +435,8 @@ def generate(
     ``cache_dir`` reuses (or writes) ``<world>-<key>.scn.safetensors`` there.
     ``progress(done, total)`` is called after each scenario if given.
     """
-    _env_class(world)  # fail fast on unknown world names
+    if world not in WORLDS:  # fail fast on unknown world names (before importing highway-env)
+        raise HighwayError(f"unknown world {world!r}; known worlds: {', '.join(WORLDS)}")
     for name, v, low in (("n", n, 1), ("seed", seed, 0), ("workers", workers, 1)):
         check_int(f"generate: {name}", v, low, HighwayError)
     cache_path = None
@@ -449,7 +450,8 @@ def generate(
             out = load(cache_path, device=device).to(dtype=dtype)
             if progress is not None:
                 progress(n, n)
-            return out
+            return out  # a cache hit imports no highway-env (seconds of imports)
+    _env_class(world)
     children = np.random.SeedSequence(seed).spawn(n)
     jobs = [(world, int(c.generate_state(1)[0]), config) for c in children]
     if workers > 1 and n > 1:
