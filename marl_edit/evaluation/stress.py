@@ -43,6 +43,7 @@ from marl_edit.config import ConfigError
 from marl_edit.evaluation.executors import Cluster, on_processes, on_ray, ray_module
 from marl_edit.evaluation.stats import DriveRates, median, share
 from marl_edit.record.policy import RecordingPolicy
+from marl_edit.sim import compiled
 
 RANDOM = "random"
 """``editor`` value: a uniform-random editor (the baseline at the same rollout budget)."""
@@ -469,7 +470,11 @@ class StressRun:
                 "ray": self.ray,
                 "chunks": len(plan_chunks(self.planned, self.num_envs)) if self.planned else 0,
             },
-            seconds={**self.seconds, "total": round(time.perf_counter() - self.t0, 2)},
+            seconds={
+                **self.seconds,
+                "compile": compiled.STATS.as_dict()["seconds"],  # this process's, within total
+                "total": round(time.perf_counter() - self.t0, 2),
+            },
             finals=finals,
         )
 

@@ -198,7 +198,9 @@ def markdown(s: dict) -> str:
             else f"{s['scale_out']['workers']} process(es)"
         ),
         f"- wall time [s]: {sec['total']} (base {sec['base']}, fine-tuning {sec['finetune']}, "
-        f"stressed {sec['stressed']})",
+        f"stressed {sec['stressed']}"
+        + (f"; compiling the simulator step {sec['compile']}" if sec.get("compile") else "")
+        + ")",
         f"- suite: {s['suite_scenarios']} scenarios in `suite/` (`marl-edit replay {s['out']}`); "
         f"{len(s['recordings'])} recordings",
         "",
@@ -298,7 +300,12 @@ def report(s: dict) -> str:
     return "\n".join(
         [
             f"stress: {s['planner']} on {s['pool']}, {s['episodes']} episodes"
-            f"{' (interrupted)' if s['interrupted'] else ''}, {s['seconds']['total']} s",
+            f"{' (interrupted)' if s['interrupted'] else ''}, {s['seconds']['total']} s"
+            + (
+                f" ({s['seconds']['compile']} s compiling the simulator step)"
+                if s["seconds"].get("compile")
+                else ""
+            ),
             f"  stressed: collision {_fmt_rate(st, 'collision')}, at fault "
             f"{_fmt_rate(st, 'at_fault')}; {s['invalid_episodes']} invalid episodes left out",
             f"  base ({b['drives']} scenarios): collision {_fmt_rate(b, 'collision')}, at fault "

@@ -44,17 +44,21 @@ def test_api_equals_the_job_on_the_same_seed(tmp_path):
     from marl_edit.jobs import stress
     from marl_edit.record.policy import RecordMode
 
+    # 8 bases, not the editor's 64: the base drives are run once per base by both sides; the
+    # agreement checked does not depend on how many there are
     job = stress.run(
         stress.Config(
             episodes=8,
             num_envs=4,
             seed=3,
+            pool_size=8,
             out=str(tmp_path / "s"),
             quiet=True,
             recording=stress.RecordConfig(mode=RecordMode.OFF),
         )
     )
-    api = stress_test("idm", episodes=8, num_envs=4, seed=3).to_json()
+    assert job["pool_size"] == 8
+    api = stress_test("idm", episodes=8, num_envs=4, seed=3, pool_size=8).to_json()
     for key in ("stressed", "base", "failures", "realism", "operations", "planner_rollouts"):
         assert api[key] == job[key], key
     strip = ("suite", "recording")
