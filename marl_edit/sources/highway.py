@@ -411,6 +411,13 @@ def cache_key(world: str, n: int, seed: int, config: TrafficConfig) -> str:
     return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
 
 
+def _scene_files(cache_dir: Path, world: str, n: int, seed: int, config: TrafficConfig):
+    """Where the ``n`` scenes of a generation request are cached one by one: ``scenes/`` of
+    ``cache_dir``, named by world, the request's key without ``n``, and the scene's index."""
+    family = cache_key(world, 0, seed, config)
+    return [cache_dir / "scenes" / f"{world}-{family}-{i:05d}.scn.safetensors" for i in range(n)]
+
+
 def default_cache_dir() -> Path:
     """``$MARL_EDIT_CACHE`` or ``~/.cache/marl-edit``."""
     return Path(os.environ.get("MARL_EDIT_CACHE", Path.home() / ".cache" / "marl-edit"))
@@ -451,30 +458,50 @@ def generate(
             if progress is not None:
                 progress(n, n)
             return out  # a cache hit imports no highway-env (seconds of imports)
-    _env_class(world)
+    # Scene i depends on (world, seed, i, config) alone (the i-th child seed does not depend on
+    # n): each is cached on its own too, so a pool reuses the scenes of any other pool of the
+    # same world, seed and config (the first 16 scenes of a 64-scene pool are the 16-scene one).
+    scene_files = _scene_files(Path(cache_dir), world, n, seed, config) if cache_dir else None
+    scenes: dict[int, Scenario] = {}
+    if scene_files is not None:
+        from marl_edit.scenario import load
+
+        scenes = {i: load(f) for i, f in enumerate(scene_files) if f.is_file()}
     children = np.random.SeedSequence(seed).spawn(n)
-    jobs = [(world, int(c.generate_state(1)[0]), config) for c in children]
-    if workers > 1 and n > 1:
+    todo = [i for i in range(n) if i not in scenes]
+    jobs = [(world, int(children[i].generate_state(1)[0]), config) for i in todo]
+    if jobs:
+        _env_class(world)
+    done = len(scenes)
+    if progress is not None and done:
+        progress(done, n)
+    if workers > 1 and len(jobs) > 1:
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor
 
-        with ProcessPoolExecutor(min(workers, n), mp_context=mp.get_context("spawn")) as pool:
+        chunk = max(1, len(jobs) // (4 * workers))
+        with ProcessPoolExecutor(
+            min(workers, len(jobs)), mp_context=mp.get_context("spawn")
+        ) as pool:
             results = []
-            for arrays in pool.map(_record_job, jobs, chunksize=max(1, n // (4 * workers))):
+            for arrays in pool.map(_record_job, jobs, chunksize=chunk):
                 results.append(arrays)
                 if progress is not None:
-                    progress(len(results), n)
+                    progress(done + len(results), n)
     else:
         results = []
         for job in jobs:
             results.append(_record_job(job))
             if progress is not None:
-                progress(len(results), n)
+                progress(done + len(results), n)
     # Built and cached in float64 so that a cache hit equals a fresh call for every dtype.
-    scenarios = [
-        _to_scenario(a, f"highway-env:{world}:seed={seed}:{i}", torch.float64, "cpu")
-        for i, a in enumerate(results)
-    ]
+    for i, a in zip(todo, results, strict=True):
+        scenes[i] = _to_scenario(a, f"highway-env:{world}:seed={seed}:{i}", torch.float64, "cpu")
+        if scene_files is not None:
+            from marl_edit.scenario import save
+
+            save(scenes[i], scene_files[i])
+    scenarios = [scenes[i] for i in range(n)]
     out = Scenario.stack(scenarios).pad(agents=config.n_agents).validate()
     if cache_path is not None:
         from marl_edit.scenario import save

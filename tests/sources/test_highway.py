@@ -274,7 +274,7 @@ def test_traffic_config_is_frozen():
 def test_cache_writes_a_file_and_hits_it(tmp_path, monkeypatch):
     first = generate("merge", 1, 5, cache_dir=tmp_path)
     path = tmp_path / f"merge-{cache_key('merge', 1, 5, CFG)}.scn.safetensors"
-    assert sorted(p.name for p in tmp_path.iterdir()) == [path.name]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [path.name, "scenes"]
 
     def no_recording(*args, **kwargs):
         raise AssertionError("cache miss: record() was called")
@@ -292,6 +292,32 @@ def test_cache_writes_a_file_and_hits_it(tmp_path, monkeypatch):
     monkeypatch.setattr(highway, "record", no_recording)
     with pytest.raises(AssertionError, match="cache miss"):
         generate("merge", 1, 6, cache_dir=tmp_path)
+
+
+def test_a_pool_reuses_the_cached_scenes_of_another_pool_of_its_seed(tmp_path, monkeypatch):
+    """Scene i depends on (world, seed, i, config), not on the pool size: a 2-scene pool is
+    read from a 3-scene pool's scenes without recording, bit for bit a fresh build; a 4-scene
+    pool records only its fourth scene; another seed shares nothing."""
+    three = generate("merge", 3, 7, cache_dir=tmp_path, dtype=torch.float64)
+    recorded = []
+    real = highway.record
+
+    def counted(world, seed, cfg):
+        recorded.append(seed)
+        return real(world, seed, cfg)
+
+    monkeypatch.setattr(highway, "record", counted)
+    two = generate("merge", 2, 7, cache_dir=tmp_path, dtype=torch.float64)
+    assert recorded == []
+    assert_same(two, three.index([0, 1]))
+    four = generate("merge", 4, 7, cache_dir=tmp_path, dtype=torch.float64)
+    assert len(recorded) == 1
+    monkeypatch.undo()
+    assert_same(two, generate("merge", 2, 7, dtype=torch.float64))
+    assert_same(four, generate("merge", 4, 7, dtype=torch.float64))
+    monkeypatch.setattr(highway, "record", counted)
+    generate("merge", 1, 8, cache_dir=tmp_path)
+    assert len(recorded) == 2
 
 
 def test_cache_key_depends_on_every_input():
