@@ -200,6 +200,9 @@ def _compiled(fn: Callable, device: torch.device | str = "cpu") -> Callable:
         # No duck sizing: sizes that happen to be equal (3 scenes, 3 lanes) get symbols of
         # their own, so the next batch does not recompile on a coincidence.
         torch.fx.experimental._config.use_duck_shape = False
+        # Floats (dt, IDM parameters, bounds) are constants of the graph, not 0-d tensors made
+        # anew on every call (24 of them per step, about a tenth of a small step's time).
+        config.specialize_float = True
         mode = "reduce-overhead" if cuda else None
         _COMPILED[key] = torch.compile(fn, dynamic=True, backend=BACKEND, mode=mode)
     return _COMPILED[key]
