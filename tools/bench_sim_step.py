@@ -361,7 +361,7 @@ def compiled_ops(side: Side, sc, traffic: str, short: int, long: int) -> dict:
         events = _profiled(run)
         counts[n] = {
             "all": sum(e[0].startswith("aten::") for e in events),
-            "graphs": sum("CompiledFxGraph" in e[0] for e in events),
+            "graphs": sum(e[0].startswith("Torch-Compiled Region") for e in events),
         }
     res = {k: (counts[long][k] - counts[short][k]) / per for k in ("all", "graphs")}
     res["top"] = res["all"]
