@@ -19,16 +19,17 @@ periodic decisions are masks on the step counter inside the graph rather than ho
 (the same results: an aligned batch decides on the same steps either way). Tensors are made
 contiguous once per drive (:func:`prepare`) so that strides never trigger a recompile.
 
-Compiled and eager steps agree within float32 rounding (fused kernels reorder a few sums:
-about 2e-6 m after 50 steps, measured by ``tools/bench_sim_step.py``); collision flags, the
-first collision step and the party hit are the same in every case it checks.
+Compiled and eager steps agree within float32 rounding (fused kernels reorder a few sums: at
+most one or two float32 spacings of a position, 3.05e-5 m at 256-512 m, over the golden
+rollouts compared; a neural planner amplifies it); collision and off-road flags, the first
+collision step and the party hit are the same in every case compared.
 
 The switch: :func:`resolve` reads ``SimConfig.compile`` (``"auto"``, ``"on"``, ``"off"``), then
 the environment variable ``MARL_EDIT_COMPILE`` where the config says ``"auto"``; ``"auto"`` is
-on where a GPU runs the step (CUDA graphs) and off on CPU (the measured trade-off: compiling
-costs 60-140 s on a cold inductor cache and 6-10 s on a warm one, more than the default stress
-test's rollouts take; see the README's speed section). Time spent compiling is counted in
-:data:`STATS` (graphs, seconds) and reported by the jobs.
+on where a GPU runs the step (CUDA graphs) and off on CPU (the trade-off measured on a 2-core
+CPU: one graph costs 1-5 minutes to compile on a cold inductor cache and about 15 s on a warm
+one, for rollouts about 2-3x faster; see the README's benchmarks). Time spent compiling is
+counted in :data:`STATS` (graphs, seconds) and reported by the stress job.
 """
 
 from __future__ import annotations
