@@ -51,7 +51,8 @@ LOCAL_THREADS = 1
 """torch intra-op threads of the phases run in this process when ``threads`` is 0. The
 batches are small (``num_envs`` rows, tensors of a few thousand elements): extra threads only
 wake and spin. The default stress (128 episodes) on a 2-core machine shared with other jobs:
-67-75 s wall with torch's 2 threads, 21-22 s with 1, the same report (2026-12-24)."""
+67-75 s wall with torch's 2 threads, 21-22 s with 1, the same report; on the same machine idle,
+12.2 s (cf69010, 2 threads) against 10.9 s (2026-12-24, ``tools/bench_sim_step.py``)."""
 FORMAT = "marl-edit stress report"
 VERSION = 2
 """Of :meth:`StressResult.to_json` (version 1: the report before it had a header)."""
