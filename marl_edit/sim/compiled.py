@@ -96,52 +96,54 @@ def mode(value: str | bool | None) -> str:
     return value
 
 
-def resolve(mode: str | bool | None, device: torch.device | str = "cpu") -> bool:
-    """Whether to compile: ``mode`` (``"on"`` / ``"off"`` / ``"auto"``, a bool, None = auto);
-    ``"auto"`` defers to ``MARL_EDIT_COMPILE`` when set, else compiles on CUDA only."""
-    if isinstance(mode, bool):
-        return mode
-    mode = "auto" if mode is None else str(mode)
-    if mode not in MODES:
-        raise InputError(f"sim: compile must be one of {', '.join(MODES)}, got {mode!r}")
-    if mode == "auto":
+def resolve(value: str | bool | None, device: torch.device | str = "cpu") -> bool:
+    """Whether to compile: ``value`` as :func:`mode` reads it; ``"auto"`` defers to
+    ``MARL_EDIT_COMPILE`` when set, else compiles on CUDA only."""
+    name = mode(value)
+    if name == "auto":
         env = os.environ.get(ENV_VAR, "").strip().lower()
-        if env:
-            if env not in MODES:
-                raise InputError(
-                    f"environment variable {ENV_VAR}: must be one of {', '.join(MODES)}, "
-                    f"got {env!r}"
-                )
-            mode = env
-    if mode == "auto":
+        if env and env not in MODES:
+            raise InputError(
+                f"environment variable {ENV_VAR}: must be one of {', '.join(MODES)}, got {env!r}"
+            )
+        name = env or "auto"
+    if name == "auto":
         return torch.device(device).type == "cuda"
-    return mode == "on"
+    return name == "on"
 
 
-def _dense(x):
-    """``x`` with every tensor contiguous at offset 0 and, under ``torch.inference_mode``, an
-    inference tensor (dataclasses of tensors recursively; the rest as is): strides, offsets and
-    dispatch keys are guarded, so a tensor made elsewhere would recompile the graph."""
+def _map(x, fn: Callable, given=None):
+    """``x`` with ``fn`` applied to every tensor that is not the same object as in ``given``
+    (tensors, tuples and dataclasses of them, recursively; cached properties such as
+    ``LaneGeometry.uniform`` kept); ``x`` itself where nothing changes."""
     if isinstance(x, torch.Tensor):
-        if x.storage_offset() or (torch.is_inference_mode_enabled() and not x.is_inference()):
-            return x.clone()  # no offset; an inference tensor like the step's own outputs
-        return x.contiguous()
+        return x if x is given else fn(x)
+    if isinstance(x, tuple):
+        out = tuple(_map(v, fn) for v in x)
+        return x if all(a is b for a, b in zip(out, x, strict=True)) else out
     if dataclasses.is_dataclass(x) and not isinstance(x, type):
+        names = [f.name for f in dataclasses.fields(x)]
         changes = {}
-        for f in dataclasses.fields(x):
-            v = getattr(x, f.name)
-            w = _dense(v)
+        for n in names:
+            v = getattr(x, n)
+            w = _map(v, fn, getattr(given, n, None))
             if w is not v:
-                changes[f.name] = w
+                changes[n] = w
         if not changes:
             return x
-        cached = {
-            k: v for k, v in x.__dict__.items() if k not in {f.name for f in dataclasses.fields(x)}
-        }
         out = dataclasses.replace(x, **changes)
-        out.__dict__.update(cached)  # cached properties (LaneGeometry.uniform) stay known
+        out.__dict__.update({k: v for k, v in x.__dict__.items() if k not in names})
         return out
     return x
+
+
+def _graph_input(t: torch.Tensor) -> torch.Tensor:
+    """``t`` contiguous at offset 0 and, under ``torch.inference_mode``, an inference tensor:
+    strides, offsets and dispatch keys are guarded, so a tensor made elsewhere would recompile
+    the graph."""
+    if t.storage_offset() or (torch.is_inference_mode_enabled() and not t.is_inference()):
+        return t.clone()  # no offset; an inference tensor like the step's own outputs
+    return t.contiguous()
 
 
 MIN_SIZE = 2
@@ -163,7 +165,7 @@ def pad_for_graph(scenario):
 
 def prepare(state: engine.SimState) -> engine.SimState:
     """``state`` ready for the compiled step: contiguous tensors, no host ``common_step``."""
-    state = _dense(state)
+    state = _map(state, _graph_input)
     if state.common_step is not None:
         state = dataclasses.replace(state, common_step=None)
     return state
@@ -263,20 +265,6 @@ def _same(x, _input):
 
 
 def _owned(x, given):
-    """``x`` (a tensor, a tuple or a dataclass of them) with every tensor cloned that is not
-    the same object as in ``given`` (the step's input, or None)."""
-    if isinstance(x, torch.Tensor):
-        return x if x is given else x.clone()
-    if isinstance(x, tuple):
-        return tuple(_owned(v, None) for v in x)
-    if dataclasses.is_dataclass(x) and not isinstance(x, type):
-        names = [f.name for f in dataclasses.fields(x)]
-        changes = {
-            n: _owned(getattr(x, n), getattr(given, n, None))
-            for n in names
-            if given is None or getattr(x, n) is not getattr(given, n, None)
-        }
-        out = dataclasses.replace(x, **changes)
-        out.__dict__.update({k: v for k, v in x.__dict__.items() if k not in names})
-        return out
-    return x
+    """``x`` with every tensor cloned that is not the same object as in ``given`` (the step's
+    input, or None)."""
+    return _map(x, torch.clone, given)
