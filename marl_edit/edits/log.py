@@ -290,23 +290,26 @@ class EditLog:
 def records_of(action: HybridAction, seed: torch.Tensor, result, rewards=None) -> list[EditRecord]:
     """One record per row of a batched edit (``result`` an EditResult); ``rewards`` an optional
     {name: [B] tensor} of this edit's reward terms."""
-    rows = []
     params = action.params.to(torch.float32).cpu().tolist()
     terms = {k: v.detach().double().cpu().tolist() for k, v in (rewards or {}).items()}
-    for b in range(action.batch_size):  # host-side bookkeeping, not the step's tensor work
-        rows.append(
-            EditRecord(
-                op=int(action.meta[b]),
-                agent=int(action.agent[b]),
-                params=tuple(params[b]),
-                seed=int(seed[b]),
-                accepted=bool(result.accepted[b]),
-                reason=int(result.reason[b]),
-                slot=int(result.agent[b]),
-                rewards={k: v[b] for k, v in terms.items()},
-            )
+    # One host copy per field (not one tensor read per row and field): host-side bookkeeping.
+    ops, agents, seeds, accepted, reasons, slots = (
+        t.cpu().tolist()
+        for t in (action.meta, action.agent, seed, result.accepted, result.reason, result.agent)
+    )
+    return [
+        EditRecord(
+            op=int(ops[b]),
+            agent=int(agents[b]),
+            params=tuple(params[b]),
+            seed=int(seeds[b]),
+            accepted=bool(accepted[b]),
+            reason=int(reasons[b]),
+            slot=int(slots[b]),
+            rewards={k: v[b] for k, v in terms.items()},
         )
-    return rows
+        for b in range(action.batch_size)
+    ]
 
 
 def replay(

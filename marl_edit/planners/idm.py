@@ -120,7 +120,7 @@ class IDMPlanner:
         )
         if self.enable_lane_change:
             decide, may_decide = idm.decision_steps(
-                obs.step, obs.common_step, idm.decision_period(sc.dt)
+                obs.step, obs.common_step, idm.decision_period(sc.dt), obs.decides
             )
             if may_decide:  # a mask on the step counter, no host sync
                 decide = decide[:, None]

@@ -43,7 +43,7 @@ from typing import Protocol, runtime_checkable
 import torch
 
 from marl_edit.errors import InputError
-from marl_edit.sim import engine
+from marl_edit.sim import engine, idm
 
 ENV_VAR = "MARL_EDIT_COMPILE"
 MODES = ("auto", "on", "off")
@@ -229,14 +229,32 @@ def _counted(call: Callable):
 
 
 def stepper(
-    planner, compile: bool, device: torch.device | str = "cpu"
+    planner,
+    compile: bool,
+    device: torch.device | str = "cpu",
+    common_step: int | None = None,
 ) -> Callable[[engine.SimState], tuple]:
     """One closed-loop step ``state -> (state, info)`` with ``planner``: eager
     (``engine.step(state, planner.act(engine.observe(state)))``), or compiled (the whole loop
     for a :class:`CompilablePlanner`, ``engine.step`` alone for any other). A compiled stepper
-    expects states from :func:`prepare`; ``device``: where they live (CUDA: CUDA graphs)."""
+    expects states from :func:`prepare`; ``device``: where they live (CUDA: CUDA graphs).
+
+    ``common_step``: the step of every scenario at the first call where the batch is aligned
+    (the reset state's ``common_step``, which :func:`prepare` drops); the compiled stepper then
+    counts it on the host and sets ``SimState.decides`` on every call, so that steps on which
+    no scenario takes a MOBIL decision run a graph without that work (two graphs per traffic
+    mode: deciding and not). None: the decision runs masked on every step."""
     if not compile:
         return lambda state: engine.step(state, planner.act(engine.observe(state)))
+    count = [common_step]
+
+    def hinted(state):
+        k = count[0]
+        if k is None:
+            return state
+        count[0] = k + 1
+        return dataclasses.replace(state, decides=k % idm.decision_period(state.scenario.dt) == 0)
+
     # A CUDA graph's outputs live in its memory pool and are overwritten by its next replay:
     # what the step made is copied out (the inputs it passed through are not).
     cuda_graphs = torch.device(device).type == "cuda" and BACKEND == "inductor"
@@ -246,6 +264,7 @@ def stepper(
 
         def closed(state):
             pstate = tuple(t.contiguous() for t in planner.act_state())
+            state = hinted(state)
             nxt, info, pstate = _counted(lambda: fn(state, planner, pstate))
             planner.set_act_state(own(pstate, ()))
             return own(nxt, state), own(info, None)
@@ -254,6 +273,7 @@ def stepper(
     fn = _compiled(_step, device)
 
     def step_only(state):
+        state = hinted(state)
         nxt, info = _counted(lambda: fn(state, planner.act(engine.observe(state))))
         return own(nxt, state), own(info, None)
 

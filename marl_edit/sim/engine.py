@@ -152,6 +152,12 @@ class SimState:
     and the planners. [B, L, N + R] each."""
     hit_s: torch.Tensor
     """The AV's arc length on ``hit_lane`` at its first collision (0 if none) [m]. Shape: [B]."""
+    decides: bool | None = None
+    """On the compiled path, where ``common_step`` is None: whether some scenario may take a
+    periodic decision (MOBIL, every ``idm.decision_period`` steps) in the next step, set on
+    the host by the compiled stepper from its own count of an aligned batch
+    (:func:`~marl_edit.sim.compiled.stepper`). False skips the decision's work; None (every
+    other state): unknown, the decision runs masked."""
 
     @property
     def batch_size(self) -> int:
@@ -399,6 +405,7 @@ def reset_where(
     changes["any_log_idm"] = bool(changes["log_idm"].any())
     changes["any_open_end"] = bool(changes["scenario"].lane_open.any())
     changes["common_step"] = 0 if rows.numel() == state.batch_size else None
+    changes["decides"] = None
     changes["geometry"].uniform  # noqa: B018 - its host sync here, at reset, not in a step
     return dataclasses.replace(state, **changes)
 
@@ -436,6 +443,7 @@ def observe(state: SimState) -> Observation:
         kinematics,
         state.common_step,
         state.lane_coords,
+        state.decides,
     )
 
 
@@ -465,7 +473,7 @@ def _reactive_step(state: SimState, next_state, next_valid):
         s=coords.at(state.reactive_target, index)[0],
     )
     decide, may_decide = idm.decision_steps(
-        state.step, state.common_step, idm.decision_period(sc.dt)
+        state.step, state.common_step, idm.decision_period(sc.dt), state.decides
     )
     if may_decide:  # a mask on the step counter; skipped only where the host knows none decides
         target = idm.mobil_decision(
@@ -598,6 +606,7 @@ def step(state: SimState, action: torch.Tensor) -> tuple[SimState, StepInfo]:
         state,
         step=state.step + 1,
         common_step=None if state.common_step is None else state.common_step + 1,
+        decides=None,  # the compiled stepper's hint holds for one step
         agent_state=next_state,
         agent_valid=next_valid,
         ego_lane=ego_lane,

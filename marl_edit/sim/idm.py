@@ -37,14 +37,17 @@ def decision_period(dt: float) -> int:
 
 
 def decision_steps(
-    step: torch.Tensor, common_step: int | None, period: int
+    step: torch.Tensor, common_step: int | None, period: int, decides: bool | None = None
 ) -> tuple[torch.Tensor, bool]:
     """Which scenarios take a periodic decision now: (mask [B] ``step % period == 0``, whether
     the decision's work can run at all). No host sync: the mask is a tensor op on the step
     counter; the flag is False only where the host already knows that no scenario decides (an
-    aligned batch, ``common_step`` not a multiple of ``period``), so the work is skipped there
+    aligned batch, ``common_step`` not a multiple of ``period``, or ``decides`` False: the
+    compiled stepper's hint where ``common_step`` is not kept), so the work is skipped there
     and masked everywhere else."""
-    return step % period == 0, common_step is None or common_step % period == 0
+    if common_step is not None:
+        return step % period == 0, common_step % period == 0
+    return step % period == 0, decides is None or decides
 
 
 @dataclasses.dataclass(frozen=True)

@@ -57,6 +57,9 @@ class Observation:
     [B, L, N + R] [m]): the step's one projection, which the built-in planners read instead of
     projecting again (:func:`~marl_edit.geometry.lanes.project_points`). None where the
     observation was built by hand: :meth:`coords` computes it then."""
+    decides: bool | None = None
+    """:attr:`SimState.decides <marl_edit.sim.engine.SimState.decides>` (the compiled path's
+    host hint that some scenario may take a periodic decision this step), None: unknown."""
 
     def coords(self) -> LaneCoords:
         """:attr:`lane_coords`, computed from ``agent_state`` and the regions where not given."""

@@ -133,10 +133,11 @@ def _rollout(scenario, planner, horizon, traffic, reactive, config) -> Rollout:
         if isinstance(reactive, torch.Tensor) and reactive.shape[0] < scenario.batch_size:
             reactive = reactive[[i % rows for i in range(scenario.batch_size)]]
     state = engine.reset(scenario, config, traffic=traffic, reactive=reactive, horizon=horizon)
+    aligned = state.common_step
     if use:
         state = compiled.prepare(state)
     planner.reset(state.scenario, state.geometry)
-    advance = compiled.stepper(planner, use, state.agent_state.device)
+    advance = compiled.stepper(planner, use, state.agent_state.device, aligned)
     agents, valid, steps = [state.agent_state], [state.agent_valid], []
     for _ in range(state.horizon):
         state, info = advance(state)

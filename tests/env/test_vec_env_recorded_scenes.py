@@ -38,6 +38,7 @@ def test_kept_scenes_equal_the_replay(monkeypatch, tmp_path, editor):
         episodes=4,
         num_envs=4,
         seed=1,
+        pool_size=8,
         record=RecordingPolicy(mode=RecordMode.EVERY),
     )
     assert sorted(seen) == list(range(r.episodes))
@@ -49,7 +50,7 @@ def test_core_driven_directly_falls_back_to_the_replay():
     from marl_edit.search.editors import editor_env
 
     env, _, _, _ = editor_env(
-        "default", scenarios=None, num_envs=2, seed=0, device="cpu", planner="idm"
+        "default", scenarios=None, num_envs=2, seed=0, device="cpu", planner="idm", pool_size=4
     )
     core = env.core
     h = _SceneHistory(core)

@@ -24,7 +24,7 @@ def test_a_stress_run_leaves_the_callers_thread_count(monkeypatch):
 
     monkeypatch.setattr(S, "iter_chunk", spy)
     old = torch.get_num_threads()
-    r = S.stress_test("idm", episodes=4, num_envs=4, seed=0)
+    r = S.stress_test("idm", episodes=4, num_envs=4, seed=0, pool_size=8)
     assert r.episodes == 4
     assert seen == [S.LOCAL_THREADS]
     assert torch.get_num_threads() == old

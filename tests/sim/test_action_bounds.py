@@ -113,7 +113,9 @@ def test_the_stress_report_counts_clipped_actions_per_episode_and_in_total():
     from marl_edit.evaluation import stress_test
     from marl_edit.report.stress import markdown, report
 
-    result = stress_test(ConstantActionPlanner([HUGE, 0.0]), episodes=2, num_envs=2, seed=0)
+    result = stress_test(
+        ConstantActionPlanner([HUGE, 0.0]), episodes=2, num_envs=2, seed=0, pool_size=8
+    )
     rows = result.episode_rows
     assert all(r["clipped_actions"] > 0 for r in rows)
     s = result.to_json()
@@ -127,7 +129,9 @@ def test_the_stress_report_counts_clipped_actions_per_episode_and_in_total():
     assert f"{s['stressed']['clipped_actions']} steps in 2 of 2 drives" in markdown(s)
     assert "clipped actions: stressed" in report(s)
 
-    calm = stress_test(ConstantActionPlanner([0.0, 0.0]), episodes=2, num_envs=2, seed=0)
+    calm = stress_test(
+        ConstantActionPlanner([0.0, 0.0]), episodes=2, num_envs=2, seed=0, pool_size=8
+    )
     assert [r["clipped_actions"] for r in calm.episode_rows] == [0, 0]
     assert calm.to_json()["base"]["clipped_actions"] == 0
 

@@ -14,7 +14,7 @@ import torch
 from marl_edit.errors import InputError
 from marl_edit.planners import IDMPlanner
 from marl_edit.scenario import Scenario
-from marl_edit.sim import compiled, engine, rollout
+from marl_edit.sim import compiled, engine, idm, rollout
 from marl_edit.sources.synthetic import AgentSpec, make_scenario
 
 TRAFFIC = ("replay", "replay-idm", "idm")
@@ -132,9 +132,10 @@ TRACED = [
 
 @pytest.mark.parametrize("traffic", TRACED)
 def test_one_graph_serves_every_batch_size_bit_for_bit(traced, traffic):
-    """Dynamic shapes: batches of 3, 5 and 1 scenes, with and without regions, trace one graph
-    of the whole closed loop (observe, the IDM planner's act, step), and drive exactly as
-    eager (strides, offsets, dispatch keys and coincidentally equal sizes recompile nothing)."""
+    """Dynamic shapes: batches of 3, 5 and 1 scenes, with and without regions, trace one pair
+    of graphs of the whole closed loop (observe, the IDM planner's act, step: one for the steps
+    on which MOBIL decides, one without that work), and drive exactly as eager (strides,
+    offsets, dispatch keys and coincidentally equal sizes recompile nothing)."""
     before = _graphs()
     cases = [
         _scenes([10.0, 18.0, 26.0]),
@@ -145,8 +146,8 @@ def test_one_graph_serves_every_batch_size_bit_for_bit(traced, traffic):
         a = rollout(sc, IDMPlanner(), traffic=traffic, compile="on")
         b = rollout(sc, IDMPlanner(), traffic=traffic, compile="off")
         _same(a, b)
-    assert _graphs() - before == 1
-    assert compiled.STATS.graphs >= 1 and compiled.STATS.steps > 0
+    assert _graphs() - before == 2
+    assert compiled.STATS.graphs >= 2 and compiled.STATS.steps > 0
 
 
 class _Eager:
@@ -176,7 +177,8 @@ def test_any_other_planner_runs_eager_beside_a_compiled_step(traced):
 def test_inductor_drives_as_eager_within_float_rounding(monkeypatch, traffic):
     """Inductor's fused kernels reorder a few float sums: every state within two float32
     spacings of its value (1e-5 at least: 3.05e-5 m at 256-512 m), the same collision and
-    off-road flags, first collision and party hit; one graph for batches of 6 and 3."""
+    off-road flags, first collision and party hit; one pair of graphs (MOBIL deciding and not)
+    for batches of 6 and 3."""
     torch._dynamo.reset()
     monkeypatch.setattr(compiled, "_COMPILED", {})
     before = _graphs()
@@ -187,7 +189,7 @@ def test_inductor_drives_as_eager_within_float_rounding(monkeypatch, traffic):
             assert torch.equal(getattr(a, name), getattr(b, name)), name
         tol = max(1e-5, 2 * 2.0**-23 * b.agent_state.abs().max().item())  # 2 float32 spacings
         assert (a.agent_state - b.agent_state).abs().max() <= tol
-    assert _graphs() - before == 1
+    assert _graphs() - before == 2
     torch._dynamo.reset()
 
 
@@ -217,3 +219,32 @@ def test_cuda_graphs_drive_as_eager_on_the_cpu():
         for name in ("collision", "offroad", "first_collision", "collided_with"):
             assert torch.equal(getattr(a, name).cpu(), getattr(b, name)), name
         assert (a.agent_state.cpu() - b.agent_state).abs().max() <= 1e-4
+
+
+def test_the_stepper_hints_the_decision_steps_of_an_aligned_batch_only(monkeypatch):
+    """The compiled stepper counts an aligned batch's step on the host and tells each step
+    whether MOBIL may decide (every 10th at dt 0.1); a batch that is not aligned gets no hint
+    (the decision runs masked); the engine drops the hint after one step."""
+    seen = []
+
+    def record(state, planner, pstate):
+        seen.append(state.decides)
+        return engine.step(state, planner.act_with(engine.observe(state), pstate)[0]) + (pstate,)
+
+    monkeypatch.setattr(compiled, "_compiled", lambda fn, device="cpu": record)
+    state = compiled.prepare(engine.reset(_scenes([14.0, 22.0]), traffic="idm"))
+    planner = IDMPlanner()
+    planner.reset(state.scenario, state.geometry)
+    for start, want in ((8, [False, False, True, False]), (None, [None] * 4)):
+        seen.clear()
+        advance = compiled.stepper(planner, True, "cpu", start)
+        s = state
+        for _ in range(4):
+            s, _info = advance(s)
+            assert s.decides is None
+        assert seen == want
+    step = torch.tensor([0, 3, 10])
+    assert idm.decision_steps(step, None, 10, False)[1] is False
+    assert idm.decision_steps(step, None, 10, None)[1] is True
+    mask, run = idm.decision_steps(step, 20, 10, False)  # a kept common_step wins
+    assert run is True and mask.tolist() == [True, False, True]
