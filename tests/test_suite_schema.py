@@ -17,7 +17,6 @@ import sys
 from pathlib import Path
 
 import pytest
-import torch
 
 from marl_edit import suite
 from marl_edit.cli import main
@@ -28,6 +27,7 @@ from marl_edit.errors import InputError
 from marl_edit.jobs import replay as replay_job
 from marl_edit.sources.synthetic import AgentSpec, make_scenario
 from marl_edit.testing.corruption import with_entry
+from marl_edit.testing.suites import stress_suite
 
 ROOT = Path(__file__).resolve().parents[1]
 SPEEDING = f"{ROOT / 'tests' / 'planners' / 'plugins' / 'speeding.py'}:Speeding"
@@ -154,15 +154,9 @@ def source(tmp_path_factory):
     """A real suite of the cheapest stress run with collisions: (its first scenario folder).
     Four bases, not the editor's 64: a cold scenario cache (CI's) generates the pool, 2 s a
     scene; 4 episodes on them give a suite scenario."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    out = tmp_path_factory.mktemp("stress") / "run"
-    argv = ["stress", "--out", str(out), "--quiet", "--json", "--episodes", "4", "pool_size=4"]
-    argv += ["--num-envs", "2", "--planner", SPEEDING, "recording.mode=off"]
-    try:
-        assert main(argv) == 0
-    finally:
-        torch.set_num_threads(n)
+    out = stress_suite(
+        tmp_path_factory.mktemp("stress") / "run", SPEEDING, episodes=4, pool_size=4, num_envs=2
+    )
     folders = sorted((out / "suite").iterdir())
     assert folders, "the seeded run collides"
     return folders[0]

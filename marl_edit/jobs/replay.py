@@ -57,7 +57,9 @@ class Config:
     device: str = "cpu"
 
 
-def _pool(env_config: dict, where: Path, cache: dict):
+def pool_for(env_config: dict, where: Path, cache: dict):
+    """The pool and env config an entry's ``env_config`` names, built once per pool in
+    ``cache``; a config or pool that does not build is a :class:`SuiteError` naming ``where``."""
     from marl_edit.config import build
     from marl_edit.env import EnvConfig, load_pool
 
@@ -107,7 +109,7 @@ def replay_one(folder: Path, cfg: Config, planners: dict, pools: dict) -> dict:
     where = folder / SCENARIO_FILE
     log_ok = None
     if log is not None:
-        pool, env_cfg = _pool(info["env_config"], where, pools)
+        pool, env_cfg = pool_for(info["env_config"], where, pools)
         n = pool.scenarios.batch_size
         if info["base_index"] >= n:
             raise SuiteError(

@@ -39,3 +39,22 @@ class ConstantActionPlanner:
     def act(self, obs):
         B = obs.ego.shape[0]
         return self.action.to(obs.ego.dtype).expand(B, 2).clone()
+
+
+class ScriptedPlanner:
+    """A fixed sequence of continuous actions: ``actions`` [H, 2] (accel [m/s^2], steer [rad]),
+    the action of step k at ``obs.step == k`` (the last one after the script), for every row:
+    a hand-built scene's AV that drives a known path (a lane change, a swerve)."""
+
+    def __init__(self, actions):
+        import torch
+
+        self.actions = torch.as_tensor(actions, dtype=torch.float64).reshape(-1, 2)
+        self.action_kind = IDMPlanner.action_kind
+
+    def reset(self, *args, **kw):
+        pass
+
+    def act(self, obs):
+        k = obs.step.clamp(max=self.actions.shape[0] - 1).to(self.actions.device)
+        return self.actions[k].to(device=obs.ego.device, dtype=obs.ego.dtype)

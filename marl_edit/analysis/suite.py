@@ -1,0 +1,155 @@
+"""A suite's failures analysed: each scenario of ``DIR/suite`` taken apart
+(:func:`marl_edit.analysis.failures.analyze`), and the suite's mode table.
+
+    marl-edit analyze DIR            # every failing scenario of DIR/suite (or DIR)
+
+Each scenario is rebuilt as ``marl-edit replay`` does (its pool, ``base_index`` and edit log;
+the final scene must equal ``final.scn.safetensors`` bit for bit), then re-driven by its
+recorded planner in its recorded traffic mode; the failure it is analysed for is the one it
+reproduces (at fault or not). The table counts each mode with its share, a Wilson 95 % interval,
+its at-fault count and its median edits, full and minimised.
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+from collections import Counter
+from pathlib import Path
+
+import torch
+
+from marl_edit import suite
+from marl_edit.analysis.failures import Analysis, analyze
+from marl_edit.analysis.modes import Mode
+from marl_edit.errors import MarlEditError
+from marl_edit.suite import SuiteError
+
+
+def load_case(folder: Path, pools: dict, planners: dict, device: str = "cpu"):
+    """(entry, base, log, final, planner, env config) of one suite scenario, checked as
+    ``marl-edit replay`` checks it: a :class:`SuiteError` names the file, field and value."""
+    from marl_edit.edits.log import replay as replay_log
+    from marl_edit.jobs.replay import Config, check_files, pool_for
+    from marl_edit.planners import load
+    from marl_edit.scenario.scenario import FIELDS
+
+    scn, final, log = check_files(folder, Config(path=str(folder), device=device))
+    info = scn.entry
+    where = folder / suite.SCENARIO_FILE
+    pool, env_cfg = pool_for(info["env_config"], where, pools)
+    if info["base_index"] >= pool.scenarios.batch_size:
+        raise SuiteError(f"{where}: field 'base_index' is {info['base_index']}: not in the pool")
+    base = pool.scenarios.index([info["base_index"]])
+    again = replay_log(base, log, env_cfg.edits, where=str(folder / suite.LOG_FILE))
+    if not all(torch.equal(getattr(again, k), getattr(final, k)) for k in FIELDS):
+        raise SuiteError(
+            f"{folder / suite.LOG_FILE}: the edit log replayed on its base does not give "
+            f"{suite.FINAL_FILE}"
+        )
+    spec = info["planner"]
+    if spec not in planners:
+        planners[spec] = load(spec, device)
+    return info, base, log, final, planners[spec], env_cfg
+
+
+def analyze_suite(path: str | Path, *, minimise: bool = True, progress=None) -> dict:
+    """Every scenario of a suite (``DIR``, ``DIR/suite`` or one scenario folder) taken apart;
+    returns ``{"scenarios": [rows], "modes": table, "cost": ...}``. A scenario whose files do
+    not check is listed under ``refused`` with its one-line reason."""
+    path = Path(path)
+    folders = [path] if (path / suite.SCENARIO_FILE).is_file() else suite.folders(path)
+    pools, planners = {}, {}
+    rows, refused = [], []
+    t0 = time.perf_counter()
+    for i, folder in enumerate(folders):
+        try:
+            info, base, log, final, planner, env_cfg = load_case(folder, pools, planners)
+        except MarlEditError as e:
+            refused.append({"scenario": folder.name, "error": str(e)})
+            continue
+        a = analyze(base, log, final, planner, info["traffic"], env_cfg.edits, minimise=minimise)
+        rows.append(row(folder, info, a))
+        if progress is not None:
+            progress(i + 1, len(folders), rows[-1])
+    return {
+        "suite": str(path),
+        "scenarios": rows,
+        "refused": refused,
+        "modes": mode_table(rows),
+        "cost": {
+            "rollout_calls": sum(r["rollout_calls"] for r in rows),
+            "drives": sum(r["drives"] for r in rows),
+            "seconds": round(time.perf_counter() - t0, 2),
+        },
+    }
+
+
+def row(folder: Path, info: dict, a: Analysis) -> dict:
+    return {
+        "scenario": folder.name,
+        "base_id": info["base_id"],
+        "planner": info["planner"],
+        "at_fault": bool(info["at_fault"]),
+        **a.to_json(),
+        "minimal_log": a.minimal_log.to_json(),
+    }
+
+
+def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """Wilson score interval of k successes in n."""
+    if n == 0:
+        return 0.0, 1.0
+    p = k / n
+    d = 1 + z * z / n
+    c = (p + z * z / (2 * n)) / d
+    h = z * (p * (1 - p) / n + z * z / (4 * n * n)) ** 0.5 / d
+    return max(0.0, c - h), min(1.0, c + h)
+
+
+def mode_table(rows: list[dict]) -> list[dict]:
+    """One line per mode found: count, share with its 95 % interval, at fault, median edits
+    (applied and minimised); most frequent first."""
+    n = len(rows)
+    counts = Counter(r["mode"] for r in rows)
+    out = []
+    for label, k in counts.most_common():
+        mine = [r for r in rows if r["mode"] == label]
+        lo, hi = wilson(k, n)
+        out.append(
+            {
+                "mode": label,
+                "description": Mode.of_label(label).description,
+                "count": k,
+                "share": round(k / n, 4),
+                "interval": [round(lo, 4), round(hi, 4)],
+                "at_fault": sum(r["at_fault"] for r in mine),
+                "median_edits": statistics.median(len(r["applied"]) for r in mine),
+                "median_minimal": statistics.median(len(r["minimal"]) for r in mine),
+                "example": mine[0]["scenario"],
+            }
+        )
+    return out
+
+
+def markdown(s: dict) -> str:
+    """The analysis as a report: the mode table, then one line per scenario."""
+    lines = [f"# Failure analysis of {s['suite']}", ""]
+    n = len(s["scenarios"])
+    lines.append(f"{n} failing scenarios analysed, {len(s['refused'])} refused.")
+    lines += ["", "| mode | count | share (95 % CI) | at fault | median edits | minimised |"]
+    lines.append("|---|---:|---|---:|---:|---:|")
+    for m in s["modes"]:
+        lo, hi = m["interval"]
+        lines.append(
+            f"| {m['mode']} ({m['description']}) | {m['count']} | {m['share']:.0%} "
+            f"({lo:.0%}-{hi:.0%}) | {m['at_fault']} | {m['median_edits']:g} | "
+            f"{m['median_minimal']:g} |"
+        )
+    c = s["cost"]
+    lines += [
+        "",
+        f"Cost: {c['rollout_calls']} batched planner rollouts, {c['drives']} scenes driven, "
+        f"{c['seconds']:.1f} s.",
+    ]
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,107 @@
+"""One failure taken apart (``analysis.failures``) and a suite analysed (``analysis.suite``):
+ddmin finds 1-minimal subsets; on a real stress suite every failure gets its mode, its primary
+adversary and the edits that made it, and its minimal log replays (B = 1, bit for bit on every
+replay) to a failure of the same mode and fault."""
+
+import itertools
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from marl_edit.analysis import classify
+from marl_edit.analysis.failures import ddmin
+from marl_edit.analysis.suite import analyze_suite, load_case, markdown
+from marl_edit.edits.log import EditLog, replay
+from marl_edit.scenario.scenario import FIELDS
+from marl_edit.sim import rollout
+from marl_edit.testing.suites import stress_suite
+
+ROOT = Path(__file__).resolve().parents[2]
+SPEEDING = f"{ROOT / 'tests' / 'planners' / 'plugins' / 'speeding.py'}:Speeding"
+
+
+@pytest.mark.parametrize("needed", [(2, 5), (0,), (7,), (1, 3, 4, 6), ()])
+def test_ddmin_finds_the_one_minimal_subset(needed):
+    """fails(s) = every needed element is in s: the only 1-minimal subset is ``needed``; each
+    call tests a batch, and far fewer batches run than the 2^8 subsets."""
+    seen = []
+
+    def fails(batch):
+        seen.append(len(batch))
+        return [set(needed) <= set(s) for s in batch]
+
+    got, calls = ddmin(8, fails)
+    assert sorted(got) == sorted(needed) and calls == len(seen) <= 12
+
+
+def test_ddmin_result_is_one_minimal_for_an_or_of_two_pairs():
+    """fails(s) = {1, 2} in s or {5, 6} in s: either pair is 1-minimal (no single element of
+    it fails alone)."""
+
+    def fails(batch):
+        return [{1, 2} <= set(s) or {5, 6} <= set(s) for s in batch]
+
+    got, _ = ddmin(8, fails)
+    assert got in ([1, 2], [5, 6])
+    assert not any(fails([[x for x in got if x != y]])[0] for y in got)
+
+
+@pytest.fixture(scope="module")
+def suite_dir(tmp_path_factory):
+    """A real suite: ``marl-edit stress`` with a planner that speeds up and never steers."""
+    out = tmp_path_factory.mktemp("stress") / "run"
+    stress_suite(out, SPEEDING, episodes=6, pool_size=4, num_envs=3)
+    assert any((out / "suite").iterdir()), "the seeded run collides"
+    return out
+
+
+def test_every_failure_of_a_suite_is_classified_attributed_and_minimised(suite_dir):
+    s = analyze_suite(suite_dir)
+    assert s["scenarios"] and not s["refused"]
+    assert sum(m["count"] for m in s["modes"]) == len(s["scenarios"])
+    pools, planners = {}, {}
+    for r in s["scenarios"]:
+        assert r["mode"] != "none" and r["party"]["kind"] in ("agent", "region")
+        assert set(r["minimal"]) <= set(r["applied"]) and set(r["necessary"]) <= set(r["applied"])
+        assert set(r["party"]["made_by"]) <= set(r["applied"])
+        info, base, log, final, planner, env_cfg = load_case(
+            suite_dir / "suite" / r["scenario"], pools, planners
+        )
+        assert info["at_fault"] == r["at_fault"]
+        minimal = EditLog.from_json(r["minimal_log"], n_agents=base.num_agents)
+        assert len(minimal.records) == len(r["minimal"])
+        a, b = (replay(base, minimal, env_cfg.edits) for _ in range(2))
+        assert all(torch.equal(getattr(a, k), getattr(b, k)) for k in FIELDS)
+        d = rollout(a, planner, traffic=info["traffic"])
+        assert bool(d.collided[0]) and bool(d.collided_at_fault[0]) == r["at_fault"]
+        assert classify(a, d).labels() == [r["mode"]]
+        # 1-minimal: without any one of its edits the sub-log loses the failure
+        assert r["rollout_calls"] >= 1 and r["drives"] >= r["rollout_calls"]
+    text = markdown(s)
+    assert "| mode | count |" in text and s["modes"][0]["mode"] in text
+    json.dumps(s, allow_nan=False)  # plain JSON
+
+
+def test_the_minimal_log_loses_the_failure_without_any_one_of_its_edits(suite_dir):
+    from marl_edit.analysis.failures import replay_subsets
+
+    s = analyze_suite(suite_dir)
+    pools, planners = {}, {}
+    checked = 0
+    for r in s["scenarios"]:
+        if len(r["minimal"]) < 2:
+            continue
+        info, base, log, _, planner, env_cfg = load_case(
+            suite_dir / "suite" / r["scenario"], pools, planners
+        )
+        subsets = [list(c) for c in itertools.combinations(r["minimal"], len(r["minimal"]) - 1)]
+        scenes, _ = replay_subsets(base, log, subsets, env_cfg.edits)
+        d = rollout(scenes, planner, traffic=info["traffic"])
+        m = classify(scenes, d)
+        same = d.collided & (d.collided_at_fault == r["at_fault"])
+        same = same & torch.tensor([lab == r["mode"] for lab in m.labels()])
+        assert not same.any(), r["scenario"]
+        checked += 1
+    assert checked or all(len(r["minimal"]) < 2 for r in s["scenarios"])
