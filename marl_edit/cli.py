@@ -134,6 +134,17 @@ JOBS: dict[str, Job] = {
         "marl_edit.jobs.stress",
         "Stress-test a planner: the editor's failing scenarios and rates vs the unedited base.",
     ),
+    "analyze": Job(
+        "marl_edit.jobs.analyze",
+        "Classify, attribute and minimise the failures of a suite (marl-edit analyze DIR).",
+    ),
+    "explain": Job(
+        "marl_edit.jobs.analyze",
+        "Tell one failure's story: its mode, adversary, necessary and minimal edits, and cost.",
+        config_name="ExplainConfig",
+        run_name="run_explain",
+        report_name="report_explain",
+    ),
     "cotrain": Job(
         "marl_edit.jobs.cotrain", "Co-train the editor and the PPO planner in alternating rounds."
     ),

@@ -107,7 +107,7 @@ class Mode(enum.IntEnum):
 
     @property
     def description(self) -> str:
-        """One line: what the AV's first collision was."""
+        """One sentence: what the AV's first collision was."""
         return DESCRIPTIONS[self]
 
     @staticmethod
@@ -120,17 +120,17 @@ class Mode(enum.IntEnum):
 
 DESCRIPTIONS = {
     Mode.NONE: "no collision",
-    Mode.LEAD_STOPPED: "ran into a standing vehicle ahead in its lane",
-    Mode.LEAD_DECELERATING: "ran into a braking vehicle ahead in its lane",
-    Mode.LEAD_SLOWER: "ran into a slower vehicle ahead in its lane",
-    Mode.CUT_IN: "a vehicle from a neighbouring lane cut in ahead of it",
-    Mode.AV_LANE_CHANGE: "changed lanes into a vehicle",
-    Mode.MERGING_VEHICLE: "a vehicle merged in from a lane that ends",
-    Mode.STRAIGHT_CROSSING: "a vehicle crossed its path",
-    Mode.TURN_ACROSS_PATH: "a turn across the other's path",
-    Mode.STATIC_IN_PATH: "ran into a static obstacle in its lane",
-    Mode.LEFT_PATH_OBSTACLE: "left its lane into a static obstacle",
-    Mode.OTHER: "another kind of collision",
+    Mode.LEAD_STOPPED: "the AV ran into a standing vehicle ahead in its lane",
+    Mode.LEAD_DECELERATING: "the AV ran into a braking vehicle ahead in its lane",
+    Mode.LEAD_SLOWER: "the AV ran into a slower vehicle ahead in its lane",
+    Mode.CUT_IN: "a vehicle from a neighbouring lane cut in ahead of the AV",
+    Mode.AV_LANE_CHANGE: "the AV changed lanes into a vehicle",
+    Mode.MERGING_VEHICLE: "a vehicle merged into the AV's lane from a lane that ends",
+    Mode.STRAIGHT_CROSSING: "a vehicle crossed the AV's path",
+    Mode.TURN_ACROSS_PATH: "a vehicle turned across the AV's path (or the AV across its)",
+    Mode.STATIC_IN_PATH: "the AV ran into a static obstacle in its lane",
+    Mode.LEFT_PATH_OBSTACLE: "the AV left its lane into a static obstacle",
+    Mode.OTHER: "another kind of collision (hit from behind, head-on, a side swipe)",
 }
 
 

@@ -22,6 +22,7 @@ import torch
 from marl_edit import suite
 from marl_edit.analysis.failures import Analysis, analyze
 from marl_edit.analysis.modes import Mode
+from marl_edit.analysis.story import edit_effects
 from marl_edit.errors import MarlEditError
 from marl_edit.suite import SuiteError
 
@@ -69,7 +70,7 @@ def analyze_suite(path: str | Path, *, minimise: bool = True, progress=None) -> 
             refused.append({"scenario": folder.name, "error": str(e)})
             continue
         a = analyze(base, log, final, planner, info["traffic"], env_cfg.edits, minimise=minimise)
-        rows.append(row(folder, info, a))
+        rows.append(row(folder, info, a, edit_effects(base, log, env_cfg.edits), base.dt))
         if progress is not None:
             progress(i + 1, len(folders), rows[-1])
     return {
@@ -85,13 +86,19 @@ def analyze_suite(path: str | Path, *, minimise: bool = True, progress=None) -> 
     }
 
 
-def row(folder: Path, info: dict, a: Analysis) -> dict:
+def row(folder: Path, info: dict, a: Analysis, effects: dict[int, dict], dt: float) -> dict:
+    """One scenario's line of the analysis: the recorded outcome, :class:`Analysis`, the
+    effect of every applied edit (:func:`~marl_edit.analysis.story.edit_effects`, by record
+    index) and the minimal log's JSON text."""
     return {
         "scenario": folder.name,
         "base_id": info["base_id"],
         "planner": info["planner"],
         "at_fault": bool(info["at_fault"]),
+        "contact": info.get("contact", ""),
+        "dt": dt,
         **a.to_json(),
+        "edit_effects": {str(k): v for k, v in effects.items()},
         "minimal_log": a.minimal_log.to_json(),
     }
 

@@ -13,6 +13,7 @@ import torch
 from marl_edit.analysis import classify
 from marl_edit.analysis.failures import ddmin
 from marl_edit.analysis.suite import analyze_suite, load_case, markdown
+from marl_edit.cli import main
 from marl_edit.edits.log import EditLog, replay
 from marl_edit.scenario.scenario import FIELDS
 from marl_edit.sim import rollout
@@ -105,3 +106,33 @@ def test_the_minimal_log_loses_the_failure_without_any_one_of_its_edits(suite_di
         assert not same.any(), r["scenario"]
         checked += 1
     assert checked or all(len(r["minimal"]) < 2 for r in s["scenarios"])
+
+
+def test_analyze_writes_its_files_and_explain_tells_the_story(suite_dir, tmp_path, capsys):
+    out = tmp_path / "a"
+    assert main(["analyze", str(suite_dir), "--out", str(out), "--quiet", "--json"]) == 0
+    s = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    saved = json.loads((out / "analysis.json").read_text())
+    assert saved["modes"] == s["modes"] and len(saved["scenarios"]) == len(s["scenarios"])
+    md = (out / "analysis.md").read_text()
+    for r in saved["scenarios"]:
+        text = (out / "minimal" / f"{r['scenario']}.edit_log.json").read_text()
+        assert EditLog.from_json(text).to_json() == r["minimal_log"]
+        assert f"{r['scenario']}: {r['mode']}" in md
+    # explain: on the spot (no analysis beside the suite) names the mode, the adversary, the
+    # minimal edits with their effects in units, and the cost
+    first = saved["scenarios"][0]
+    assert main(["explain", str(suite_dir / "suite" / first["scenario"])]) == 0
+    story = capsys.readouterr().out
+    assert f"{first['mode']} - " in story and "Primary adversary" in story
+    assert "analysed now" in story and "batched planner rollouts" in story
+    assert all(f"edit {i}:" in story for i in first["minimal"])
+    assert " m/s" in story and " m ahead" in story
+    # run again into its own folder: allowed; into a folder it did not make: refused
+    assert main(["analyze", str(suite_dir), "--out", str(out), "--quiet", "--json"]) == 0
+    foreign = tmp_path / "b"
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("mine")
+    capsys.readouterr()
+    assert main(["analyze", str(suite_dir), "--out", str(foreign), "--quiet"]) == 2
+    assert "did not make" in capsys.readouterr().err and (foreign / "notes.txt").exists()

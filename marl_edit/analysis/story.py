@@ -1,0 +1,173 @@
+"""A failure's story in plain text: what happened, who did it, which edits it takes.
+
+Edits are told by their effect, measured on the log's replay (no drive): for an agent edit, how
+far the agent's track moved (largest displacement over the window [m]), its speed at t_now
+before and after [m/s] and where it starts relative to the AV (ahead / beside, in the AV's frame
+[m]); for an Undrivable edit, the region's box (length x width [m]) and where it lies relative
+to the AV at t_now.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from marl_edit.analysis.failures import AGENT_FIELDS, applied
+from marl_edit.analysis.modes import Mode
+from marl_edit.edits.base import Op
+from marl_edit.edits.log import EditLog, replay_steps
+from marl_edit.geometry import to_local
+from marl_edit.scenario import Scenario
+from marl_edit.sim.contact import LANE_CHANGE_YAW, SIDE_SPEED
+
+OP_NAMES = {int(o): o.name.lower() for o in Op}
+
+
+def _rel(sc: Scenario, xy: torch.Tensor) -> tuple[float, float]:
+    """``xy`` [2] in the AV's frame at t_now: (ahead, right) [m]."""
+    t = sc.t_now
+    av = sc.agent_xy[0, 0, t], sc.agent_yaw[0, 0, t]
+    p = to_local(xy.to(av[0].dtype), av[0], av[1])
+    return float(p[0]), float(p[1])
+
+
+def _min_speed(sc: Scenario, j: int) -> float | None:
+    """Agent j's lowest logged speed from t_now on [m/s] (None: never valid there)."""
+    v, ok = sc.agent_speed[0, j, sc.t_now :], sc.agent_valid[0, j, sc.t_now :]
+    return round(float(v[ok].min()), 2) if ok.any() else None
+
+
+def edit_effects(base: Scenario, log: EditLog, cfg=None, *, model=None) -> dict[int, dict]:
+    """Record index -> the applied edit's effect (module docstring), from one replay."""
+    from marl_edit.edits.apply import EditConfig
+
+    steps = replay_steps(base, log, cfg if cfg is not None else EditConfig(), model=model)
+    out = {}
+    t = base.t_now
+    for i in applied(log):
+        r, a, b = log.records[i], steps[i], steps[i + 1]
+        e = {"op": OP_NAMES.get(r.op, str(r.op))}
+        if r.op == int(Op.UNDRIVABLE):
+            new = [k for k in range(b.region_box.shape[1]) if bool(b.region_valid[0, k])]
+            old = a.region_box.shape[1]
+            made = [k for k in new if k >= old or not bool(a.region_valid[0, k])]
+            if made:
+                k = made[-1]
+                box = b.region_box[0, k]
+                e |= {
+                    "region": k,
+                    "size_m": [round(float(box[3]), 2), round(float(box[4]), 2)],
+                    "at_m": [round(v, 1) for v in _rel(b, box[:2])],
+                }
+        else:
+            j = r.slot if r.slot >= 0 else r.agent
+            moved_xy = (b.agent_xy[0, j] - a.agent_xy[0, j]).norm(dim=-1)
+            both = a.agent_valid[0, j] & b.agent_valid[0, j]
+            e |= {
+                "agent": j,
+                "added": not bool(a.agent_valid[0, j].any()),
+                "speed_now_mps": [
+                    round(float(a.agent_speed[0, j, t]), 2),
+                    round(float(b.agent_speed[0, j, t]), 2),
+                ],
+                "max_shift_m": round(float((moved_xy * both).max()), 2) if both.any() else None,
+                "min_future_speed_mps": [
+                    _min_speed(a, j) if a.agent_valid[0, j].any() else None,
+                    _min_speed(b, j),
+                ],
+                "at_m": [round(v, 1) for v in _rel(b, b.agent_xy[0, j, t])],
+                "changed": [
+                    f
+                    for f in AGENT_FIELDS
+                    if not torch.equal(getattr(a, f)[0, j], getattr(b, f)[0, j])
+                ],
+            }
+        out[i] = e
+    return out
+
+
+def _edit_line(i: int, e: dict) -> str:
+    if e["op"] == "undrivable":
+        if "region" not in e:
+            return f"edit {i}: undrivable region"
+        (ln, wd), (ah, rt) = e["size_m"], e["at_m"]
+        return (
+            f"edit {i}: undrivable region {e['region']}, {ln} x {wd} m, {ah:+.1f} m ahead and "
+            f"{rt:+.1f} m to the right of the AV at t_now"
+        )
+    ah, rt = e["at_m"]
+    v0, v1 = e["speed_now_mps"]
+    what = "added agent" if e["added"] else f"{e['op']} of agent"
+    shift = "" if e["max_shift_m"] is None else f", track moved up to {e['max_shift_m']:.1f} m"
+    m0, m1 = e.get("min_future_speed_mps", [None, None])
+    if e["added"]:
+        speed = f"speed at t_now {v1:.1f} m/s"
+    else:
+        speed = f"speed at t_now {v0:.1f} -> {v1:.1f} m/s"
+    if m1 is not None:
+        speed += (
+            f", lowest later {m1:.1f} m/s"
+            if m0 is None
+            else f", lowest later {m0:.1f} -> {m1:.1f} m/s"
+        )
+    return (
+        f"edit {i}: {what} {e['agent']} ({speed}{shift}), starting {ah:+.1f} m ahead and "
+        f"{rt:+.1f} m to the right of the AV"
+    )
+
+
+def fault_reason(row: dict) -> str:
+    """Why the AV is (not) at fault, by the contact rules of :mod:`marl_edit.sim.contact`."""
+    ev, contact = row["evidence"], row.get("contact", "")
+    if not row["at_fault"]:
+        return (
+            f"not at fault: a {contact or 'rear/side'} contact while it kept its lane and speed "
+            f"direction (heading within {LANE_CHANGE_YAW} rad of the lane, no lateral motion "
+            f"towards the other above {SIDE_SPEED} m/s)"
+        )
+    if ev["static"]:
+        return "at fault: it drove into a static obstacle"
+    if contact == "front":
+        return "at fault: a front contact (it ran into the other)"
+    return "at fault: it moved sideways into the other, or reversed"
+
+
+def story(row: dict, effects: dict[int, dict] | None = None) -> str:
+    """The plain-text story of one analysed failure (an :func:`~.suite.analyze_suite` row)."""
+    ev = row["evidence"]
+    mode = Mode.of_label(row["mode"])
+    party = row["party"]
+    who = (
+        f"undrivable region {party['index']}"
+        if party["kind"] == "region"
+        else f"agent {party['index']} ({party.get('type', 'agent')})"
+    )
+    t = ev["contact_step"] * row.get("dt", 0.1)
+    lines = [
+        f"{row['scenario']}: {mode.label} - {mode.description}.",
+        f"At {t:.1f} s after t_now the AV (at {ev['av_speed']:.1f} m/s) hit {who}"
+        + ("" if ev["static"] else f", moving at {ev['party_speed']:.1f} m/s")
+        + f"; the AV had moved {ev['av_lateral']:.1f} m sideways in the last 3 s, the other "
+        f"{ev['party_lateral']:.1f} m (the gap between them closed {ev['lateral_closing']:.1f} m"
+        f" sideways), heading difference {ev['yaw_at_contact']:.2f} rad.",
+        f"The AV is {fault_reason(row)}.",
+    ]
+    made = party.get("made_by", [])
+    lines.append(
+        f"Primary adversary: {who}, "
+        + (f"made what it is by edits {made}." if made else "not edited (as logged).")
+    )
+    n = len(row["applied"])
+    lines.append(
+        f"Edits: {n} applied; necessary (the failure is lost without it): "
+        f"{row['necessary'] or 'none alone'}; the smallest sub-log that fails the same way: "
+        f"{row['minimal']} ({len(row['minimal'])} of {n})."
+    )
+    effects = effects if effects is not None else row.get("edit_effects", {})
+    for i in row["minimal"]:
+        e = effects.get(i, effects.get(str(i)))
+        if e is not None:
+            lines.append("  " + _edit_line(i, e))
+    lines.append(
+        f"Cost: {row['rollout_calls']} batched planner rollouts, {row['drives']} scenes driven."
+    )
+    return "\n".join(lines)
