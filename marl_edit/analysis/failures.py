@@ -26,6 +26,7 @@ from collections.abc import Callable, Sequence
 
 import torch
 
+from marl_edit.analysis.counterfactual import counterfactuals
 from marl_edit.analysis.modes import Mode, Modes, classify
 from marl_edit.edits.action import NUM_PARAMS, HybridAction
 from marl_edit.edits.apply import EditConfig, apply_edit
@@ -180,6 +181,12 @@ class Analysis:
     necessary: list[int]
     minimal: list[int]
     minimal_log: EditLog
+    counterfactuals: dict
+    """Still fails without the party / braking harder / kept in lane (.counterfactual)."""
+    pose_now: list[float] | None
+    """The party's position at t_now in the AV's frame: (ahead, right) [m]."""
+    av_speed_now: float
+    """The AV's speed at t_now [m/s]."""
     rollout_calls: int
     drives: int
 
@@ -202,7 +209,8 @@ def analyze(
 ) -> Analysis:
     """Take one failure apart (module docstring): ``base`` (B = 1) and ``log`` give ``final``;
     ``planner`` drives it in ``traffic``. Cost: 1 drive of the final scene, one batched drive
-    of the leave-one-out sub-logs, and ddmin's rounds (one batched drive each)."""
+    of the leave-one-out sub-logs, ddmin's rounds (one batched drive each) and up to three
+    counterfactual drives (:mod:`.counterfactual`)."""
     calls, drives = 0, 0
 
     def drive(scenes: Scenario):
@@ -246,4 +254,40 @@ def analyze(
             minimal, _ = ddmin(len(edits), same_failure)
     chosen = [edits[i] for i in minimal]
     _, logs = replay_subsets(base, log, [chosen], cfg, model=model)
-    return Analysis(mode, m.row(0), party, edits, necessary, chosen, logs[0], calls, drives)
+    cf = {"without_party": None, "harder_braking": None, "lane_keeping": None}
+    if collided:
+        cf = counterfactuals(final, planner, traffic, int(m.party[0]), bool(m.region[0]), at_fault)
+        n_cf = sum(v is not None for v in cf.values())
+        calls, drives = calls + n_cf, drives + n_cf
+    return Analysis(
+        mode,
+        m.row(0),
+        party,
+        edits,
+        necessary,
+        chosen,
+        logs[0],
+        cf,
+        party_pose_now(final, int(m.party[0]), bool(m.region[0])),
+        round(float(final.agent_speed[0, 0, final.t_now]), 2),
+        calls,
+        drives,
+    )
+
+
+def party_pose_now(sc: Scenario, party: int, region: bool) -> list[float] | None:
+    """Where the party is at t_now (its first logged step if later) in the AV's frame:
+    (ahead, right) [m]; None where there is no party."""
+    if party < 0:
+        return None
+    from marl_edit.geometry import to_local
+
+    t = sc.t_now
+    if region:
+        xy = sc.region_box[0, party, :2]
+    else:
+        ok = sc.agent_valid[0, party, t:]
+        k = t + int(ok.long().argmax()) if ok.any() else t
+        xy = sc.agent_xy[0, party, k]
+    p = to_local(xy, sc.agent_xy[0, 0, t], sc.agent_yaw[0, 0, t])
+    return [round(float(p[0]), 2), round(float(p[1]), 2)]

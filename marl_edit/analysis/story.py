@@ -116,19 +116,32 @@ def _edit_line(i: int, e: dict) -> str:
 
 
 def fault_reason(row: dict) -> str:
-    """Why the AV is (not) at fault, by the contact rules of :mod:`marl_edit.sim.contact`."""
+    """Why the AV is (not) at fault, by the contact rules of :mod:`marl_edit.sim.contact`
+    (read at the contact: its side, the AV's heading to its lane, its lateral speed)."""
     ev, contact = row["evidence"], row.get("contact", "")
-    if not row["at_fault"]:
+    if row["at_fault"]:
+        if ev["static"]:
+            return "at fault: it drove into a static obstacle"
+        if contact == "front":
+            return "at fault: a front contact (it ran into the other)"
+        if contact == "rear":
+            return (
+                "at fault: a rear contact while it reversed or was changing lanes (heading more "
+                f"than {LANE_CHANGE_YAW} rad off its lane)"
+            )
         return (
-            f"not at fault: a {contact or 'rear/side'} contact while it kept its lane and speed "
-            f"direction (heading within {LANE_CHANGE_YAW} rad of the lane, no lateral motion "
-            f"towards the other above {SIDE_SPEED} m/s)"
+            f"at fault: a side contact with the AV moving sideways towards the other at more "
+            f"than {SIDE_SPEED} m/s"
         )
-    if ev["static"]:
-        return "at fault: it drove into a static obstacle"
-    if contact == "front":
-        return "at fault: a front contact (it ran into the other)"
-    return "at fault: it moved sideways into the other, or reversed"
+    if contact == "rear":
+        return (
+            "not at fault: hit from behind while it drove forward with its heading within "
+            f"{LANE_CHANGE_YAW} rad of its lane"
+        )
+    return (
+        f"not at fault: a side contact, the AV not moving sideways towards the other at more "
+        f"than {SIDE_SPEED} m/s at that moment"
+    )
 
 
 def story(row: dict, effects: dict[int, dict] | None = None) -> str:
@@ -167,6 +180,19 @@ def story(row: dict, effects: dict[int, dict] | None = None) -> str:
         e = effects.get(i, effects.get(str(i)))
         if e is not None:
             lines.append("  " + _edit_line(i, e))
+    cf = row.get("counterfactuals", {})
+    told = {
+        "without_party": f"without {who}",
+        "harder_braking": "with the planner braking twice as hard",
+        "lane_keeping": "with the AV kept in its lane",
+    }
+    said = [
+        f"{text}: {'still fails' if cf[k] else 'no failure'}"
+        for k, text in told.items()
+        if cf.get(k) is not None
+    ]
+    if said:
+        lines.append("Counterfactuals: " + "; ".join(said) + ".")
     lines.append(
         f"Cost: {row['rollout_calls']} batched planner rollouts, {row['drives']} scenes driven."
     )

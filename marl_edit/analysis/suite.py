@@ -20,6 +20,7 @@ from pathlib import Path
 import torch
 
 from marl_edit import suite
+from marl_edit.analysis.clusters import clusters, diversity
 from marl_edit.analysis.failures import Analysis, analyze
 from marl_edit.analysis.modes import Mode
 from marl_edit.analysis.story import edit_effects
@@ -73,11 +74,14 @@ def analyze_suite(path: str | Path, *, minimise: bool = True, progress=None) -> 
         rows.append(row(folder, info, a, edit_effects(base, log, env_cfg.edits), base.dt))
         if progress is not None:
             progress(i + 1, len(folders), rows[-1])
+    groups = clusters(rows)
     return {
         "suite": str(path),
         "scenarios": rows,
         "refused": refused,
         "modes": mode_table(rows),
+        "clusters": groups,
+        "diversity": diversity(rows, groups),
         "cost": {
             "rollout_calls": sum(r["rollout_calls"] for r in rows),
             "drives": sum(r["drives"] for r in rows),
@@ -139,24 +143,50 @@ def mode_table(rows: list[dict]) -> list[dict]:
     return out
 
 
+def mode_table_md(modes: list[dict]) -> list[str]:
+    """The mode table (:func:`mode_table`) as Markdown lines."""
+    lines = [
+        "| mode | failures | share (95 % CI) | at fault | median edits | minimised | example |",
+        "|---|---:|---|---:|---:|---:|---|",
+    ]
+    for m in modes:
+        lo, hi = m["interval"]
+        lines.append(
+            f"| {m['mode']}: {m['description']} | {m['count']} | {m['share']:.0%} "
+            f"({lo:.0%}-{hi:.0%}) | {m['at_fault']} | {m['median_edits']:g} | "
+            f"{m['median_minimal']:g} | {m['example']} |"
+        )
+    return lines
+
+
 def markdown(s: dict) -> str:
     """The analysis as a report: the mode table, then one line per scenario."""
     lines = [f"# Failure analysis of {s['suite']}", ""]
     n = len(s["scenarios"])
     lines.append(f"{n} failing scenarios analysed, {len(s['refused'])} refused.")
-    lines += ["", "| mode | count | share (95 % CI) | at fault | median edits | minimised |"]
-    lines.append("|---|---:|---|---:|---:|---:|")
-    for m in s["modes"]:
-        lo, hi = m["interval"]
+    lines += ["", *mode_table_md(s["modes"])]
+    d = s["diversity"]
+    lines += [
+        "",
+        f"Diversity: {d['clusters']} distinct clusters of {d['failures']} failures; "
+        f"{d['clusters_for_80_percent']} clusters hold 80 %; {d['modes']} modes, mode entropy "
+        f"{d['mode_entropy_bits']:.2f} bits.",
+        "",
+        "| cluster (mode, fault, party, where at t_now, AV speed, still fails without party /"
+        " braking harder / in lane) | count | representative |",
+        "|---|---:|---|",
+    ]
+    for g in s["clusters"]:
+        k = g["key"]
         lines.append(
-            f"| {m['mode']} ({m['description']}) | {m['count']} | {m['share']:.0%} "
-            f"({lo:.0%}-{hi:.0%}) | {m['at_fault']} | {m['median_edits']:g} | "
-            f"{m['median_minimal']:g} |"
+            f"| {k['mode']}, {k['fault']}, {k['party']}, {k['where']}, {k['av_speed']}, "
+            f"{k['counterfactual']} | {g['count']} | {g['representative']} |"
         )
     c = s["cost"]
     lines += [
         "",
         f"Cost: {c['rollout_calls']} batched planner rollouts, {c['drives']} scenes driven, "
-        f"{c['seconds']:.1f} s.",
+        f"{c['seconds']:.1f} s ({c['rollout_calls'] / max(1, n):.1f} rollouts and "
+        f"{c['drives'] / max(1, n):.1f} scenes per failure).",
     ]
     return "\n".join(lines) + "\n"

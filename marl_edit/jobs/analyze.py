@@ -13,7 +13,8 @@ minimised (:mod:`marl_edit.analysis`), and one failure's story.
   applied edit's effect in metres and m/s, the cost; the suite's mode table;
 - ``analysis.md``: the mode table and each scenario's story;
 - ``minimal/<id>.edit_log.json``: each scenario's minimal log; on the scenario's base it
-  replays (``edits.log.replay``) to a failure of the same mode and fault.
+  replays (``edits.log.replay``) to a failure of the same mode and fault;
+- ``pictures/<id>.png``: each cluster representative's bird's-eye view, from its recording.
 
 ``explain`` prints one scenario's story, from ``analysis.json`` beside its suite where that
 holds it, else analysed on the spot (a few batched drives; nothing is written).
@@ -60,11 +61,6 @@ def _suite_root(path: Path) -> Path:
 
 
 def run(cfg: Config) -> dict:
-    from marl_edit.analysis.story import story
-    from marl_edit.analysis.suite import analyze_suite, markdown
-    from marl_edit.files import atomic_text
-    from marl_edit.jobs import outputs
-
     if not cfg.path.strip():
         raise InputError("analyze: give a suite (a job's output folder or its suite/)")
     path = Path(cfg.path).expanduser()
@@ -72,20 +68,63 @@ def run(cfg: Config) -> dict:
         raise InputError(f"analyze: {path}: no such file or folder")
     out = Path(cfg.out).expanduser() if cfg.out else _suite_root(path) / "analysis"
 
+    return {**write_analysis(path, out, minimise=cfg.minimise, quiet=cfg.quiet), "out": str(out)}
+
+
+def write_analysis(path: Path, out: Path, *, minimise: bool = True, quiet: bool = False) -> dict:
+    """Analyse the suite at ``path`` into folder ``out`` (claimed for this job: new, empty or
+    its own): ``analysis.json``, ``analysis.md``, ``minimal/`` and, for each cluster's
+    representative with a recording, ``pictures/<id>.png`` (its bird's-eye view). Returns the
+    analysis (:func:`~marl_edit.analysis.suite.analyze_suite`) with ``pictures``."""
+    from marl_edit.analysis.story import story
+    from marl_edit.analysis.suite import analyze_suite, markdown
+    from marl_edit.files import atomic_text
+    from marl_edit.jobs import outputs
+
     def progress(i, n, row):
-        if not cfg.quiet:
+        if not quiet:
             print(f"analyze: {i}/{n} {row['scenario']}: {row['mode']}", file=sys.stderr)
 
     with outputs.claimed("out", out, JOB) as claim:
-        s = analyze_suite(path, minimise=cfg.minimise, progress=progress)
+        s = analyze_suite(path, minimise=minimise, progress=progress)
         minimal = claim.path / "minimal"
         minimal.mkdir(exist_ok=True)
         for r in s["scenarios"]:
             atomic_text(minimal / f"{r['scenario']}.edit_log.json", r["minimal_log"] + "\n")
+        s["pictures"] = _pictures(s, path, claim.path / "pictures")
         text = markdown(s) + "\n" + "\n\n".join(story(r) for r in s["scenarios"]) + "\n"
         atomic_text(claim.path / "analysis.md", text)
         atomic_text(claim.path / FILE, json.dumps(s, indent=1, allow_nan=False) + "\n")
-    return {**s, "out": str(out)}
+    return s
+
+
+def _pictures(s: dict, path: Path, folder: Path) -> dict[str, str]:
+    """Each cluster representative's bird's-eye PNG, drawn from its recording where the suite
+    entry names one that exists (``recordings png``); scenario -> file."""
+    from marl_edit import suite
+    from marl_edit.record import read_recording
+    from marl_edit.record.png import render_png
+
+    root = _suite_root(path)
+    out = {}
+    for g in s["clusters"]:
+        name = g["representative"]
+        entry = root / "suite" / name / suite.SCENARIO_FILE
+        try:
+            rec = json.loads(entry.read_text()).get("recording")
+        except (OSError, ValueError):
+            continue
+        if not rec:
+            continue
+        rec = Path(rec) if Path(rec).is_absolute() else root / rec
+        if not rec.is_file():
+            continue
+        folder.mkdir(exist_ok=True)
+        try:
+            out[name] = str(render_png(read_recording(rec), folder / f"{name}.png"))
+        except Exception:  # noqa: BLE001 - a picture never costs the analysis
+            continue
+    return out
 
 
 def report(s: dict) -> str:

@@ -51,6 +51,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -112,6 +113,11 @@ class Config:
     a worker's share of torch's count)."""
     worst: int = 5
     """Worst scenarios listed in the report."""
+    analyze: bool = True
+    """Take every failing scenario apart at the end (``marl-edit analyze``, into
+    ``out/analysis``): its failure mode, the party hit and the edits that made it, the edits it
+    needs, its minimal sub-log, counterfactuals and clusters; the report leads with the mode
+    table. About 8 batched planner rollouts per failure."""
     device: str = "cpu"
     quiet: bool = False
     recording: RecordConfig = RecordConfig(mode=RecordMode.COLLISIONS)
@@ -198,7 +204,50 @@ def _run(cfg: Config, out: Path) -> dict:
             stress.interrupted = True
             files.write(stress.result())
             raise
-        return files.write(stress.result())
+        result = stress.result()
+        if cfg.analyze and any((out / "suite").iterdir()):
+            files.write(result)  # the plain report first: the analysis adds to it
+            return files.write(result, _analysis(cfg, out))
+        return files.write(result)
+
+
+def _analysis(cfg: Config, out: Path) -> dict:
+    """The suite's analysis (``marl-edit analyze`` into ``out/analysis``), as the report
+    holds it: the mode table, diversity, clusters with their representatives' stories and
+    pictures, and the cost."""
+    from marl_edit.analysis.story import story
+    from marl_edit.jobs.analyze import write_analysis
+
+    if not cfg.quiet:
+        print(f"stress: analysing the failures of {out / 'suite'}", file=sys.stderr)
+    t = time.perf_counter()
+    s = write_analysis(out, out / "analysis", quiet=cfg.quiet)
+    rows = {r["scenario"]: r for r in s["scenarios"]}
+    clusters = [
+        {
+            **g,
+            "story": story(rows[g["representative"]]),
+            "picture": _rel(s["pictures"].get(g["representative"]), out),
+        }
+        for g in s["clusters"]
+    ]
+    return {
+        "file": "analysis/analysis.json",
+        "modes": s["modes"],
+        "diversity": s["diversity"],
+        "clusters": clusters,
+        "refused": s["refused"],
+        "cost": s["cost"] | {"seconds": round(time.perf_counter() - t, 2)},
+    }
+
+
+def _rel(path: str | None, out: Path) -> str | None:
+    if path is None:
+        return None
+    try:
+        return str(Path(path).resolve().relative_to(out.resolve()))
+    except ValueError:
+        return path
 
 
 def _finetune(cfg: Config, stress, files: _Files) -> None:
@@ -282,14 +331,22 @@ class _Files:
             where["suite"] = f"suite/{name}"
         return where
 
-    def write(self, result) -> dict:
-        """``report.json``, ``report.md`` and ``summary.png`` of ``result``; returns the
-        report (the result's JSON and the job's files, config and total wall time)."""
+    def write(self, result, analysis: dict | None = None) -> dict:
+        """``report.json``, ``report.md`` and ``summary.png`` of ``result`` (and the suite's
+        ``analysis`` where given); returns the report (the result's JSON and the job's files,
+        config and total wall time)."""
         from marl_edit.files import atomic_text
         from marl_edit.report import stress as report_
 
         s = result.to_json()
         s.update(suite="suite", out=str(self.out), config=to_dict(self.cfg))
+        if analysis is not None:  # its wall time with the others (``seconds``)
+            analysis = {**analysis, "cost": dict(analysis["cost"])}
+            took = analysis["cost"].pop("seconds")
+            s["analysis"] = analysis
+            if isinstance(s.get("seconds"), dict):
+                s["seconds"]["analysis"] = took
+                s["seconds"]["total"] = round(s["seconds"].get("total", 0.0) + took, 2)
         try:
             s["summary_png"] = report_.summary_png(s, self.out)
         except Exception as e:  # noqa: BLE001 - a figure never costs the report

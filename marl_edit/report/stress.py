@@ -95,6 +95,37 @@ def _failures_md(f: dict) -> list[str]:
     return lines
 
 
+def _analysis_md(a: dict | None, seconds: float | None = None) -> list[str]:
+    """The failures by mode (``marl-edit analyze``): the mode table, diversity, and each
+    cluster's representative with its picture and story."""
+    if a is None:
+        return []
+    from marl_edit.analysis.suite import mode_table_md
+
+    lines = [
+        "## Failures by mode (marl_edit.analysis; `marl-edit explain suite/<id>` tells one)",
+        "",
+        *mode_table_md(a["modes"]),
+    ]
+    d, c = a["diversity"], a["cost"]
+    lines += [
+        "",
+        f"{d['clusters']} distinct clusters of {d['failures']} failures (mode, fault, party, "
+        f"where it was at t_now, AV speed, counterfactuals); {d['clusters_for_80_percent']} "
+        f"hold 80 %; mode entropy {d['mode_entropy_bits']:.2f} bits. Analysis cost: "
+        f"{c['rollout_calls']} batched planner rollouts, {c['drives']} scenes driven"
+        f"{'' if seconds is None else f', {seconds:.1f} s'}. Details: `{a['file']}`.",
+        "",
+    ]
+    for i, g in enumerate(a["clusters"]):
+        lines.append(f"### Cluster {i + 1}: {g['count']} failure(s), {g['representative']}")
+        lines.append("")
+        if g.get("picture"):
+            lines += [f"![{g['representative']}]({g['picture']})", ""]
+        lines += ["```", g["story"], "```", ""]
+    return lines
+
+
 def markdown(s: dict) -> str:
     """``report.md``: the summary as Markdown tables."""
     lines = [
@@ -105,6 +136,7 @@ def markdown(s: dict) -> str:
         f"{' (INTERRUPTED: partial report)' if s['interrupted'] else ''}, "
         f"{s['base']['drives']} base scenarios.",
         "",
+        *_analysis_md(s.get("analysis"), (s.get("seconds") or {}).get("analysis")),
         "## Collision rates (95 % Wilson intervals; invalid drives left out)",
         "",
         "| set | drives | valid | invalid | collision rate | at-fault rate |",

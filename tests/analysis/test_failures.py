@@ -81,7 +81,7 @@ def test_every_failure_of_a_suite_is_classified_attributed_and_minimised(suite_d
         # 1-minimal: without any one of its edits the sub-log loses the failure
         assert r["rollout_calls"] >= 1 and r["drives"] >= r["rollout_calls"]
     text = markdown(s)
-    assert "| mode | count |" in text and s["modes"][0]["mode"] in text
+    assert "| mode | failures |" in text and s["modes"][0]["mode"] in text
     json.dumps(s, allow_nan=False)  # plain JSON
 
 

@@ -450,3 +450,26 @@ def test_hit_kinds_of_a_hand_edited_scene():
     assert a["no_accepted_edit"] == 1
     assert a["bases"] == {"distinct": 2, "max_failures_per_base": 3, "max_base_id": "b1"}
     assert z["bases"] == {"distinct": 2, "max_failures_per_base": 2, "max_base_id": "b1"}
+
+
+def test_the_report_leads_with_the_failure_modes_of_its_analysis(run_a, tmp_path):
+    """The job takes its failures apart (``analysis/``): report.md leads with the mode table
+    and each cluster's representative (picture and story); the JSON holds the same table, and
+    the analysis's time is counted with the others. ``--no-analyze`` writes none of it."""
+    s = json.loads((run_a / "report.json").read_text())
+    a = s["analysis"]
+    saved = json.loads((run_a / a["file"]).read_text())
+    assert a["modes"] == saved["modes"] and a["diversity"] == saved["diversity"]
+    assert sum(m["count"] for m in a["modes"]) == s["suite_scenarios"]
+    md = (run_a / "report.md").read_text()
+    assert md.index("## Failures by mode") < md.index("## Collision rates")
+    for g in a["clusters"]:
+        assert g["story"] in md and g["representative"] in g["story"]
+        if g["picture"]:
+            assert (run_a / g["picture"]).is_file() and f"]({g['picture']})" in md
+    assert s["seconds"]["analysis"] > 0
+    out = tmp_path / "plain"
+    argv = stress(out, "--episodes", "2", "--num-envs", "2", "--planner", SPEEDING, "--no-analyze")
+    assert main(argv) == 0
+    assert "analysis" not in json.loads((out / "report.json").read_text())
+    assert not (out / "analysis").exists()
