@@ -320,3 +320,30 @@ def classify(scenario: Scenario, drive) -> Modes:
         yaw_at_contact=torch.where(none, zero, dpsi_c),
         gap_ahead=torch.where(none, zero, gap),
     )
+
+
+def counts(scenario: Scenario, drive) -> dict[str, dict[str, int]]:
+    """Failures by mode of a batch of drives: ``{label: {"failures": k, "at_fault": k'}}``
+    over the rows that collided on a valid drive (an invalid drive is no failure)."""
+    m = classify(scenario, drive)
+    ok = drive.collided & ~drive.invalid
+    out: dict[str, dict[str, int]] = {}
+    for label, hit, fault in zip(
+        m.labels(), ok.tolist(), (ok & drive.collided_at_fault).tolist(), strict=True
+    ):
+        if hit:
+            row = out.setdefault(label, {"failures": 0, "at_fault": 0})
+            row["failures"] += 1
+            row["at_fault"] += int(fault)
+    return out
+
+
+def merge_counts(parts) -> dict[str, dict[str, int]]:
+    """The sum of several :func:`counts` (a missing part counts nothing)."""
+    out: dict[str, dict[str, int]] = {}
+    for part in parts:
+        for label, row in (part or {}).items():
+            acc = out.setdefault(label, {"failures": 0, "at_fault": 0})
+            acc["failures"] += row["failures"]
+            acc["at_fault"] += row["at_fault"]
+    return dict(sorted(out.items(), key=lambda kv: (-kv[1]["at_fault"], -kv[1]["failures"], kv[0])))

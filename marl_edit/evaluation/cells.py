@@ -11,6 +11,7 @@ import sys
 import time
 from pathlib import Path
 
+from marl_edit.analysis.modes import counts as mode_counts
 from marl_edit.config import ConfigError, to_dict
 from marl_edit.errors import short_repr
 from marl_edit.evaluation.comparison import (
@@ -218,6 +219,7 @@ def run_cell(
     res, edits, env_cfg, pool = search_cell(ctx, s, p, m, seed)
     cell = measure_cell(pool.scenarios, res, ctx.il_model(), edits.undrivable)
     cell.update(set=s, planner=p, method=m, seed=seed, wall_s=round(time.perf_counter() - t, 3))
+    cell["modes"] = mode_counts(res.final, res.drive)  # failures by mode (marl_edit.analysis)
     if m == "strive":
         cell["proxy"] = ctx.cfg.strive_proxy(s, p)
     if m == "advsim":

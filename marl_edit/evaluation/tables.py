@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 
+from marl_edit.analysis.modes import merge_counts
 from marl_edit.evaluation.comparison import LIKE_FOR_LIKE, ComparisonConfig
 
 
@@ -74,6 +75,7 @@ def _summary(group: list[dict]) -> dict:
         out["population"] = sorted({c["population"] for c in group})
     curves = [c["budget_curve"] for c in group]
     out["budget_curve"] = [sum(v) / len(v) for v in zip(*curves, strict=True)]
+    out["modes"] = merge_counts(c.get("modes") for c in group)  # summed over the seeds
     return out
 
 
@@ -121,6 +123,7 @@ def tables(cfg: ComparisonConfig, cells: list[dict], base: dict) -> dict:
             }
         o["region_finals_n"] = sum(r["region_finals_n"] for r in rows)
         o["l2_il_finals"] = sum(r["l2_il_finals"] for r in rows)
+        o["modes"] = merge_counts(r["modes"] for r in rows)
         gens = sorted({g for r in rows for g in r.get("generations", [])})
         if gens:
             o["generations"] = gens

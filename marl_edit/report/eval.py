@@ -37,6 +37,29 @@ def _num(x, scale=1.0, nd=1) -> str:
     return "-" if x is None else f"{x * scale:.{nd}f}"
 
 
+def _modes_md(t: dict, methods) -> list[str]:
+    """Failures by mode per method (``marl_edit.analysis.modes``), summed over the seeds and
+    the blocks: at-fault failures / all failures per mode, beside each method's plain rate."""
+    rows = {m: t["overall"][m].get("modes") or {} for m in methods}
+    labels = sorted({k for r in rows.values() for k in r})
+    if not labels:
+        return []
+    lines = [
+        "",
+        "## Failures by mode (all blocks; at fault / all failures, summed over the seeds)",
+        "",
+        "| method | at-fault % | " + " | ".join(labels) + " |",
+        "|---|---|" + "---:|" * len(labels),
+    ]
+    for m in methods:
+        o, r = t["overall"][m], rows[m]
+        cells = [f"{r[k]['at_fault']}/{r[k]['failures']}" if k in r else "0/0" for k in labels]
+        lines.append(
+            f"| {m} | {_rate_ci(o['at_fault'], o['at_fault_ci'])} | " + " | ".join(cells) + " |"
+        )
+    return lines
+
+
 def markdown(t: dict, methods, ablation: bool = False) -> str:
     """``table.md`` (or ``ablation.md``): one block per (set, planner), then the average."""
     head = (
@@ -102,6 +125,7 @@ def markdown(t: dict, methods, ablation: bool = False) -> str:
             f"| {_of(o['at_fault_region'])} | {_of(o['collision_region'])} | - "
             f"| {_num(o['rollouts'], 1, 0)} | {_num(o['wall_s'], 1, 1)} |"
         )
+    lines += _modes_md(t, methods)
     notes = []
     for m in methods:
         o = t["overall"][m]

@@ -574,3 +574,25 @@ def test_a_damaged_cell_is_refused_by_name(ci_run, tmp_path):
     with pytest.raises(ConfigError, match=rf"{victim.name}: field 'at_fault_n' is missing"):
         evaluate.run(evaluate.Config(**{**_yaml(CI), "out": str(out)}))
     assert json.loads(victim.read_text()) == cell  # left as it was
+
+
+def test_every_cell_counts_its_failures_by_mode_and_the_table_sums_them(ci_run):
+    """Each cell classifies its finals' collisions (``analysis.modes``): the modes' failures
+    sum to its collision count and their at-fault counts to its at-fault count; the table sums
+    them per method over seeds and blocks, and table.md shows them beside the plain rates."""
+    from marl_edit.analysis import Mode
+
+    cells = _cells(ci_run)
+    for name, c in cells.items():
+        modes = c["modes"]
+        assert all(Mode.of_label(k) is not Mode.NONE for k in modes), name
+        assert sum(v["failures"] for v in modes.values()) == c["collision_n"], name
+        assert sum(v["at_fault"] for v in modes.values()) == c["at_fault_n"], name
+    table = json.loads((ci_run / "table.json").read_text())
+    for m, o in table["overall"].items():
+        mine = [c for c in cells.values() if c["method"] == m]
+        assert sum(v["failures"] for v in o["modes"].values()) == sum(
+            c["collision_n"] for c in mine
+        )
+    if any(c["modes"] for c in cells.values()):
+        assert "## Failures by mode" in (ci_run / "table.md").read_text()
