@@ -10,8 +10,9 @@ that brakes harder, with its lane changes forbidden?
   AV's current lane (continuous actions), or its lane-change meta-actions by IDLE: a failure
   that the AV's own lane change causes.
 
-Each is one drive of the final scene; a wrapper that does not apply (harder braking with
-meta-actions) gives None. "Still fails" is a collision with the same fault as the original.
+Each is one drive of the final scene (:func:`~marl_edit.analysis.failures.analyze_batch` drives
+every failure's at once); a wrapper that does not apply (harder braking with meta-actions) gives
+None. "Still fails" is a collision with the same fault as the original.
 """
 
 from __future__ import annotations
@@ -21,7 +22,6 @@ import torch
 from marl_edit.scenario import Scenario
 from marl_edit.sim import controllers as C
 from marl_edit.sim.planner import ActionKind
-from marl_edit.sim.rollout import rollout
 
 BRAKE_FACTOR = 2.0
 """How much harder the braking of ``harder_braking`` is."""
@@ -74,24 +74,3 @@ def without_party(scene: Scenario, party: int, region: bool) -> Scenario:
     valid = scene.agent_valid.clone()
     valid[0, party] = False
     return scene.replace(agent_valid=valid)
-
-
-def counterfactuals(
-    scene: Scenario, planner, traffic: str, party: int, region: bool, at_fault: bool
-) -> dict:
-    """``{"without_party", "harder_braking", "lane_keeping"}``: whether each drive still fails
-    (module docstring); None where it does not apply."""
-
-    def fails(sc: Scenario, p) -> bool:
-        with torch.no_grad():
-            d = rollout(sc, p, traffic=traffic)
-        ok = bool(d.collided[0]) and not bool(d.invalid[0])
-        return ok and bool(d.collided_at_fault[0]) == at_fault
-
-    out = {"without_party": None, "harder_braking": None, "lane_keeping": None}
-    if party >= 0:
-        out["without_party"] = fails(without_party(scene, party, region), planner)
-    if planner.action_kind is ActionKind.CONTINUOUS:
-        out["harder_braking"] = fails(scene, HarderBraking(planner))
-    out["lane_keeping"] = fails(scene, LaneKeeping(planner))
-    return out

@@ -37,52 +37,51 @@ def _min_speed(sc: Scenario, j: int) -> float | None:
 
 
 def edit_effects(base: Scenario, log: EditLog, cfg=None, *, model=None) -> dict[int, dict]:
-    """Record index -> the applied edit's effect (module docstring), from one replay."""
+    """Record index -> the applied edit's effect (:func:`effect`), from one replay."""
     from marl_edit.edits.apply import EditConfig
 
     steps = replay_steps(base, log, cfg if cfg is not None else EditConfig(), model=model)
-    out = {}
-    t = base.t_now
-    for i in applied(log):
-        r, a, b = log.records[i], steps[i], steps[i + 1]
-        e = {"op": OP_NAMES.get(r.op, str(r.op))}
-        if r.op == int(Op.UNDRIVABLE):
-            new = [k for k in range(b.region_box.shape[1]) if bool(b.region_valid[0, k])]
-            old = a.region_box.shape[1]
-            made = [k for k in new if k >= old or not bool(a.region_valid[0, k])]
-            if made:
-                k = made[-1]
-                box = b.region_box[0, k]
-                e |= {
-                    "region": k,
-                    "size_m": [round(float(box[3]), 2), round(float(box[4]), 2)],
-                    "at_m": [round(v, 1) for v in _rel(b, box[:2])],
-                }
-        else:
-            j = r.slot if r.slot >= 0 else r.agent
-            moved_xy = (b.agent_xy[0, j] - a.agent_xy[0, j]).norm(dim=-1)
-            both = a.agent_valid[0, j] & b.agent_valid[0, j]
+    return {i: effect(log.records[i], steps[i], steps[i + 1]) for i in applied(log)}
+
+
+def effect(r, a: Scenario, b: Scenario) -> dict:
+    """The effect of applied record ``r`` (module docstring): scene ``a`` before it, ``b``
+    after it (B = 1 each)."""
+    t = a.t_now
+    e = {"op": OP_NAMES.get(r.op, str(r.op))}
+    if r.op == int(Op.UNDRIVABLE):
+        new = [k for k in range(b.region_box.shape[1]) if bool(b.region_valid[0, k])]
+        old = a.region_box.shape[1]
+        made = [k for k in new if k >= old or not bool(a.region_valid[0, k])]
+        if made:
+            k = made[-1]
+            box = b.region_box[0, k]
             e |= {
-                "agent": j,
-                "added": not bool(a.agent_valid[0, j].any()),
-                "speed_now_mps": [
-                    round(float(a.agent_speed[0, j, t]), 2),
-                    round(float(b.agent_speed[0, j, t]), 2),
-                ],
-                "max_shift_m": round(float((moved_xy * both).max()), 2) if both.any() else None,
-                "min_future_speed_mps": [
-                    _min_speed(a, j) if a.agent_valid[0, j].any() else None,
-                    _min_speed(b, j),
-                ],
-                "at_m": [round(v, 1) for v in _rel(b, b.agent_xy[0, j, t])],
-                "changed": [
-                    f
-                    for f in AGENT_FIELDS
-                    if not torch.equal(getattr(a, f)[0, j], getattr(b, f)[0, j])
-                ],
+                "region": k,
+                "size_m": [round(float(box[3]), 2), round(float(box[4]), 2)],
+                "at_m": [round(v, 1) for v in _rel(b, box[:2])],
             }
-        out[i] = e
-    return out
+        return e
+    j = r.slot if r.slot >= 0 else r.agent
+    moved_xy = (b.agent_xy[0, j] - a.agent_xy[0, j]).norm(dim=-1)
+    both = a.agent_valid[0, j] & b.agent_valid[0, j]
+    return e | {
+        "agent": j,
+        "added": not bool(a.agent_valid[0, j].any()),
+        "speed_now_mps": [
+            round(float(a.agent_speed[0, j, t]), 2),
+            round(float(b.agent_speed[0, j, t]), 2),
+        ],
+        "max_shift_m": round(float((moved_xy * both).max()), 2) if both.any() else None,
+        "min_future_speed_mps": [
+            _min_speed(a, j) if a.agent_valid[0, j].any() else None,
+            _min_speed(b, j),
+        ],
+        "at_m": [round(v, 1) for v in _rel(b, b.agent_xy[0, j, t])],
+        "changed": [
+            f for f in AGENT_FIELDS if not torch.equal(getattr(a, f)[0, j], getattr(b, f)[0, j])
+        ],
+    }
 
 
 def _edit_line(i: int, e: dict) -> str:
@@ -194,6 +193,7 @@ def story(row: dict, effects: dict[int, dict] | None = None) -> str:
     if said:
         lines.append("Counterfactuals: " + "; ".join(said) + ".")
     lines.append(
-        f"Cost: {row['rollout_calls']} batched planner rollouts, {row['drives']} scenes driven."
+        f"Cost: {row['drives']} drives of its scenes, in {row['rollout_calls']} batched planner "
+        "rollouts shared with the suite's other failures."
     )
     return "\n".join(lines)

@@ -17,24 +17,21 @@ import time
 from collections import Counter
 from pathlib import Path
 
-import torch
-
 from marl_edit import suite
 from marl_edit.analysis.clusters import clusters, diversity
-from marl_edit.analysis.failures import Analysis, analyze
+from marl_edit.analysis.failures import Analysis, Case, analyze_batch
 from marl_edit.analysis.modes import Mode
-from marl_edit.analysis.story import edit_effects
 from marl_edit.errors import MarlEditError
 from marl_edit.suite import SuiteError
 
 
 def load_case(folder: Path, pools: dict, planners: dict, device: str = "cpu"):
-    """(entry, base, log, final, planner, env config) of one suite scenario, checked as
-    ``marl-edit replay`` checks it: a :class:`SuiteError` names the file, field and value."""
-    from marl_edit.edits.log import replay as replay_log
+    """(entry, base, log, final, planner, env config) of one suite scenario, its files, pool
+    and planner checked as ``marl-edit replay`` checks them: a :class:`SuiteError` names the
+    file, field and value. (That the log replays to the final scene is checked by the
+    analysis itself: ``Analysis.log_replays``.)"""
     from marl_edit.jobs.replay import Config, check_files, pool_for
     from marl_edit.planners import load
-    from marl_edit.scenario.scenario import FIELDS
 
     scn, final, log = check_files(folder, Config(path=str(folder), device=device))
     info = scn.entry
@@ -43,54 +40,83 @@ def load_case(folder: Path, pools: dict, planners: dict, device: str = "cpu"):
     if info["base_index"] >= pool.scenarios.batch_size:
         raise SuiteError(f"{where}: field 'base_index' is {info['base_index']}: not in the pool")
     base = pool.scenarios.index([info["base_index"]])
-    again = replay_log(base, log, env_cfg.edits, where=str(folder / suite.LOG_FILE))
-    if not all(torch.equal(getattr(again, k), getattr(final, k)) for k in FIELDS):
+    if base.num_agents != final.num_agents:
         raise SuiteError(
-            f"{folder / suite.LOG_FILE}: the edit log replayed on its base does not give "
-            f"{suite.FINAL_FILE}"
+            f"{where}: field 'env_config.max_agents' gives base scenes of {base.num_agents} "
+            f"agent slots, but {suite.FINAL_FILE} has {final.num_agents}"
         )
     spec = info["planner"]
     if spec not in planners:
-        planners[spec] = load(spec, device)
+        try:
+            planners[spec] = load(spec, device)
+        except MarlEditError as e:
+            planners[spec] = SuiteError(f"{where}: field 'planner': {e}")
+    if isinstance(planners[spec], SuiteError):
+        raise planners[spec]
     return info, base, log, final, planners[spec], env_cfg
 
 
 def analyze_suite(path: str | Path, *, minimise: bool = True, progress=None) -> dict:
     """Every scenario of a suite (``DIR``, ``DIR/suite`` or one scenario folder) taken apart;
-    returns ``{"scenarios": [rows], "modes": table, "cost": ...}``. A scenario whose files do
-    not check is listed under ``refused`` with its one-line reason."""
+    returns ``{"scenarios": [rows], "modes": table, "clusters", "diversity", "cost"}``. The
+    scenarios of one pool, planner and traffic mode are analysed in one batch
+    (:func:`~marl_edit.analysis.failures.analyze_batch`). A scenario whose files do not check,
+    or whose edit log does not replay to its final scene, is listed under ``refused`` with its
+    one-line reason."""
     path = Path(path)
     folders = [path] if (path / suite.SCENARIO_FILE).is_file() else suite.folders(path)
     pools, planners = {}, {}
-    rows, refused = [], []
+    refused = []
+    groups: dict[tuple, list] = {}
     t0 = time.perf_counter()
-    for i, folder in enumerate(folders):
+    for folder in folders:
         try:
             info, base, log, final, planner, env_cfg = load_case(folder, pools, planners)
         except MarlEditError as e:
-            refused.append({"scenario": folder.name, "error": str(e)})
+            refused.append({"scenario": folder.name, "error": " ".join(str(e).split())})
             continue
-        a = analyze(base, log, final, planner, info["traffic"], env_cfg.edits, minimise=minimise)
-        rows.append(row(folder, info, a, edit_effects(base, log, env_cfg.edits), base.dt))
-        if progress is not None:
-            progress(i + 1, len(folders), rows[-1])
-    groups = clusters(rows)
+        shape = tuple(tuple(getattr(base, k).shape) for k in ("agent_xy", "lane_xy", "region_box"))
+        key = (info["planner"], info["traffic"], repr(env_cfg.edits), repr(env_cfg.pool), shape)
+        groups.setdefault(key, []).append((folder, info, Case(base, log, final), planner, env_cfg))
+    rows, calls = [], 0
+    for members in groups.values():
+        _, _, _, planner, env_cfg = members[0]
+        traffic = members[0][1]["traffic"]
+        found = analyze_batch(
+            [m[2] for m in members], planner, traffic, env_cfg.edits, minimise=minimise
+        )
+        calls += max(a.rollout_calls for a in found)
+        for (folder, info, case, _, _), a in zip(members, found, strict=True):
+            if not a.log_replays:
+                refused.append(
+                    {
+                        "scenario": folder.name,
+                        "error": f"{folder / suite.LOG_FILE}: the edit log replayed on its base "
+                        f"does not give {suite.FINAL_FILE}",
+                    }
+                )
+                continue
+            rows.append(row(folder, info, a, case.base.dt))
+            if progress is not None:
+                progress(len(rows), len(folders), rows[-1])
+    rows.sort(key=lambda r: r["scenario"])
+    groups_ = clusters(rows)
     return {
         "suite": str(path),
         "scenarios": rows,
         "refused": refused,
         "modes": mode_table(rows),
-        "clusters": groups,
-        "diversity": diversity(rows, groups),
+        "clusters": groups_,
+        "diversity": diversity(rows, groups_),
         "cost": {
-            "rollout_calls": sum(r["rollout_calls"] for r in rows),
+            "rollout_calls": calls,
             "drives": sum(r["drives"] for r in rows),
             "seconds": round(time.perf_counter() - t0, 2),
         },
     }
 
 
-def row(folder: Path, info: dict, a: Analysis, effects: dict[int, dict], dt: float) -> dict:
+def row(folder: Path, info: dict, a: Analysis, dt: float) -> dict:
     """One scenario's line of the analysis: the recorded outcome, :class:`Analysis`, the
     effect of every applied edit (:func:`~marl_edit.analysis.story.edit_effects`, by record
     index) and the minimal log's JSON text."""
@@ -102,7 +128,7 @@ def row(folder: Path, info: dict, a: Analysis, effects: dict[int, dict], dt: flo
         "contact": info.get("contact", ""),
         "dt": dt,
         **a.to_json(),
-        "edit_effects": {str(k): v for k, v in effects.items()},
+        "edit_effects": {str(k): v for k, v in a.effects.items()},
         "minimal_log": a.minimal_log.to_json(),
     }
 
@@ -185,8 +211,8 @@ def markdown(s: dict) -> str:
     c = s["cost"]
     lines += [
         "",
-        f"Cost: {c['rollout_calls']} batched planner rollouts, {c['drives']} scenes driven, "
-        f"{c['seconds']:.1f} s ({c['rollout_calls'] / max(1, n):.1f} rollouts and "
-        f"{c['drives'] / max(1, n):.1f} scenes per failure).",
+        f"Cost: {c['rollout_calls']} batched planner rollouts for the {n} failures, "
+        f"{c['drives']} scenes driven ({c['drives'] / max(1, n):.1f} per failure), "
+        f"{c['seconds']:.1f} s.",
     ]
     return "\n".join(lines) + "\n"

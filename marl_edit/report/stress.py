@@ -113,7 +113,8 @@ def _analysis_md(a: dict | None, seconds: float | None = None) -> list[str]:
         f"{d['clusters']} distinct clusters of {d['failures']} failures (mode, fault, party, "
         f"where it was at t_now, AV speed, counterfactuals); {d['clusters_for_80_percent']} "
         f"hold 80 %; mode entropy {d['mode_entropy_bits']:.2f} bits. Analysis cost: "
-        f"{c['rollout_calls']} batched planner rollouts, {c['drives']} scenes driven"
+        f"{c['rollout_calls']} batched planner rollouts, {c['drives']} scenes driven "
+        f"({c['drives'] / max(1, d['failures']):.1f} per failure)"
         f"{'' if seconds is None else f', {seconds:.1f} s'}. Details: `{a['file']}`.",
         "",
     ]
