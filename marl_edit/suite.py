@@ -324,3 +324,29 @@ def entry(env, res, b: int, k: int, *, planner, checkpoint, greedy, ret, recordi
         "edits": len(log.records),
         "recording": str(recording) if recording is not None else None,
     }
+
+
+def pool_for(env_config: dict, where: Path, cache: dict):
+    """The pool and env config an entry's ``env_config`` names, built once per pool in
+    ``cache``; a config or pool that does not build is a :class:`SuiteError` naming ``where``."""
+    from marl_edit.config import ConfigError, build
+    from marl_edit.env import EnvConfig, load_pool
+
+    try:
+        cfg = build(EnvConfig, env_config, "env_config")
+    except ConfigError as e:  # the file first, then the config's own line (the dotted key)
+        raise SuiteError(f"{where}: {e}") from None
+    key = json.dumps(
+        {k: env_config.get(k) for k in ("pool", "pool_size", "pool_seed", "max_agents")},
+        sort_keys=True,
+        default=str,
+    )
+    if key not in cache:
+        try:
+            cache[key] = (load_pool(cfg), cfg)
+        except MarlEditError as e:  # every scenario of this pool is refused, it is built once
+            cache[key] = SuiteError(f"{where}: env_config: {e}")
+    if isinstance(cache[key], SuiteError):
+        raise cache[key]
+    pool, _ = cache[key]
+    return pool, cfg

@@ -4,7 +4,7 @@ Layers, lowest first (a module may import its own layer's package and any lower 
 
     errors, files, config, checkpoint   <- geometry <- scenario <- sim
         <- {risk, plausibility, metrics} <- sources <- models <- planners <- edits
-        <- record <- env <- suite <- search <- evaluation <- report
+        <- record <- env <- suite <- analysis <- search <- evaluation <- report
         <- {jobs, testing} <- cli
 
 Imports are read from the source (module level and inside functions alike), so a lazy import
@@ -33,6 +33,7 @@ LAYERS = (
     ("record",),
     ("env",),
     ("suite",),
+    ("analysis",),
     ("search",),
     ("evaluation",),
     ("training",),

@@ -27,7 +27,6 @@ from marl_edit.errors import InputError
 from marl_edit.jobs import replay as replay_job
 from marl_edit.sources.synthetic import AgentSpec, make_scenario
 from marl_edit.testing.corruption import with_entry
-from marl_edit.testing.suites import stress_suite
 
 ROOT = Path(__file__).resolve().parents[1]
 SPEEDING = f"{ROOT / 'tests' / 'planners' / 'plugins' / 'speeding.py'}:Speeding"
@@ -150,7 +149,7 @@ def _spoil(folder: Path, file: str, key: str, value) -> None:
 
 
 @pytest.fixture(scope="module")
-def source(tmp_path_factory):
+def source(tmp_path_factory, stress_suite):
     """A real suite of the cheapest stress run with collisions: (its first scenario folder).
     Four bases, not the editor's 64: a cold scenario cache (CI's) generates the pool, 2 s a
     scene; 4 episodes on them give a suite scenario."""

@@ -27,30 +27,17 @@ from collections.abc import Callable, Sequence
 import torch
 
 from marl_edit.analysis.counterfactual import HarderBraking, LaneKeeping, without_party
+from marl_edit.analysis.effects import AGENT_FIELDS, applied, effect
 from marl_edit.analysis.modes import Mode, classify
 from marl_edit.edits.action import NUM_PARAMS, HybridAction
 from marl_edit.edits.apply import EditConfig, apply_edit
-from marl_edit.edits.base import Op, Reason
+from marl_edit.edits.base import Op
 from marl_edit.edits.latent import LATENT_OP
 from marl_edit.edits.log import EditLog, EditRecord, replay_steps
 from marl_edit.scenario import AgentType, Scenario
 from marl_edit.scenario.scenario import FIELDS
 from marl_edit.sim.planner import ActionKind
 from marl_edit.sim.rollout import rollout
-
-AGENT_FIELDS = ("agent_xy", "agent_yaw", "agent_speed", "agent_valid", "agent_size", "agent_type")
-
-
-def applied(log: EditLog) -> list[int]:
-    """Indices of the records that changed the scene: accepted, not Terminate, not refused by
-    the environment after the edit (``Reason.NO_SAFE_ANCHOR``), up to the first Terminate."""
-    out = []
-    for i, r in enumerate(log.records):
-        if r.op == int(Op.TERMINATE):
-            break
-        if r.accepted and r.reason != int(Reason.NO_SAFE_ANCHOR):
-            out.append(i)
-    return out
 
 
 def replay_rows(
@@ -229,7 +216,7 @@ class Analysis:
     drives: int
     """Scenes of this failure driven."""
     effects: dict = dataclasses.field(default_factory=dict)
-    """Record index -> the applied edit's effect (:func:`.story.effect`)."""
+    """Record index -> the applied edit's effect (:func:`.effects.effect`)."""
 
     def to_json(self) -> dict:
         out = dataclasses.asdict(self) | {"mode": self.mode.label}
@@ -269,8 +256,6 @@ def analyze_batch(
     rollouts, whatever the number of cases: 1 of the final scenes, 1 of every leave-one-out
     sub-log, one per ddmin round (the rounds of all cases run together) and up to 3
     counterfactual ones (:mod:`.counterfactual`)."""
-    from marl_edit.analysis.story import effect
-
     S = len(cases)
     if not S:
         return []

@@ -30,13 +30,14 @@ def load_case(folder: Path, pools: dict, planners: dict, device: str = "cpu"):
     and planner checked as ``marl-edit replay`` checks them: a :class:`SuiteError` names the
     file, field and value. (That the log replays to the final scene is checked by the
     analysis itself: ``Analysis.log_replays``.)"""
-    from marl_edit.jobs.replay import Config, check_files, pool_for
     from marl_edit.planners import load
 
-    scn, final, log = check_files(folder, Config(path=str(folder), device=device))
+    scn = suite.read(folder)
+    final = scn.final(device)
+    log = scn.log(final.num_agents)
     info = scn.entry
     where = folder / suite.SCENARIO_FILE
-    pool, env_cfg = pool_for(info["env_config"], where, pools)
+    pool, env_cfg = suite.pool_for(info["env_config"], where, pools)
     if info["base_index"] >= pool.scenarios.batch_size:
         raise SuiteError(f"{where}: field 'base_index' is {info['base_index']}: not in the pool")
     base = pool.scenarios.index([info["base_index"]])
@@ -118,7 +119,7 @@ def analyze_suite(path: str | Path, *, minimise: bool = True, progress=None) -> 
 
 def row(folder: Path, info: dict, a: Analysis, dt: float) -> dict:
     """One scenario's line of the analysis: the recorded outcome, :class:`Analysis`, the
-    effect of every applied edit (:func:`~marl_edit.analysis.story.edit_effects`, by record
+    effect of every applied edit (:func:`~marl_edit.analysis.effects.effect`, by record
     index) and the minimal log's JSON text."""
     return {
         "scenario": folder.name,

@@ -27,7 +27,6 @@ line names the file, the field and the value (``REFUSED`` in the report, in the 
 from __future__ import annotations
 
 import dataclasses
-import json
 import time
 from pathlib import Path
 from typing import Annotated
@@ -57,32 +56,6 @@ class Config:
     device: str = "cpu"
 
 
-def pool_for(env_config: dict, where: Path, cache: dict):
-    """The pool and env config an entry's ``env_config`` names, built once per pool in
-    ``cache``; a config or pool that does not build is a :class:`SuiteError` naming ``where``."""
-    from marl_edit.config import build
-    from marl_edit.env import EnvConfig, load_pool
-
-    try:
-        cfg = build(EnvConfig, env_config, "env_config")
-    except ConfigError as e:  # the file first, then the config's own line (the dotted key)
-        raise SuiteError(f"{where}: {e}") from None
-    key = json.dumps(
-        {k: env_config.get(k) for k in ("pool", "pool_size", "pool_seed", "max_agents")},
-        sort_keys=True,
-        default=str,
-    )
-    if key not in cache:
-        try:
-            cache[key] = (load_pool(cfg), cfg)
-        except MarlEditError as e:  # every scenario of this pool is refused, it is built once
-            cache[key] = SuiteError(f"{where}: env_config: {e}")
-    if isinstance(cache[key], SuiteError):
-        raise cache[key]
-    pool, _ = cache[key]
-    return pool, cfg
-
-
 def check_files(folder: Path, cfg: Config):
     """Read and check one suite scenario's files (module docstring); returns (scenario, final
     scene, edit log or None where ``check_log`` is off). A :class:`SuiteError` (or another
@@ -109,7 +82,7 @@ def replay_one(folder: Path, cfg: Config, planners: dict, pools: dict) -> dict:
     where = folder / SCENARIO_FILE
     log_ok = None
     if log is not None:
-        pool, env_cfg = pool_for(info["env_config"], where, pools)
+        pool, env_cfg = suite.pool_for(info["env_config"], where, pools)
         n = pool.scenarios.batch_size
         if info["base_index"] >= n:
             raise SuiteError(

@@ -17,7 +17,6 @@ from marl_edit.cli import main
 from marl_edit.edits.log import EditLog, replay
 from marl_edit.scenario.scenario import FIELDS
 from marl_edit.sim import rollout
-from marl_edit.testing.suites import stress_suite
 
 ROOT = Path(__file__).resolve().parents[2]
 SPEEDING = f"{ROOT / 'tests' / 'planners' / 'plugins' / 'speeding.py'}:Speeding"
@@ -50,7 +49,7 @@ def test_ddmin_result_is_one_minimal_for_an_or_of_two_pairs():
 
 
 @pytest.fixture(scope="module")
-def suite_dir(tmp_path_factory):
+def suite_dir(tmp_path_factory, stress_suite):
     """A real suite: ``marl-edit stress`` with a planner that speeds up and never steers."""
     out = tmp_path_factory.mktemp("stress") / "run"
     stress_suite(out, SPEEDING, episodes=6, pool_size=4, num_envs=3)
