@@ -2,12 +2,11 @@
 
 A failure's key (:func:`key`) is:
 
-- its mode (:class:`~.modes.Mode`) and whether the AV is at fault;
+- its mode (:class:`~marl_edit.sim.modes.Mode`) and whether the AV is at fault;
 - the kind of party hit: ``region``, or the agent's type (``car``, ``truck``, ``static``, ...);
-- where the party was at t_now relative to the AV: ``ahead`` / ``beside`` / ``behind``
-  (more than ``BESIDE_M`` ahead or behind, else beside) and its lane offset, the lateral offset
-  over ``LANE_M`` rounded to a whole lane (-2..2: left to right);
-- the AV's speed band at t_now (``SPEED_BANDS`` edges, m/s);
+- where the party was at t_now relative to the AV (:func:`~marl_edit.env.novelty.where_bin`:
+  ahead / beside / behind and its lane offset);
+- the AV's speed band at t_now (:func:`~marl_edit.env.novelty.speed_band`);
 - the counterfactual signature (:mod:`.counterfactual`): still fails without the party, with
   harder braking, kept in lane (``y`` / ``n`` / ``-`` not applicable).
 
@@ -21,12 +20,8 @@ from __future__ import annotations
 import math
 from collections import Counter
 
-BESIDE_M = 5.0
-"""Within this distance ahead or behind the AV at t_now the party is beside it [m]."""
-LANE_M = 4.0
-"""Lateral offset of one lane [m] (highway-env's lane width)."""
-SPEED_BANDS = (10.0, 20.0, 30.0)
-"""Edges of the AV's speed bands at t_now [m/s]."""
+from marl_edit.env.novelty import speed_band, where_bin
+
 COVER = 0.8
 """The share of failures the ``cover`` figure counts clusters for."""
 
@@ -35,27 +30,12 @@ def _flag(v) -> str:
     return "-" if v is None else ("y" if v else "n")
 
 
-def speed_band(v: float) -> str:
-    lo = 0.0
-    for edge in SPEED_BANDS:
-        if v < edge:
-            return f"{lo:g}-{edge:g} m/s"
-        lo = edge
-    return f">= {lo:g} m/s"
-
-
 def key(row: dict) -> tuple:
     """The cluster key of one analysed failure (module docstring)."""
     party = row["party"]
     kind = "region" if party["kind"] == "region" else party.get("type", party["kind"])
     pose = row.get("pose_now")
-    if pose is None:
-        where = "none"
-    else:
-        ahead, right = pose
-        side = "ahead" if ahead > BESIDE_M else ("behind" if ahead < -BESIDE_M else "beside")
-        lane = max(-2, min(2, round(right / LANE_M)))
-        where = f"{side}, lane {lane:+d}"
+    where = "none" if pose is None else where_bin(*pose)
     cf = row.get("counterfactuals", {})
     signature = "".join(
         _flag(cf.get(k)) for k in ("without_party", "harder_braking", "lane_keeping")

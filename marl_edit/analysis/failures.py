@@ -3,7 +3,7 @@ needs, and the smallest sub-log that still fails the same way.
 
 Given a suite scenario's base, edit log and planner (:func:`analyze`):
 
-- **mode**: the final scene re-driven closed loop and classified (:func:`.modes.classify`);
+- **mode**: the final scene re-driven closed loop and classified (:func:`marl_edit.sim.modes.classify`);
 - **primary adversary**: the party the AV hit first, and the applied edits that changed it
   (its agent slot's rows, or the region's): read off the log's replay, no drive;
 - **necessary edits**: the log replayed without each applied edit in turn and re-driven; an edit
@@ -28,7 +28,6 @@ import torch
 
 from marl_edit.analysis.counterfactual import HarderBraking, LaneKeeping, without_party
 from marl_edit.analysis.effects import AGENT_FIELDS, applied, effect
-from marl_edit.analysis.modes import Mode, classify
 from marl_edit.edits.action import NUM_PARAMS, HybridAction
 from marl_edit.edits.apply import EditConfig, apply_edit
 from marl_edit.edits.base import Op
@@ -36,6 +35,7 @@ from marl_edit.edits.latent import LATENT_OP
 from marl_edit.edits.log import EditLog, EditRecord, replay_steps
 from marl_edit.scenario import AgentType, Scenario
 from marl_edit.scenario.scenario import FIELDS
+from marl_edit.sim.modes import Mode, classify
 from marl_edit.sim.planner import ActionKind
 from marl_edit.sim.rollout import rollout
 

@@ -3,8 +3,8 @@ told by its effect, :mod:`.effects`)."""
 
 from __future__ import annotations
 
-from marl_edit.analysis.modes import Mode
 from marl_edit.sim.contact import LANE_CHANGE_YAW, SIDE_SPEED
+from marl_edit.sim.modes import Mode
 
 
 def _edit_line(i: int, e: dict) -> str:

@@ -20,8 +20,8 @@ from pathlib import Path
 from marl_edit import suite
 from marl_edit.analysis.clusters import clusters, diversity
 from marl_edit.analysis.failures import Analysis, Case, analyze_batch
-from marl_edit.analysis.modes import Mode
 from marl_edit.errors import MarlEditError
+from marl_edit.sim.modes import Mode
 from marl_edit.suite import SuiteError
 
 

@@ -13,7 +13,14 @@ import dataclasses
 import enum
 
 from marl_edit.config import ConfigError
-from marl_edit.config.fields import MAX_BATCH, MAX_POOL, check_device_name, check_int, check_number
+from marl_edit.config.fields import (
+    MAX_BATCH,
+    MAX_POOL,
+    check_device_name,
+    check_in_range,
+    check_int,
+    check_number,
+)
 from marl_edit.edits.apply import EditConfig
 from marl_edit.plausibility import ModelKind
 from marl_edit.sim.traffic import TrafficMode
@@ -107,10 +114,15 @@ class RewardConfig:
     """Run the closed-loop rollout of the planner at episode end (the costliest term)."""
     model: ModelKind = ModelKind.CVAE
     """Plausibility model (the shipped default of this kind), also Reconfigure's sampler."""
+    novelty_decay: float = 1.0
+    """Credit for new kinds of failure (:mod:`marl_edit.env.novelty`): the collision term of a
+    failure whose cluster (mode, fault, party, where at t_now, AV speed band) was found n times
+    before in this run is scaled by novelty_decay ** n; 1 = no decay (every failure counts)."""
 
     def __post_init__(self):
         for f in ("w_plaus", "r_ok", "r_bad", "w_commonsense", "w_risk", "w_col"):
             check_number(f"RewardConfig.{f}", getattr(self, f), low=0.0, strict=False)
+        check_in_range("RewardConfig.novelty_decay", self.novelty_decay, 0.0, 1.0, lo_open=True)
         for f in ("use_plausibility", "use_risk", "use_collision", "col_if_solvable"):
             if not isinstance(getattr(self, f), bool):
                 raise ConfigError(f"RewardConfig.{f} must be a bool, got {getattr(self, f)!r}")

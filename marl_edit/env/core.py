@@ -17,7 +17,9 @@ reported separately in :attr:`StepResult.terms`:
     risk         = w_risk * risk.reward(AnchorRisk(edited scenario))       on finishing rows
     collision    = w_col * [the planner collides at fault in a closed-loop ``sim.rollout`` of
                    the edited scenario] * [n_safe > 0, with ``col_if_solvable`` and the risk
-                   model: an unavoidable crash earns nothing]               on finishing rows
+                   model: an unavoidable crash earns nothing]
+                   * novelty_decay ** (failures of its cluster found before in this run:
+                   :mod:`marl_edit.env.novelty`; 1 with the default decay 1)  on finishing rows
                    (0 on an *invalid* drive: the planner failed, a plug-in's exception, wrong
                    shape or non-finite action, and drove on braking; ``StepResult.invalid``)
     reward       = the sum of the terms
@@ -50,6 +52,8 @@ from marl_edit.edits.apply import apply_edit
 from marl_edit.edits.base import EditResult, Op, Reason, scatter_rows
 from marl_edit.edits.log import EditLog, records_of
 from marl_edit.env.config import EnvConfig
+from marl_edit.env.novelty import NoveltyArchive
+from marl_edit.env.novelty import keys as novelty_keys
 from marl_edit.env.pool import Pool, load_pool
 from marl_edit.errors import InputError
 from marl_edit.plausibility import load_default
@@ -182,6 +186,10 @@ class EditorCore:
         self.model = load_default(cfg.reward.model).to(self.device, torch.float64)
         self.traffic = cfg.traffic_mode
         self.generator = torch.Generator().manual_seed(cfg.seed)
+        self.novelty = (
+            NoveltyArchive(cfg.reward.novelty_decay) if cfg.reward.novelty_decay < 1 else None
+        )
+        """The failure clusters found so far (``RewardConfig.novelty_decay`` < 1), else None."""
         self.reset()
 
     # ------------------------------------------------------------------------------ state
@@ -352,7 +360,14 @@ class EditorCore:
                 collided[finished] = out.collided & valid
                 at_fault[finished] = out.collided_at_fault & valid
                 counted = at_fault & (n_safe != 0) if rc.col_if_solvable else at_fault
-                terms["collision"] = rc.w_col * counted.float()
+                credit = torch.ones(B, dtype=torch.float32, device=dev)
+                if self.novelty is not None:  # a kind found before earns less (env.novelty)
+                    found = novelty_keys(final, out)
+                    rewarded = counted[finished].tolist()
+                    found = [k if r else None for k, r in zip(found, rewarded, strict=True)]
+                    factor = torch.tensor(self.novelty.credit(found), dtype=torch.float32)
+                    credit = credit.index_copy(0, finished, factor.to(dev))
+                terms["collision"] = rc.w_col * counted.float() * credit
         reward = sum(terms.values())
 
         step = StepResult(

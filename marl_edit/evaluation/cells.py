@@ -11,7 +11,6 @@ import sys
 import time
 from pathlib import Path
 
-from marl_edit.analysis.modes import counts as mode_counts
 from marl_edit.config import ConfigError, to_dict
 from marl_edit.errors import short_repr
 from marl_edit.evaluation.comparison import (
@@ -27,6 +26,7 @@ from marl_edit.evaluation.comparison import (
 from marl_edit.evaluation.fingerprints import changed_dependencies, fingerprints, shared_digest
 from marl_edit.evaluation.measure import measure_cell
 from marl_edit.record.policy import sanitise
+from marl_edit.sim.modes import counts as mode_counts
 
 
 def cell_name(set_spec: str, planner: str, method: str, seed: int) -> str:

@@ -7,8 +7,8 @@ from __future__ import annotations
 
 import math
 
-from marl_edit.analysis.modes import merge_counts
 from marl_edit.evaluation.comparison import LIKE_FOR_LIKE, ComparisonConfig
+from marl_edit.sim.modes import merge_counts
 
 
 def _mean_sd(xs: list) -> tuple[float | None, float | None]:

@@ -118,8 +118,10 @@ def save(
     planner: str,
     env_generator: torch.Generator,
     stats: dict | None = None,
+    novelty: dict | None = None,
 ) -> Path:
-    """Write the runner's actor, critic and optimizer with the configs that rebuild them."""
+    """Write the runner's actor, critic and optimizer with the configs that rebuild them (and
+    the env's novelty archive, ``NoveltyArchive.state()``, where it keeps one)."""
     saved = runner.alg.save()
     return atomic_torch_save(
         {
@@ -135,6 +137,7 @@ def save(
             "optimizer": saved["optimizer_state_dict"],
             "rng": {"torch": torch.get_rng_state(), "env": env_generator.get_state()},
             "stats": dict(stats or {}),
+            "novelty": novelty,
         },
         path,
     )
@@ -237,10 +240,11 @@ def build_actor(ck: dict, obs, path: Path):
         ) from None
 
 
-def restore(ck: dict, path: str | Path, runner, env_generator: torch.Generator) -> None:
+def restore(ck: dict, path: str | Path, runner, env_generator: torch.Generator, core=None) -> None:
     """Load checkpoint ``ck`` (of file ``path``, :func:`load`) into an rsl-rl ``runner`` to
     continue its training: actor, critic, optimizer, iteration count, torch's global generator
-    and ``env_generator``. What does not fit raises naming the file and field."""
+    and ``env_generator``, and the novelty archive of ``core`` (an ``EditorCore``) where both
+    keep one. What does not fit raises naming the file and field."""
     alg = runner.alg
     for part in ("actor", "critic"):
         module = getattr(alg, f"_raw_{part}", getattr(alg, part))  # rsl-rl's, not DDP's wrapper
@@ -268,6 +272,14 @@ def restore(ck: dict, path: str | Path, runner, env_generator: torch.Generator) 
         except (RuntimeError, TypeError, ValueError) as e:
             why = " ".join(str(e).split())
             raise EditorCheckpointError(f"{path}: field 'rng.{key}' does not fit ({why})") from None
+    if core is not None and getattr(core, "novelty", None) is not None:
+        state = ck.get("novelty")
+        if not isinstance(state, dict) or not isinstance(state.get("counts"), dict):
+            raise EditorCheckpointError(
+                f"{path}: field 'novelty' is missing or not an archive, but the env's "
+                "RewardConfig.novelty_decay < 1 keeps one (resume with the same reward config)"
+            )
+        core.novelty.counts = {str(k): int(v) for k, v in state["counts"].items()}
 
 
 def _action_dim(ck: dict, path: Path) -> int:

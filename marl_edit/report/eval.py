@@ -38,7 +38,7 @@ def _num(x, scale=1.0, nd=1) -> str:
 
 
 def _modes_md(t: dict, methods) -> list[str]:
-    """Failures by mode per method (``marl_edit.analysis.modes``), summed over the seeds and
+    """Failures by mode per method (``marl_edit.sim.modes``), summed over the seeds and
     the blocks: at-fault failures / all failures per mode, beside each method's plain rate."""
     rows = {m: t["overall"][m].get("modes") or {} for m in methods}
     labels = sorted({k for r in rows.values() for k in r})

@@ -212,7 +212,7 @@ class EditorTrainer:
         )
         if resume is not None:  # what does not fit is one error naming the file and field
             where = resume.get("path", "resume checkpoint")
-            editor_weights.restore(resume, where, self.runner, env.core.generator)
+            editor_weights.restore(resume, where, self.runner, env.core.generator, env.core)
             env.reset()
         if init is not None:
             load_init(self.runner.alg, init)
@@ -245,6 +245,7 @@ class EditorTrainer:
             planner=self.planner,
             env_generator=self.env.core.generator,
             stats=episode_stats,
+            novelty=None if self.env.core.novelty is None else self.env.core.novelty.state(),
         )
         atomic_with(self.out / "editor.pt", lambda tmp: shutil.copyfile(path, tmp))
         self.last_checkpoint = path

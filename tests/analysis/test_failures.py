@@ -135,3 +135,47 @@ def test_analyze_writes_its_files_and_explain_tells_the_story(suite_dir, tmp_pat
     capsys.readouterr()
     assert main(["analyze", str(suite_dir), "--out", str(foreign), "--quiet"]) == 2
     assert "did not make" in capsys.readouterr().err and (foreign / "notes.txt").exists()
+
+
+def test_the_story_of_an_obstacle_failure_names_the_region_and_its_box():
+    """A static failure's story: the region hit, the Undrivable edit's box in metres and where
+    it stood relative to the AV, the fault rule for a static obstacle, the counterfactuals."""
+    from marl_edit.analysis.story import story
+
+    row = {
+        "scenario": "0007_base",
+        "mode": "static_in_path",
+        "at_fault": True,
+        "contact": "front",
+        "dt": 0.1,
+        "evidence": {
+            "contact_step": 24,
+            "av_speed": 15.0,
+            "party_speed": 0.0,
+            "static": True,
+            "av_lateral": 0.0,
+            "party_lateral": 0.0,
+            "lateral_closing": 0.0,
+            "yaw_at_contact": 0.0,
+        },
+        "party": {"kind": "region", "index": 0, "made_by": [2]},
+        "applied": [0, 2],
+        "necessary": [2],
+        "minimal": [2],
+        "counterfactuals": {"without_party": False, "harder_braking": False, "lane_keeping": None},
+        "edit_effects": {
+            "0": {"op": "perturb", "agent": 3, "added": False, "speed_now_mps": [20.0, 20.0],
+                  "max_shift_m": 2.0, "min_future_speed_mps": [19.0, 12.0], "at_m": [30.0, 4.0]},
+            "2": {"op": "undrivable", "region": 0, "size_m": [4.5, 2.0], "at_m": [40.0, 0.0]},
+        },
+        "rollout_calls": 6,
+        "drives": 9,
+    }  # fmt: skip
+    text = story(row)
+    assert "static_in_path - the AV ran into a static obstacle in its lane." in text
+    assert "hit undrivable region 0" in text and "drove into a static obstacle" in text
+    assert "edit 2: undrivable region 0, 4.5 x 2.0 m, +40.0 m ahead" in text
+    assert "edit 0:" not in text  # only the minimal edits are told
+    assert "without undrivable region 0: no failure" in text
+    assert "braking twice as hard: no failure" in text and "kept in its lane" not in text
+    assert "At 2.4 s after t_now" in text
