@@ -22,8 +22,12 @@ SPEEDING = f"{PLUGINS / 'speeding.py'}:Speeding"
 pytestmark = pytest.mark.usefixtures("one_thread")  # tests/jobs/conftest.py
 
 
-def stress(out, *extra):
-    return ["stress", "--out", str(out), "--quiet", "--json", *extra]
+def stress(out, *extra, analyze: bool = False):
+    """The stress command line; the failure analysis only where a test reads it (it costs
+    about 10 batched rollouts a run)."""
+    return ["stress", "--out", str(out), "--quiet", "--json", *extra] + (
+        [] if analyze or "--no-analyze" in extra else ["--no-analyze"]
+    )
 
 
 def numbers(s: dict) -> dict:
@@ -42,7 +46,8 @@ def check_rates(r: dict, drives: int) -> None:
 @pytest.fixture(scope="module")
 def run_a(tmp_path_factory):
     out = tmp_path_factory.mktemp("stress") / "a"
-    assert main(stress(out, "--episodes", "6", "--num-envs", "6", "--planner", SPEEDING)) == 0
+    argv = stress(out, "--episodes", "6", "--num-envs", "6", "--planner", SPEEDING, analyze=True)
+    assert main(argv) == 0
     return out
 
 
@@ -94,7 +99,18 @@ def test_suite_replays_exactly(run_a, capsys):
 
 def test_same_seed_same_numbers_and_no_overwrite(run_a, tmp_path, capsys):
     assert (
-        main(stress(tmp_path / "b", "--episodes", "6", "--num-envs", "6", "--planner", SPEEDING))
+        main(
+            stress(
+                tmp_path / "b",
+                "--episodes",
+                "6",
+                "--num-envs",
+                "6",
+                "--planner",
+                SPEEDING,
+                analyze=True,
+            )
+        )
         == 0
     )
     a = json.loads((run_a / "report.json").read_text())

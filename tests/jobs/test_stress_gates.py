@@ -53,7 +53,8 @@ def gate_violations(out: Path) -> tuple[int, int, list[str]]:
 )
 def test_every_suite_final_passes_every_gate(tmp_path, args):
     out = tmp_path / "s"
-    argv = ["stress", "--out", str(out), "--quiet", "--json", "recording.mode=off", *args]
+    argv = ["stress", "--out", str(out), "--quiet", "--json", "recording.mode=off", "--no-analyze"]
+    argv += list(args)
     assert main(argv) == 0
     finals, regions, bad = gate_violations(out)
     assert bad == []
