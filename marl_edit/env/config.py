@@ -117,12 +117,17 @@ class RewardConfig:
     novelty_decay: float = 1.0
     """Credit for new kinds of failure (:mod:`marl_edit.env.novelty`): the collision term of a
     failure whose cluster (mode, fault, party, where at t_now, AV speed band) was found n times
-    before in this run is scaled by novelty_decay ** n; 1 = no decay (every failure counts)."""
+    before in this run is scaled by novelty_floor + (1 - novelty_floor) * novelty_decay ** n;
+    1 = no decay (every failure counts)."""
+    novelty_floor: float = 0.0
+    """The share of the collision term that a failure of a cluster found before keeps however
+    often it was found (with ``novelty_decay`` < 1), in [0, 1]."""
 
     def __post_init__(self):
         for f in ("w_plaus", "r_ok", "r_bad", "w_commonsense", "w_risk", "w_col"):
             check_number(f"RewardConfig.{f}", getattr(self, f), low=0.0, strict=False)
         check_in_range("RewardConfig.novelty_decay", self.novelty_decay, 0.0, 1.0, lo_open=True)
+        check_in_range("RewardConfig.novelty_floor", self.novelty_floor, 0.0, 1.0)
         for f in ("use_plausibility", "use_risk", "use_collision", "col_if_solvable"):
             if not isinstance(getattr(self, f), bool):
                 raise ConfigError(f"RewardConfig.{f} must be a bool, got {getattr(self, f)!r}")

@@ -18,8 +18,9 @@ reported separately in :attr:`StepResult.terms`:
     collision    = w_col * [the planner collides at fault in a closed-loop ``sim.rollout`` of
                    the edited scenario] * [n_safe > 0, with ``col_if_solvable`` and the risk
                    model: an unavoidable crash earns nothing]
-                   * novelty_decay ** (failures of its cluster found before in this run:
-                   :mod:`marl_edit.env.novelty`; 1 with the default decay 1)  on finishing rows
+                   * (floor + (1 - floor) novelty_decay ** (failures of its cluster found
+                   before in this run): :mod:`marl_edit.env.novelty`; 1 with the default
+                   decay 1)                                                  on finishing rows
                    (0 on an *invalid* drive: the planner failed, a plug-in's exception, wrong
                    shape or non-finite action, and drove on braking; ``StepResult.invalid``)
     reward       = the sum of the terms
@@ -187,7 +188,9 @@ class EditorCore:
         self.traffic = cfg.traffic_mode
         self.generator = torch.Generator().manual_seed(cfg.seed)
         self.novelty = (
-            NoveltyArchive(cfg.reward.novelty_decay) if cfg.reward.novelty_decay < 1 else None
+            NoveltyArchive(cfg.reward.novelty_decay, floor=cfg.reward.novelty_floor)
+            if cfg.reward.novelty_decay < 1
+            else None
         )
         """The failure clusters found so far (``RewardConfig.novelty_decay`` < 1), else None."""
         self.reset()

@@ -5,9 +5,9 @@ the failure-analysis clusters (:mod:`marl_edit.analysis.clusters`) without the c
 signature, which would cost three more drives per failure: the mode, the fault, the kind of party
 hit, where it was at t_now relative to the AV (ahead / beside / behind and its lane offset) and
 the AV's speed band. The archive counts the failures of each key; the collision reward of a
-failure whose key has been seen ``n`` times before is scaled by ``decay ** n``
-(``RewardConfig.novelty_decay``; 1 = no decay), so the editor earns most for kinds it has not
-found yet. Failures that finish in the same step are counted in row order.
+failure whose key has been seen ``n`` times before is scaled by
+``floor + (1 - floor) * decay ** n`` (``RewardConfig.novelty_decay``, ``novelty_floor``; decay
+1 = off), so the editor earns most for kinds it has not found yet. Failures that finish in the same step are counted in row order.
 """
 
 from __future__ import annotations
@@ -86,20 +86,22 @@ def keys(scenario: Scenario, drive) -> list[str | None]:
 class NoveltyArchive:
     """Counts of the failure keys found so far, and the credit of the next ones."""
 
-    def __init__(self, decay: float, counts: dict[str, int] | None = None):
+    def __init__(self, decay: float, counts: dict[str, int] | None = None, floor: float = 0.0):
         self.decay = float(decay)
+        self.floor = float(floor)
         self.counts: dict[str, int] = dict(counts or {})
 
     def credit(self, found: list[str | None]) -> list[float]:
         """The collision reward's factor of each failure (1 where the key is None: no
-        failure), ``decay ** (times its key was found before)``; then counts them."""
+        failure), ``floor + (1 - floor) * decay ** n`` with n the times its key was found
+        before; then counts them."""
         out = []
         for k in found:
             if k is None:
                 out.append(1.0)
                 continue
             n = self.counts.get(k, 0)
-            out.append(self.decay**n)
+            out.append(self.floor + (1.0 - self.floor) * self.decay**n)
             self.counts[k] = n + 1
         return out
 
@@ -110,8 +112,8 @@ class NoveltyArchive:
 
     def state(self) -> dict:
         """Plain data for a checkpoint (``torch.load(weights_only=True)`` reads it back)."""
-        return {"decay": self.decay, "counts": dict(self.counts)}
+        return {"decay": self.decay, "floor": self.floor, "counts": dict(self.counts)}
 
     @staticmethod
     def from_state(state: dict) -> NoveltyArchive:
-        return NoveltyArchive(state["decay"], state["counts"])
+        return NoveltyArchive(state["decay"], state["counts"], state.get("floor", 0.0))

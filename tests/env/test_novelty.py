@@ -38,12 +38,17 @@ def test_the_archive_credits_a_cluster_less_each_time_and_round_trips():
     assert a.clusters == 2 and a.counts == {"x": 3, "y": 1}
     b = NoveltyArchive.from_state(json.loads(json.dumps(a.state())))
     assert b.credit(["y"]) == [0.5] and b.decay == 0.5
+    floored = NoveltyArchive(0.5, floor=0.25)
+    assert floored.credit(["x", "x", "x"]) == [1.0, 0.625, 0.4375]
 
 
-def test_the_decay_must_be_in_zero_one():
+def test_the_decay_and_floor_must_be_in_zero_one():
     for bad in (0.0, 1.5, float("nan"), -1.0):
         with pytest.raises(MarlEditError, match="novelty_decay"):
             RewardConfig(novelty_decay=bad)
+    for bad in (1.5, float("nan"), -0.1):
+        with pytest.raises(MarlEditError, match="novelty_floor"):
+            RewardConfig(novelty_floor=bad)
 
 
 def _episodes(decay: float, steps: int = 12):
