@@ -36,6 +36,8 @@ class _Wrapped:
         return self.inner.reset(*args, **kw)
 
     def __getattr__(self, name):  # invalid flags, time limits: the wrapped planner's
+        if name == "inner":  # not set yet (a copy being built): no recursion
+            raise AttributeError(name)
         return getattr(self.inner, name)
 
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 import torch
 
 from marl_edit.edits.base import Op, Reason
-from marl_edit.edits.log import EditLog, replay_steps
+from marl_edit.edits.log import EditLog
 from marl_edit.geometry import to_local
 from marl_edit.scenario import Scenario
 
@@ -44,14 +44,6 @@ def _min_speed(sc: Scenario, j: int) -> float | None:
     """Agent j's lowest logged speed from t_now on [m/s] (None: never valid there)."""
     v, ok = sc.agent_speed[0, j, sc.t_now :], sc.agent_valid[0, j, sc.t_now :]
     return round(float(v[ok].min()), 2) if ok.any() else None
-
-
-def edit_effects(base: Scenario, log: EditLog, cfg=None, *, model=None) -> dict[int, dict]:
-    """Record index -> the applied edit's effect (:func:`effect`), from one replay."""
-    from marl_edit.edits.apply import EditConfig
-
-    steps = replay_steps(base, log, cfg if cfg is not None else EditConfig(), model=model)
-    return {i: effect(log.records[i], steps[i], steps[i + 1]) for i in applied(log)}
 
 
 def effect(r, a: Scenario, b: Scenario) -> dict:

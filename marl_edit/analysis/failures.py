@@ -1,7 +1,8 @@
 """One failure taken apart: its mode, the party hit and the edits that made it, the edits it
 needs, and the smallest sub-log that still fails the same way.
 
-Given a suite scenario's base, edit log and planner (:func:`analyze`):
+Given suite scenarios' bases, edit logs and planner (:func:`analyze_batch`, or :func:`analyze`
+for one):
 
 - **mode**: the final scene re-driven closed loop and classified (:func:`marl_edit.sim.modes.classify`);
 - **primary adversary**: the party the AV hit first, and the applied edits that changed it
@@ -14,9 +15,10 @@ Given a suite scenario's base, edit log and planner (:func:`analyze`):
   loses it). The minimal log is re-recorded as it applies (the records' acceptance, reasons and
   slots are those of the sub-log's own replay), so it replays bit for bit like any edit log.
 
-Sub-logs are applied in batches (:func:`replay_subsets`: one scene row per sub-log, one
-``apply_edit`` call per edit position) and driven in one batched ``sim.rollout`` each: the cost
-is counted in calls (``rollout_calls``) and in scenes driven (``drives``).
+Sub-logs are applied in batches (:func:`replay_rows`: one scene row per sub-log, one
+``apply_edit`` call per edit position) and driven in one batched ``sim.rollout`` each, every
+failure's at once: the cost is counted in calls (``rollout_calls``) and in scenes driven
+(``drives``).
 """
 
 from __future__ import annotations

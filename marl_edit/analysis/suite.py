@@ -1,5 +1,5 @@
 """A suite's failures analysed: each scenario of ``DIR/suite`` taken apart
-(:func:`marl_edit.analysis.failures.analyze`), and the suite's mode table.
+(:func:`marl_edit.analysis.failures.analyze_batch`), and the suite's mode table.
 
     marl-edit analyze DIR            # every failing scenario of DIR/suite (or DIR)
 

@@ -60,27 +60,26 @@ def keys(scenario: Scenario, drive) -> list[str | None]:
         scenario.agent_xy[rows, party, first],
     )
     rel = to_local(xy, scenario.agent_xy[:, 0, t], scenario.agent_yaw[:, 0, t])
+    # one host copy per column, then the strings (host-side bookkeeping, as the edit logs)
     ok = (drive.collided & ~drive.invalid).tolist()
     fault = drive.collided_at_fault.tolist()
     kinds = scenario.agent_type[rows, party].tolist()
-    out = []
-    for b in range(B):
-        if not ok[b]:
-            out.append(None)
-            continue
-        kind = "region" if bool(region[b]) else AgentType(kinds[b]).name.lower()
-        out.append(
-            "|".join(
-                (
-                    Mode(int(m.mode[b])).label,
-                    "at fault" if fault[b] else "not at fault",
-                    kind,
-                    where_bin(float(rel[b, 0]), float(rel[b, 1])),
-                    speed_band(float(scenario.agent_speed[b, 0, t])),
-                )
+    modes, regions, rel = m.mode.tolist(), region.tolist(), rel.tolist()
+    speeds = scenario.agent_speed[:, 0, t].tolist()
+    return [
+        "|".join(
+            (
+                Mode(modes[b]).label,
+                "at fault" if fault[b] else "not at fault",
+                "region" if regions[b] else AgentType(kinds[b]).name.lower(),
+                where_bin(*rel[b]),
+                speed_band(speeds[b]),
             )
         )
-    return out
+        if ok[b]
+        else None
+        for b in range(B)
+    ]
 
 
 class NoveltyArchive:

@@ -179,3 +179,18 @@ def test_the_story_of_an_obstacle_failure_names_the_region_and_its_box():
     assert "without undrivable region 0: no failure" in text
     assert "braking twice as hard: no failure" in text and "kept in its lane" not in text
     assert "At 2.4 s after t_now" in text
+
+
+def test_one_failure_alone_is_taken_apart_as_in_its_suites_batch(suite_dir):
+    """``analyze`` of one case gives the row its suite's batch gave (rows are independent)."""
+    from marl_edit.analysis.failures import analyze
+
+    s = analyze_suite(suite_dir)
+    r = s["scenarios"][0]
+    info, base, log, final, planner, env_cfg = load_case(
+        suite_dir / "suite" / r["scenario"], {}, {}
+    )
+    a = analyze(base, log, final, planner, info["traffic"], env_cfg.edits)
+    assert a.mode.label == r["mode"] and a.minimal == r["minimal"]
+    assert a.necessary == r["necessary"] and a.counterfactuals == r["counterfactuals"]
+    assert a.party == r["party"] and a.log_replays

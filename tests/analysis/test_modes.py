@@ -1,4 +1,4 @@
-"""Failure modes (``analysis.modes``): every mode's hand-built scene, driven closed loop by the
+"""Failure modes (``sim.modes``): every mode's hand-built scene, driven closed loop by the
 simulator (replay traffic, a scripted AV), is classified as that mode."""
 
 import math

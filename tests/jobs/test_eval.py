@@ -577,7 +577,7 @@ def test_a_damaged_cell_is_refused_by_name(ci_run, tmp_path):
 
 
 def test_every_cell_counts_its_failures_by_mode_and_the_table_sums_them(ci_run):
-    """Each cell classifies its finals' collisions (``analysis.modes``): the modes' failures
+    """Each cell classifies its finals' collisions (``sim.modes``): the modes' failures
     sum to its collision count and their at-fault counts to its at-fault count; the table sums
     them per method over seeds and blocks, and table.md shows them beside the plain rates."""
     from marl_edit.analysis import Mode
